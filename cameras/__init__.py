@@ -1,0 +1,1 @@
+"""basecal cameras package."""

@@ -1,0 +1,1 @@
+"""basecal pipeline package."""

@@ -1,0 +1,1 @@
+"""basecal synth package."""
