@@ -256,6 +256,5 @@ def adjoint(T_a_b: np.ndarray) -> np.ndarray:
 
 def rotation_angle(R: np.ndarray) -> float:
     """Angle (rad, in [0, pi]) of a rotation: the geodesic distance to identity."""
-    R = np.asarray(R, dtype=float)
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.arccos(c))
+    # the norm of the rotation vector: arccos of the trace loses precision near 0
+    return float(np.linalg.norm(log_so3(R)))
