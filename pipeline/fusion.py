@@ -1,0 +1,369 @@
+"""Kalman fusion of camera and encoder point pairs into ``T_planned_actual``.
+
+The state is the transform ``T = T_planned_actual``; its uncertainty is the
+covariance of the left error state ``xi = [rho, omega]`` (mm, rad),
+``T = exp_se3(xi) @ T_hat`` (the retraction of ``docs/conventions.md``). The
+base does not move during calibration, so there is no process model (the
+prediction step is the identity) and the filter is a sequence of measurement
+updates, one for each paired measurement, in the order the frames arrive.
+
+A measurement is a grid point seen from both bases by one sensor: the point
+in the planned frame ``z = p_planned`` and in the actual frame ``p_actual``,
+with covariances ``Sigma_planned`` and ``Sigma_actual``. The model is
+``z = R p_actual + t + noise``, noise covariance
+``S = Sigma_planned + R Sigma_actual R^T`` (both points are noisy).
+
+The filter, and why it is an equivalent of the error-state EKF that we prefer:
+the measurement is *linear* in the 12 numbers ``theta = [vec(R), t]``:
+``z = Phi theta`` with ``Phi = [p_actual^T kron I_3, I_3]``. So an information
+filter on ``theta`` (``A += Phi^T W Phi``, ``b += Phi^T W z``,
+``W = S^-1``) is exact: its information is the batch cost of every
+measurement so far, with no linearisation error carried from one update to the
+next. The estimate after each update is that cost minimised over SE(3)
+(Gauss-Newton on ``xi``, started from the previous estimate and from the
+linear solution projected onto SO(3), whichever is lower), and its covariance
+is the inverse Gauss-Newton Hessian ``(M^T A M)^-1`` with
+``M = d theta / d xi``. An EKF that linearises each update at the current
+estimate would bake the first updates' linearisation errors into the state:
+the filter starts knowing nothing (the paper's yaw is 20 degrees), and those
+errors reach tens of sigma at the end. Here the final estimate agrees with
+the batch weighted estimate of all the data (tested).
+
+The only quantity fixed once folded in is the weight ``W``, which depends on
+the rotation through ``R Sigma_actual R^T``; measurements are held, and
+re-weighted at every update, until the rotation is known to
+:data:`FREEZE_ROT_STD`, and then folded in with their weights fixed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cameras.transforms import exp_so3, make_T, skew, vec6_from_T
+
+__all__ = ["Measurement", "FilterStep", "FusionResult", "KalmanFusion", "kalman_fuse", "so3_left_jacobian"]
+
+#: Gauss-Newton stopping rule: step below 1e-9 mm / 1e-12 rad.
+ITER_TOL = 1.0e-9
+MAX_ITER = 30
+
+#: Measurements are held (and re-weighted at every update) until the rotation's
+#: largest one-sigma falls below this, rad; then their weights are frozen.
+#: The weights depend on R through ``R Sigma_actual R^T``, and a camera's
+#: depth variance is ~100x its lateral one, so weights frozen at a rotation
+#: that is still uncertain would pull the estimate away from the batch one.
+FREEZE_ROT_STD = 1.0e-3
+
+
+def so3_left_jacobian(w: np.ndarray) -> np.ndarray:
+    """Left Jacobian of SO(3): ``exp(w + dw) = exp(J_l(w) dw) exp(w)`` to first order.
+
+    Parameters
+    ----------
+    w : (3,) float, rad
+
+    Returns
+    -------
+    (3, 3) float
+    """
+    w = np.asarray(w, dtype=float)
+    th = np.linalg.norm(w)
+    W = skew(w)
+    if th < 1e-6:
+        return np.eye(3) + 0.5 * W + W @ W / 6.0
+    return np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * (W @ W)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One grid point seen from both bases by one sensor.
+
+    Attributes
+    ----------
+    p_planned : (3,) float, mm, planned frame
+    p_actual : (3,) float, mm, actual frame
+    cov_planned : (3, 3) float, mm²
+    cov_actual : (3, 3) float, mm²
+    sensor : str
+        ``"camera"`` or ``"encoders"``.
+    point : int
+        Grid point index.
+    frame : int
+        Index in the manifest's ``frames[]`` of the frame whose arrival completed the pair.
+    """
+
+    p_planned: np.ndarray
+    p_actual: np.ndarray
+    cov_planned: np.ndarray
+    cov_actual: np.ndarray
+    sensor: str
+    point: int
+    frame: int = -1
+
+
+@dataclass(frozen=True)
+class FilterStep:
+    """The online estimate after one measurement update.
+
+    Attributes
+    ----------
+    measurement : Measurement
+    T_planned_actual : (4, 4) float
+    covariance : (6, 6) float or None
+        Covariance of ``xi`` (None while the state is not yet observable).
+    innovation_mm : (3,) float
+        ``z - T_prior @ p_actual`` before the update.
+    nis : float or None
+        Normalised innovation squared (chi-square, 3 dof), None while not observable.
+    iterations : int
+    observable : bool
+        True once the information matrix is well conditioned (>= 3 non-collinear points).
+    """
+
+    measurement: Measurement
+    T_planned_actual: np.ndarray
+    covariance: np.ndarray | None
+    innovation_mm: np.ndarray
+    nis: float | None
+    iterations: int
+    observable: bool
+
+    def to_json(self) -> dict:
+        x = vec6_from_T(self.T_planned_actual)
+        return {
+            "sensor": self.measurement.sensor,
+            "point": int(self.measurement.point),
+            "frame": int(self.measurement.frame),
+            "translation_mm": x[:3].tolist(),
+            "euler_zyx_rad": x[3:].tolist(),
+            "std": None if self.covariance is None else np.sqrt(np.diag(self.covariance)).tolist(),
+            "innovation_mm": self.innovation_mm.tolist(),
+            "nis": self.nis,
+            "iterations": int(self.iterations),
+            "observable": bool(self.observable),
+        }
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """Result of the Kalman fusion.
+
+    Attributes
+    ----------
+    T_planned_actual : (4, 4) float
+    covariance : (6, 6) float
+        Covariance of ``xi`` at the final estimate, order ``[x, y, z, rx, ry, rz]``.
+    steps : list of FilterStep
+        The online estimate after every update, in arrival order.
+    """
+
+    T_planned_actual: np.ndarray
+    covariance: np.ndarray
+    steps: list = field(default_factory=list)
+
+    @property
+    def n_updates(self) -> int:
+        return len(self.steps)
+
+
+def _phi(p_actual: np.ndarray) -> np.ndarray:
+    """(3, 12) design matrix: ``R @ p + t == _phi(p) @ [vec(R) column-major, t]``."""
+    return np.hstack([np.kron(p_actual.reshape(1, 3), np.eye(3)), np.eye(3)])
+
+
+def _theta(T: np.ndarray) -> np.ndarray:
+    return np.concatenate([T[:3, :3].reshape(-1, order="F"), T[:3, 3]])
+
+
+def _dtheta_dxi(T: np.ndarray) -> np.ndarray:
+    """(12, 6) derivative of ``theta`` under ``T = exp_se3(xi) @ T`` at ``xi = 0``."""
+    M = np.zeros((12, 6))
+    for j in range(3):
+        M[3 * j : 3 * j + 3, 3:] = -skew(T[:3, j])
+    M[9:, :3] = np.eye(3)
+    M[9:, 3:] = -skew(T[:3, 3])
+    return M
+
+
+def _project_so3(Rm: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(Rm)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+class KalmanFusion:
+    """Information filter on the linear embedding ``[vec(R), t]`` of ``T_planned_actual``.
+
+    See the module docstring for the model and why it is exact.
+
+    Parameters
+    ----------
+    T0 : (4, 4) float
+        Starting point of the first Gauss-Newton solve; default identity (the
+        robot stands where planned). It carries no information.
+    """
+
+    #: Relative eigenvalue floor of the 6x6 information for "observable".
+    OBSERVABLE_RCOND = 1.0e-10
+
+    def __init__(self, T0: np.ndarray | None = None):
+        self.T = np.eye(4) if T0 is None else np.asarray(T0, dtype=float).copy()
+        self.A = np.zeros((12, 12))
+        self.b = np.zeros(12)
+        self.c = 0.0
+        self.n_added = 0
+        self._pending: list[Measurement] = []
+        self._frozen = (self.A.copy(), self.b.copy(), 0.0, 0)
+        self._observable = False
+        self.steps: list[FilterStep] = []
+
+    # -- the accumulated cost -------------------------------------------------
+    def _add(self, m: Measurement, R: np.ndarray) -> None:
+        Phi = _phi(np.asarray(m.p_actual, float))
+        S = np.asarray(m.cov_planned, float) + R @ np.asarray(m.cov_actual, float) @ R.T
+        W = np.linalg.inv(S)
+        z = np.asarray(m.p_planned, float)
+        self.A += Phi.T @ W @ Phi
+        self.b += Phi.T @ W @ z
+        self.c += float(z @ W @ z)
+        self.n_added += 1
+
+    def cost(self, T: np.ndarray) -> float:
+        """Sum of squared Mahalanobis residuals of all fused measurements at ``T``."""
+        th = _theta(T)
+        return float(th @ self.A @ th - 2.0 * self.b @ th + self.c)
+
+    def _hessian(self, T: np.ndarray) -> np.ndarray:
+        M = _dtheta_dxi(T)
+        return M.T @ self.A @ M
+
+    def _is_observable(self, T: np.ndarray) -> bool:
+        ev = np.linalg.eigvalsh(self._hessian(T))
+        return bool(ev[-1] > 0 and ev[0] > self.OBSERVABLE_RCOND * ev[-1])
+
+    def _solve(self, T_start: np.ndarray) -> tuple[np.ndarray, int]:
+        """Gauss-Newton (with Levenberg damping when needed) of the cost over SE(3)."""
+        T = T_start.copy()
+        f = self.cost(T)
+        lam = 1e-9
+        it = 0
+        for it in range(1, MAX_ITER + 1):
+            M = _dtheta_dxi(T)
+            g = M.T @ (self.A @ _theta(T) - self.b)
+            H = M.T @ self.A @ M
+            scale = np.maximum(np.diag(H), 1e-12)
+            while True:
+                step = -np.linalg.solve(H + lam * np.diag(scale), g)
+                T_new = make_T(exp_so3(step[3:]) @ T[:3, :3], exp_so3(step[3:]) @ T[:3, 3] + step[:3])
+                f_new = self.cost(T_new)
+                if f_new <= f + 1e-12 * max(1.0, abs(f)) or lam > 1e12:
+                    break
+                lam *= 10.0
+            T, f = T_new, f_new
+            lam = max(lam / 10.0, 1e-12)
+            if np.linalg.norm(step[:3]) < ITER_TOL and np.linalg.norm(step[3:]) < ITER_TOL * 1e-3:
+                break
+        return T, it
+
+    def _estimate(self) -> int:
+        """Re-solve from the previous estimate and from the projected linear solution."""
+        starts = [self.T]
+        th, *_ = np.linalg.lstsq(self.A, self.b, rcond=None)
+        Rm = th[:9].reshape(3, 3, order="F")
+        if np.all(np.isfinite(Rm)) and np.linalg.norm(Rm) > 0:
+            starts.append(make_T(_project_so3(Rm), th[9:]))
+        best, best_it, best_f = None, 0, np.inf
+        for T0 in starts:
+            T, it = self._solve(T0)
+            f = self.cost(T)
+            if f < best_f - 1e-9 * max(1.0, abs(best_f)) if np.isfinite(best_f) else True:
+                best, best_it, best_f = T, it, f
+        self.T = best
+        return best_it
+
+    def covariance(self) -> np.ndarray:
+        """Covariance of ``xi`` at the current estimate, (6, 6) (inverse Gauss-Newton Hessian)."""
+        return np.linalg.inv(self._hessian(self.T))
+
+    # -- the update ---------------------------------------------------------------
+    def update(self, m: Measurement) -> FilterStep:
+        """Fuse one measurement; returns the online estimate after it."""
+        for name in ("p_planned", "p_actual", "cov_planned", "cov_actual"):
+            if not np.all(np.isfinite(np.asarray(getattr(m, name), float))):
+                raise ValueError(f"measurement of point {m.point} ({m.sensor}): {name} contains NaN or infinity")
+        z = np.asarray(m.p_planned, float)
+        pa = np.asarray(m.p_actual, float)
+        R_hat = self.T[:3, :3]
+        innovation = z - (R_hat @ pa + self.T[:3, 3])
+        nis = None
+        if self._observable:
+            S = np.asarray(m.cov_planned, float) + R_hat @ np.asarray(m.cov_actual, float) @ R_hat.T
+            H = np.hstack([np.eye(3), -skew(R_hat @ pa + self.T[:3, 3])])
+            Sinn = H @ self.covariance() @ H.T + S
+            nis = float(innovation @ np.linalg.solve(Sinn, innovation))
+        self._pending.append(m)
+        frozen = self._frozen
+        it = 0
+        # held measurements are weighted at the current rotation, twice: the
+        # second pass uses the rotation that the first pass found
+        for _ in range(2):
+            self.A, self.b, self.c, self.n_added = frozen[0].copy(), frozen[1].copy(), frozen[2], frozen[3]
+            R_w = self.T[:3, :3]
+            for p in self._pending:
+                self._add(p, R_w)
+            it += self._estimate()
+        self._observable = self._is_observable(self.T)
+        if self._observable and np.sqrt(np.linalg.eigvalsh(self.covariance()[3:, 3:])[-1]) < FREEZE_ROT_STD:
+            # the rotation is known well enough for the weights to stay: fold the held ones in
+            self.A, self.b, self.c, self.n_added = frozen[0].copy(), frozen[1].copy(), frozen[2], frozen[3]
+            for p in self._pending:
+                self._add(p, self.T[:3, :3])
+            self._pending = []
+            self._frozen = (self.A.copy(), self.b.copy(), self.c, self.n_added)
+        step = FilterStep(
+            measurement=m,
+            T_planned_actual=self.T.copy(),
+            covariance=self.covariance() if self._observable else None,
+            innovation_mm=innovation,
+            nis=nis,
+            iterations=it,
+            observable=self._observable,
+        )
+        self.steps.append(step)
+        return step
+
+    def result(self) -> FusionResult:
+        """The final estimate; raises ``ValueError`` if the state is not observable yet."""
+        if not self._observable:
+            raise ValueError(
+                f"the displacement is not observable from {len(self.steps)} measurement(s): "
+                "need at least 3 non-collinear grid points seen from both bases"
+            )
+        return FusionResult(T_planned_actual=self.T.copy(), covariance=self.covariance(), steps=list(self.steps))
+
+
+def kalman_fuse(measurements, *, T0: np.ndarray | None = None) -> FusionResult:
+    """Fuse measurements in the order given.
+
+    Parameters
+    ----------
+    measurements : iterable of Measurement
+        In arrival order.
+    T0 : (4, 4) float, optional
+        Where the first solve starts (default identity); carries no information.
+
+    Returns
+    -------
+    FusionResult
+
+    Raises
+    ------
+    ValueError
+        Not observable at the end (fewer than 3 non-collinear points), or a NaN measurement.
+    """
+    kf = KalmanFusion(T0=T0)
+    for m in measurements:
+        kf.update(m)
+    return kf.result()

@@ -1,0 +1,144 @@
+"""Kalman fusion: agreement with a batch weighted solve, online steps, refusals."""
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from cameras.transforms import T_from_vec6, apply_T, invert_T, log_se3, vec6_from_T
+from pipeline.fusion import KalmanFusion, Measurement, kalman_fuse, so3_left_jacobian
+from synth.scene import DEFAULT_T_PLANNED_ACTUAL, default_grid
+
+#: The filter's final estimate may differ from the batch one by this many sigma.
+BATCH_AGREEMENT_SIGMA = 0.1
+#: Noiseless data: recovered to this, mm / rad.
+EXACT_TOL = 1e-7
+#: Finite-difference check of the left Jacobian.
+FD_TOL = 1e-6
+
+CAM_COV = np.diag([0.3, 0.3, 3.0]) ** 2
+ENC_COV = np.diag([0.1, 0.15, 0.08]) ** 2
+
+
+def _measurements(T, rng, noisy=True, n=18):
+    g = default_grid(n)
+    pa = apply_T(invert_T(T), g)
+    out = []
+    for i in range(n):
+        for sensor, cov in (("camera", CAM_COV), ("encoders", ENC_COV)):
+            e1 = rng.multivariate_normal(np.zeros(3), cov) if noisy else 0.0
+            e2 = rng.multivariate_normal(np.zeros(3), cov) if noisy else 0.0
+            out.append(Measurement(g[i] + e1, pa[i] + e2, cov, cov, sensor, i, frame=n + i))
+    return out
+
+
+def _batch(ms, T0):
+    def resid(x):
+        T = T_from_vec6(x)
+        R = T[:3, :3]
+        r = []
+        for m in ms:
+            S = m.cov_planned + R @ m.cov_actual @ R.T
+            L = np.linalg.cholesky(np.linalg.inv(S))
+            r.append(L.T @ (m.p_planned - apply_T(T, m.p_actual)))
+        return np.concatenate(r)
+
+    sol = least_squares(resid, vec6_from_T(T0), xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    return T_from_vec6(sol.x)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_final_estimate_agrees_with_batch(seed):
+    rng = np.random.default_rng(seed)
+    T = DEFAULT_T_PLANNED_ACTUAL
+    ms = _measurements(T, rng)
+    res = kalman_fuse(ms)
+    Tb = _batch(ms, T)
+    d = log_se3(res.T_planned_actual @ invert_T(Tb))
+    std = np.sqrt(np.diag(res.covariance))
+    assert np.all(np.abs(d) / std < BATCH_AGREEMENT_SIGMA), d / std
+
+
+def test_noiseless_recovers_exactly_for_large_rotation():
+    rng = np.random.default_rng(5)
+    for x in ([-10, -60, 0, np.pi / 9, 0, 0], [30, 5, -20, 2.5, 0.3, -0.2], [0, 0, 0, np.pi - 1e-3, 0, 0]):
+        T = T_from_vec6(np.array(x, float))
+        res = kalman_fuse(_measurements(T, rng, noisy=False))
+        d = log_se3(res.T_planned_actual @ invert_T(T))
+        assert np.all(np.abs(d) < EXACT_TOL), (x, d)
+
+
+def test_online_steps_and_observability():
+    rng = np.random.default_rng(3)
+    ms = _measurements(DEFAULT_T_PLANNED_ACTUAL, rng)
+    kf = KalmanFusion()
+    steps = [kf.update(m) for m in ms]
+    assert len(steps) == len(ms)
+    # two measurements of one point cannot give a rotation
+    assert not steps[0].observable and not steps[1].observable
+    assert steps[0].covariance is None
+    assert steps[-1].observable and steps[-1].covariance is not None
+    first = next(i for i, s in enumerate(steps) if s.observable)
+    assert first >= 3
+    # the uncertainty shrinks as data comes in
+    traces = [np.trace(s.covariance) for s in steps[first:]]
+    assert traces[-1] < traces[0]
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(traces, traces[1:]))
+    # NIS is a chi-square with 3 dof: its mean is ~3
+    nis = np.array([s.nis for s in steps if s.nis is not None])
+    assert 1.5 < nis.mean() < 5.0
+    assert steps[-1].to_json()["observable"] is True
+
+
+def test_fused_beats_each_sensor_alone():
+    # two sensors of comparable accuracy, so that fusion gains measurably
+    global CAM_COV, ENC_COV
+    saved = CAM_COV, ENC_COV
+    CAM_COV, ENC_COV = np.diag([0.2, 0.2, 1.0]) ** 2, np.diag([0.3, 0.35, 0.25]) ** 2
+    errs = {"camera": [], "encoders": [], "fused": []}
+    for seed in range(30):
+        rng = np.random.default_rng(100 + seed)
+        T = DEFAULT_T_PLANNED_ACTUAL
+        ms = _measurements(T, rng)
+        for key, sub in (("camera", [m for m in ms if m.sensor == "camera"]),
+                         ("encoders", [m for m in ms if m.sensor == "encoders"]), ("fused", ms)):
+            res = kalman_fuse(sub)
+            errs[key].append(np.linalg.norm(res.T_planned_actual[:3, 3] - T[:3, 3]))
+    CAM_COV, ENC_COV = saved
+    rms = {k: np.sqrt(np.mean(np.square(v))) for k, v in errs.items()}
+    assert rms["fused"] < min(rms["encoders"], rms["camera"]), rms
+
+
+def test_not_observable_refused():
+    rng = np.random.default_rng(0)
+    ms = _measurements(DEFAULT_T_PLANNED_ACTUAL, rng)
+    with pytest.raises(ValueError, match="not observable"):
+        kalman_fuse(ms[:2])  # one grid point, two sensors
+
+
+def test_collinear_points_refused():
+    T = DEFAULT_T_PLANNED_ACTUAL
+    g = np.array([[200.0, 0, 100], [250, 0, 100], [300, 0, 100], [350, 0, 100]])
+    pa = apply_T(invert_T(T), g)
+    ms = [Measurement(g[i], pa[i], ENC_COV, ENC_COV, "encoders", i) for i in range(4)]
+    with pytest.raises(ValueError, match="not observable"):
+        kalman_fuse(ms)
+
+
+def test_nan_measurement_refused():
+    m = Measurement(np.array([np.nan, 0, 0]), np.zeros(3), ENC_COV, ENC_COV, "camera", 7)
+    with pytest.raises(ValueError, match="point 7"):
+        KalmanFusion().update(m)
+
+
+def test_left_jacobian_finite_difference():
+    from cameras.transforms import exp_so3, log_so3
+
+    rng = np.random.default_rng(9)
+    for w in (np.zeros(3), np.array([1e-8, 0, 0]), rng.normal(size=3), np.array([0, 0, np.pi - 1e-3])):
+        Jl = so3_left_jacobian(w)
+        h = 1e-6
+        for k in range(3):
+            dw = np.zeros(3)
+            dw[k] = h
+            num = log_so3(exp_so3(w + dw) @ exp_so3(w).T) / h
+            assert np.allclose(num, Jl[:, k], atol=FD_TOL * 10), (w, k)
