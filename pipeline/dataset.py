@@ -1,0 +1,1577 @@
+"""Load, validate and write recorded-dataset folders (format version 1).
+
+The format is specified in ``shared/dataset-format.md``; that page is the
+contract with every other tool. A dataset is one folder::
+
+    my-dataset/
+      dataset.json          the manifest (required)
+      planned/000.png ...   images taken at the planned base
+      actual/000.png  ...   images taken at the actual base
+      truth.json            synthetic data only; never read by the loader
+
+:func:`load_dataset` turns a folder into a frozen :class:`Dataset` or refuses
+it with a :class:`DatasetError` whose message names the file, the frame and
+the field, e.g.::
+
+    dataset.json: frames[3] (actual, point 2): field 'joints': expected 6 numbers, got 5
+
+Problems confined to one frame (NaN joints, a missing, unreadable or
+wrongly sized image) raise a :class:`BadFrameError` (a :class:`DatasetError`);
+with ``on_bad_frame='drop'`` such frames are left out instead and listed in
+:attr:`Dataset.rejected_frames`. Structural problems (schema violations) are
+always refused.
+
+:func:`write_dataset` validates a manifest with the same code, writes the
+folder into a temporary sibling and renames it into place, so a failure never
+leaves a half-written dataset. Output is byte-for-byte deterministic.
+
+Nothing here modifies an input folder.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import io
+import json
+import os
+import posixpath
+import secrets
+import shutil
+import sys
+import warnings
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field as dc_field, fields as dc_fields
+from pathlib import Path, PurePosixPath, PureWindowsPath
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from cameras.transforms import check_rigid
+
+try:  # PIL reads headers and checks PNG chunk CRCs without decoding pixels.
+    from PIL import Image as _PILImage
+except ImportError:  # pragma: no cover - PIL is a dependency of scikit-image
+    _PILImage = None
+
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "SESSIONS",
+    "MANIFEST_NAME",
+    "TRUTH_NAME",
+    "DIST_COUNTS",
+    "IMAGE_EXTENSIONS",
+    "DatasetError",
+    "BadFrameError",
+    "DatasetWarning",
+    "CameraSpec",
+    "AreaLaw",
+    "TargetSpec",
+    "RobotSpec",
+    "Frame",
+    "Dataset",
+    "load_dataset",
+    "validate_manifest",
+    "read_image",
+    "load_truth",
+    "write_dataset",
+    "manifest_from_dataset",
+    "dataset_to_manifest",
+]
+
+#: The ``format`` value of every manifest.
+FORMAT = "basecal-dataset"
+#: The only ``version`` this module reads and writes.
+VERSION = 1
+#: Valid ``frames[].session`` values.
+SESSIONS = ("planned", "actual")
+#: File name of the manifest inside a dataset folder.
+MANIFEST_NAME = "dataset.json"
+#: File name of the synthetic ground truth inside a dataset folder.
+TRUTH_NAME = "truth.json"
+#: Allowed numbers of OpenCV distortion coefficients.
+DIST_COUNTS = (4, 5, 8, 12, 14)
+#: Image file extensions that may be written (any case).
+IMAGE_EXTENSIONS = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
+
+# Fixed encoder settings: the same array always gives the same bytes.
+_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+_JPEG_PARAMS = [cv2.IMWRITE_JPEG_QUALITY, 95]
+_TIFF_PARAMS = [cv2.IMWRITE_TIFF_COMPRESSION, 1]  # 1: no compression
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_JPEG_MAGIC = b"\xff\xd8\xff"
+_TIFF_MAGICS = (b"II*\x00", b"MM\x00*")
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class DatasetError(ValueError):
+    """A dataset (or a manifest to be written) breaks the format.
+
+    Parameters
+    ----------
+    file : str
+        The offending file, relative to the dataset folder (``"dataset.json"``,
+        ``"planned/000.png"``), or the folder itself when it is missing.
+    reason : str
+        What is wrong.
+    frame : int or None
+        Index in ``frames[]`` of the offending frame, or None.
+    field : str or None
+        Dotted path of the offending field, e.g. ``"camera.K"`` or
+        ``"frames[3].joints"``.
+    context : str or None
+        Description of the frame shown after its index, e.g. ``"actual, point 2"``.
+    line, column : int or None
+        Position in the file (invalid JSON only).
+
+    Attributes
+    ----------
+    file, frame, field, reason, context, line, column
+        As the parameters.
+
+    Notes
+    -----
+    ``str(err)`` reads
+    ``dataset.json: frames[3] (actual, point 2): field 'joints': expected 6 numbers, got 5``.
+    """
+
+    def __init__(
+        self,
+        file: str,
+        reason: str,
+        *,
+        frame: int | None = None,
+        field: str | None = None,
+        context: str | None = None,
+        line: int | None = None,
+        column: int | None = None,
+    ) -> None:
+        self.file = str(file)
+        self.reason = reason
+        self.frame = frame
+        self.field = field
+        self.context = context
+        self.line = line
+        self.column = column
+        super().__init__(self._format())
+
+    def _format(self) -> str:
+        parts = [self.file]
+        if self.line is not None:
+            parts.append(f"line {self.line}, column {self.column}")
+        shown = self.field
+        if self.frame is not None:
+            prefix = f"frames[{self.frame}]"
+            parts.append(f"{prefix} ({self.context})" if self.context else prefix)
+            if shown is not None and shown.startswith(prefix):
+                shown = shown[len(prefix):].lstrip(".") or None
+        if shown:
+            parts.append(f"field '{shown}'")
+        parts.append(self.reason)
+        return ": ".join(parts)
+
+    def __reduce__(self):  # keep the keyword attributes through pickling
+        kw = dict(frame=self.frame, field=self.field, context=self.context, line=self.line, column=self.column)
+        return (_rebuild_error, (type(self), self.file, self.reason, kw))
+
+
+class BadFrameError(DatasetError):
+    """A problem confined to one frame: ``on_bad_frame='drop'`` leaves the frame out.
+
+    Raised for non-finite numbers in a frame (NaN joints) and for a referenced
+    image that is missing, unreadable (corrupt, empty, truncated) or of the
+    wrong size.
+    """
+
+
+class DatasetWarning(UserWarning):
+    """Something in a dataset that loads but deserves attention (unpaired points, dropped frames)."""
+
+
+def _rebuild_error(cls, file, reason, kw):
+    return cls(file, reason, **kw)
+
+
+# --------------------------------------------------------------------------- data classes
+
+
+def _frozen_array(a: Any) -> np.ndarray:
+    arr = np.array(a, dtype=float)
+    arr.flags.writeable = False
+    return arr
+
+
+def _values_equal(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        if not (isinstance(a, np.ndarray) and isinstance(b, np.ndarray)):
+            return False
+        return a.shape == b.shape and bool(np.array_equal(a, b, equal_nan=a.dtype.kind == "f"))
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(_values_equal(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_values_equal(a[k], b[k]) for k in a)
+    if isinstance(a, float) and isinstance(b, float) and a != a and b != b:
+        return True  # NaN == NaN for the purpose of comparing datasets
+    return bool(a == b)
+
+
+class _ArrayEq:
+    """``==`` field by field, arrays compared with ``np.array_equal``."""
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(_values_equal(getattr(self, f.name), getattr(other, f.name)) for f in dc_fields(self))
+
+
+@dataclass(frozen=True, eq=False)
+class CameraSpec(_ArrayEq):
+    """The camera of a dataset.
+
+    Attributes
+    ----------
+    image_size : tuple of int
+        ``(width, height)``, px.
+    K : (3, 3) float64
+        OpenCV camera matrix, px.
+    dist : (k,) float64
+        OpenCV distortion coefficients (k in 4, 5, 8, 12, 14); ``zeros(5)`` when absent.
+    T_base_camera : (4, 4) float64
+        Pose of the camera (optical frame) in the base frame, mm.
+    """
+
+    image_size: tuple[int, int]
+    K: np.ndarray
+    dist: np.ndarray
+    T_base_camera: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        for name in ("K", "dist", "T_base_camera"):
+            object.__setattr__(self, name, _frozen_array(getattr(self, name)))
+
+
+@dataclass(frozen=True, eq=False)
+class AreaLaw(_ArrayEq):
+    """Depth from blob area: ``z = z0 * sqrt(A0 / A)``.
+
+    Attributes
+    ----------
+    A0 : float
+        Area in px² at depth ``z0``.
+    z0 : float
+        Camera depth in mm at which ``A0`` was measured.
+    """
+
+    A0: float
+    z0: float
+
+
+@dataclass(frozen=True, eq=False)
+class TargetSpec(_ArrayEq):
+    """The target on the end-effector.
+
+    Attributes
+    ----------
+    shape : str
+        ``"sphere"`` or ``"disc"`` (a disc faces the camera).
+    radius : float
+        mm.
+    area_law : AreaLaw or None
+        None: to be derived from the radius and K.
+    """
+
+    shape: str
+    radius: float
+    area_law: AreaLaw | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class RobotSpec(_ArrayEq):
+    """The manipulator.
+
+    Attributes
+    ----------
+    name : str or None
+        A label.
+    dh : list of dict or None
+        Standard DH rows ``{"a", "alpha", "d", "offset"}`` (floats; any extra
+        keys of the manifest kept), one a joint:
+        ``T = Rz(q + offset) Tz(d) Tx(a) Rx(alpha)``.
+    urdf : str or None
+        URDF file, relative to the dataset folder.
+    tip : str or None
+        URDF link at the target centre (required with ``urdf``).
+    T_base_link0 : (4, 4) float64
+        Pose of the first DH frame in the base frame (default identity).
+    T_flange_tool : (4, 4) float64
+        Pose of the target centre in the last DH frame (default identity).
+    raw : dict
+        The manifest's ``robot`` object as parsed.
+    """
+
+    name: str | None
+    dh: list[dict] | None
+    urdf: str | None
+    tip: str | None
+    T_base_link0: np.ndarray
+    T_flange_tool: np.ndarray
+    raw: dict = dc_field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("T_base_link0", "T_flange_tool"):
+            object.__setattr__(self, name, _frozen_array(getattr(self, name)))
+
+    @property
+    def dh_table(self) -> np.ndarray | None:
+        """``(n, 4)`` float64 array of the DH rows, columns ``[a, alpha, d, offset]``; None without DH."""
+        if self.dh is None:
+            return None
+        return np.array([[r["a"], r["alpha"], r["d"], r.get("offset", 0.0)] for r in self.dh], dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class Frame(_ArrayEq):
+    """One entry of ``frames[]``: a (session, grid point) record.
+
+    Attributes
+    ----------
+    index : int
+        Position in the manifest's ``frames[]`` (kept when other frames are dropped).
+    session : str
+        ``"planned"`` or ``"actual"``.
+    point : int
+        Grid-point index; pairs a planned frame with an actual one.
+    image : str or None
+        Image path relative to the dataset folder, as written in the manifest.
+    joints : (n,) float64 or None
+        Encoder readings, rad.
+    """
+
+    index: int
+    session: str
+    point: int
+    image: str | None = None
+    joints: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.joints is not None:
+            object.__setattr__(self, "joints", _frozen_array(self.joints))
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset(_ArrayEq):
+    """A loaded, validated dataset folder.
+
+    Attributes
+    ----------
+    root : Path
+        The dataset folder (absolute).
+    name : str
+        The manifest's ``name``, or the folder name.
+    camera : CameraSpec
+    target : TargetSpec
+    robot : RobotSpec
+    grid : (M, 3) float64 or None
+        Nominal grid points in the planned frame, mm.
+    noise : dict
+        ``{"pixel_std": float or None, "joint_std": float or (n,) float64 or None}``
+        plus any extra keys of the manifest's ``noise``.
+    frames : tuple of Frame
+        The accepted frames in manifest order.
+    warnings : tuple of str
+        Non-fatal findings (unpaired points, dropped frames).
+    manifest : dict
+        The raw parsed ``dataset.json``.
+    rejected_frames : tuple of (int, str)
+        ``(index, reason)`` of the frames dropped by ``on_bad_frame='drop'``.
+    """
+
+    root: Path
+    name: str
+    camera: CameraSpec
+    target: TargetSpec
+    robot: RobotSpec
+    grid: np.ndarray | None
+    noise: dict
+    frames: tuple[Frame, ...]
+    warnings: tuple[str, ...] = ()
+    manifest: dict = dc_field(default_factory=dict)
+    rejected_frames: tuple[tuple[int, str], ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+        if self.grid is not None:
+            object.__setattr__(self, "grid", _frozen_array(self.grid))
+        object.__setattr__(self, "frames", tuple(self.frames))
+        object.__setattr__(self, "warnings", tuple(self.warnings))
+        object.__setattr__(self, "rejected_frames", tuple(self.rejected_frames))
+
+    def frames_of(self, session: str) -> tuple[Frame, ...]:
+        """The frames of one session, in manifest order.
+
+        Parameters
+        ----------
+        session : {"planned", "actual"}
+
+        Returns
+        -------
+        tuple of Frame
+        """
+        if session not in SESSIONS:
+            raise ValueError(f"unknown session {session!r}; expected one of {SESSIONS}")
+        return tuple(f for f in self.frames if f.session == session)
+
+    def pairs(self) -> list[tuple[Frame, Frame]]:
+        """Planned and actual frames of the same grid point, by increasing point.
+
+        Points present in only one session are left out (the loader warned about them).
+
+        Returns
+        -------
+        list of (Frame, Frame)
+            ``(planned, actual)`` pairs.
+        """
+        actual = {f.point: f for f in self.frames if f.session == "actual"}
+        planned = sorted((f for f in self.frames if f.session == "planned"), key=lambda f: f.point)
+        return [(p, actual[p.point]) for p in planned if p.point in actual]
+
+    def image_path(self, frame: Frame) -> Path:
+        """Absolute path of a frame's image.
+
+        Parameters
+        ----------
+        frame : Frame
+
+        Returns
+        -------
+        Path
+
+        Raises
+        ------
+        DatasetError
+            When the frame has no image.
+        """
+        if frame.image is None:
+            raise DatasetError(
+                MANIFEST_NAME, "this frame has no image", frame=frame.index,
+                field=f"frames[{frame.index}].image", context=_frame_context(frame.session, frame.point),
+            )
+        return self.root / posixpath.normpath(frame.image)
+
+    @property
+    def n_joints(self) -> int | None:
+        """Number of joints: the DH rows, else the joint count of the frames, else None."""
+        if self.robot.dh is not None:
+            return len(self.robot.dh)
+        for f in self.frames:
+            if f.joints is not None:
+                return int(f.joints.shape[0])
+        return None
+
+
+# --------------------------------------------------------------------------- validation helpers
+
+
+def _typename(x: Any) -> str:
+    if x is None:
+        return "null"
+    if isinstance(x, bool):
+        return "a boolean"
+    if isinstance(x, (int, float)):
+        return "a number"
+    if isinstance(x, str):
+        return "a string"
+    if isinstance(x, dict):
+        return "an object"
+    if isinstance(x, list):
+        return "a list"
+    return type(x).__name__
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _frame_context(session: Any, point: Any) -> str | None:
+    bits = []
+    if isinstance(session, str) and session in SESSIONS:
+        bits.append(session)
+    if isinstance(point, int) and not isinstance(point, bool) and point >= 0:
+        bits.append(f"point {point}")
+    return ", ".join(bits) or None
+
+
+def _index_str(idx) -> str:
+    return "".join(f"[{int(i)}]" for i in idx)
+
+
+class _Checker:
+    """Raises :class:`DatasetError` about one file; optionally about one frame."""
+
+    def __init__(self, file: str, frame: int | None = None, context: str | None = None) -> None:
+        self.file = file
+        self.frame = frame
+        self.context = context
+
+    def for_frame(self, index: int, context: str | None) -> "_Checker":
+        return _Checker(self.file, index, context)
+
+    def error(self, field: str | None, reason: str, cls: type = DatasetError, file: str | None = None) -> DatasetError:
+        return cls(file or self.file, reason, frame=self.frame, field=field, context=self.context)
+
+    # -- fields
+    def require(self, obj: dict, key: str, path: str) -> Any:
+        if key not in obj:
+            raise self.error(path, "required field is missing")
+        if obj[key] is None:
+            raise self.error(path, "required field is null")
+        return obj[key]
+
+    def obj(self, v: Any, path: str) -> dict:
+        if not isinstance(v, dict):
+            raise self.error(path, f"expected an object, got {_typename(v)}")
+        return v
+
+    def number(self, v: Any, path: str, *, positive: bool = False, nonneg: bool = False) -> float:
+        if not _is_number(v):
+            raise self.error(path, f"expected a number, got {_typename(v)}")
+        try:
+            x = float(v)
+        except OverflowError:
+            raise self.error(path, "number too large") from None
+        if not np.isfinite(x):
+            raise self.error(path, f"expected a finite number, got {x!r}")
+        if positive and not x > 0:
+            raise self.error(path, f"must be > 0, got {v!r}")
+        if nonneg and not x >= 0:
+            raise self.error(path, f"must be >= 0, got {v!r}")
+        return x
+
+    def integer(self, v: Any, path: str, *, minimum: int | None = None) -> int:
+        if not _is_number(v):
+            raise self.error(path, f"expected an integer, got {_typename(v)}")
+        if isinstance(v, float):
+            if not np.isfinite(v) or v != int(v):
+                raise self.error(path, f"expected an integer, got {v!r}")
+            v = int(v)
+        if minimum is not None and v < minimum:
+            raise self.error(path, f"must be >= {minimum}, got {v}")
+        return int(v)
+
+    def string(self, v: Any, path: str) -> str:
+        if not isinstance(v, str):
+            raise self.error(path, f"expected a string, got {_typename(v)}")
+        return v
+
+    def array(self, v: Any, path: str, what: str) -> np.ndarray:
+        """Nested lists of numbers -> float64 array (finite)."""
+        if not isinstance(v, list):
+            raise self.error(path, f"expected {what}, got {_typename(v)}")
+
+        def walk(x: Any, idx: tuple) -> None:
+            if isinstance(x, list):
+                for i, y in enumerate(x):
+                    walk(y, idx + (i,))
+            elif not _is_number(x):
+                raise self.error(path, f"expected {what}, found {_typename(x)} at {_index_str(idx)}")
+
+        walk(v, ())
+        try:
+            a = np.array(v, dtype=float)
+        except OverflowError:
+            raise self.error(path, "number too large") from None
+        except ValueError:
+            raise self.error(path, f"expected {what}, got nested lists of unequal lengths") from None
+        bad = ~np.isfinite(a)
+        if bad.any():
+            raise self.error(path, f"contains NaN or infinity (at {_index_str(np.argwhere(bad)[0])})")
+        return a
+
+    def matrix(self, v: Any, path: str, shape: tuple[int, int]) -> np.ndarray:
+        what = f"a {shape[0]}x{shape[1]} matrix (nested lists of numbers)"
+        a = self.array(v, path, what)
+        if a.shape != shape:
+            raise self.error(path, f"expected {what}, got {_shape_str(a)}")
+        return a
+
+    def rigid(self, v: Any, path: str) -> np.ndarray:
+        T = self.matrix(v, path, (4, 4))
+        try:
+            return check_rigid(T, name=path.rsplit(".", 1)[-1])
+        except ValueError as e:
+            raise self.error(path, str(e)) from None
+
+    def relpath(self, v: Any, path: str) -> str:
+        """A path that stays inside the dataset folder (lexically); returns it normalised."""
+        rel = self.string(v, path)
+        if rel == "":
+            raise self.error(path, "empty path")
+        if "\0" in rel:
+            raise self.error(path, "path contains a NUL character")
+        if "\\" in rel:
+            raise self.error(path, f"path {rel!r} uses '\\'; use '/' as the separator")
+        if PurePosixPath(rel).is_absolute() or PureWindowsPath(rel).drive:
+            raise self.error(path, f"path {rel!r} is absolute; paths are relative to the dataset folder")
+        norm = posixpath.normpath(rel)
+        if norm == ".." or norm.startswith("../"):
+            raise self.error(path, f"path {rel!r} leaves the dataset folder through '..'")
+        if norm == ".":
+            raise self.error(path, f"path {rel!r} names the dataset folder itself, not a file")
+        return norm
+
+
+def _shape_str(a: np.ndarray) -> str:
+    if a.ndim == 1:
+        return f"a list of {a.shape[0]} numbers"
+    if a.ndim == 2:
+        return f"{a.shape[0]}x{a.shape[1]}"
+    if a.ndim == 0:
+        return "a number"
+    return f"an array of shape {a.shape}"
+
+
+def _find_nonfinite(x: Any, path: str, idx: str = "") -> tuple[str, str] | None:
+    """First non-finite float in a JSON value: ``(field path, list index suffix)`` or None.
+
+    ``{"robot": {"dh": [{"a": nan}]}}`` gives ``("robot.dh[0].a", "")``;
+    ``{"camera": {"K": [[nan, ...]]}}`` gives ``("camera.K", "[0][0]")``.
+    """
+    if isinstance(x, float):
+        return None if np.isfinite(x) else (path, idx)
+    if isinstance(x, dict):
+        for k, v in x.items():
+            r = _find_nonfinite(v, f"{path}{idx}.{k}" if (path or idx) else str(k))
+            if r:
+                return r
+    elif isinstance(x, list):
+        for i, v in enumerate(x):
+            r = _find_nonfinite(v, path, f"{idx}[{i}]")
+            if r:
+                return r
+    return None
+
+
+# --------------------------------------------------------------------------- file access (disk or memory)
+
+
+class _DiskSource:
+    """Referenced files on disk, under ``root``; read-only."""
+
+    def __init__(self, root: Path, check_images: bool) -> None:
+        self.root = root
+        self.real_root = root.resolve()
+        self.check_images = check_images
+
+    def contained(self, rel: str) -> bool:
+        try:
+            (self.root / rel).resolve().relative_to(self.real_root)
+            return True
+        except (ValueError, OSError, RuntimeError):  # outside, or a symlink loop
+            return False
+
+    def image_size(self, rel: str) -> tuple[int, int]:
+        """(width, height) of a referenced image; raises ``_ImageProblem``."""
+        p = self.root / rel
+        if not p.exists():
+            raise _ImageProblem("no such file")
+        if not p.is_file():
+            raise _ImageProblem("not a regular file")
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            raise _ImageProblem(f"cannot be read ({e.strerror or e})") from None
+        return _probe_image_bytes(data)
+
+    def urdf_text(self, rel: str) -> bytes:
+        p = self.root / rel
+        if not p.is_file():
+            raise _ImageProblem("no such file" if not p.exists() else "not a regular file")
+        try:
+            return p.read_bytes()
+        except OSError as e:
+            raise _ImageProblem(f"cannot be read ({e.strerror or e})") from None
+
+
+class _MemorySource:
+    """Referenced files given to :func:`write_dataset` (arrays and bytes), by normalised path."""
+
+    check_images = True
+
+    def __init__(self, image_size_of: Mapping[str, tuple[int, int]], files: Mapping[str, bytes]) -> None:
+        self.sizes = image_size_of
+        self.files = files
+
+    def contained(self, rel: str) -> bool:
+        return True
+
+    def image_size(self, rel: str) -> tuple[int, int]:
+        if rel not in self.sizes:
+            raise _ImageProblem("no image for this path in `images`")
+        return self.sizes[rel]
+
+    def urdf_text(self, rel: str) -> bytes:
+        if rel not in self.files:
+            raise _ImageProblem("no such file (give it in `files`)")
+        return self.files[rel]
+
+
+class _ImageProblem(Exception):
+    pass
+
+
+def _probe_image_bytes(data: bytes) -> tuple[int, int]:
+    """(width, height) of an encoded PNG/TIFF/JPEG, checking it is complete.
+
+    PNG: header and every chunk's CRC (catches truncation and corruption)
+    without decoding. JPEG: header and the end-of-image marker. TIFF: decoded.
+    """
+    if len(data) == 0:
+        raise _ImageProblem("empty file")
+    kind = _sniff(data)
+    if kind is None:
+        raise _ImageProblem("not a PNG, TIFF or JPEG file")
+    if kind == "tiff" or _PILImage is None:
+        img = _decode(data, kind)
+        return int(img.shape[1]), int(img.shape[0])
+    try:
+        with _PILImage.open(io.BytesIO(data)) as im:
+            size = im.size
+            if kind == "png":
+                im.verify()
+    except Exception as e:  # PIL raises SyntaxError, OSError, struct.error, ...
+        raise _ImageProblem(f"unreadable or corrupt image ({e})") from None
+    if kind == "jpeg" and not _jpeg_complete(data):
+        raise _ImageProblem("truncated JPEG (no end-of-image marker)")
+    return int(size[0]), int(size[1])
+
+
+def _sniff(data: bytes) -> str | None:
+    if data.startswith(_PNG_MAGIC):
+        return "png"
+    if data.startswith(_JPEG_MAGIC):
+        return "jpeg"
+    if data[:4] in _TIFF_MAGICS:
+        return "tiff"
+    return None
+
+
+def _jpeg_complete(data: bytes) -> bool:
+    return data.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9")
+
+
+def _decode(data: bytes, kind: str | None = None) -> np.ndarray:
+    if len(data) == 0:
+        raise _ImageProblem("empty file")
+    kind = kind or _sniff(data)
+    if kind is None:
+        raise _ImageProblem("not a PNG, TIFF or JPEG file")
+    if kind == "jpeg" and not _jpeg_complete(data):
+        raise _ImageProblem("truncated JPEG (no end-of-image marker)")
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise _ImageProblem(f"unreadable, corrupt or truncated {kind.upper()} image")
+    return img
+
+
+# --------------------------------------------------------------------------- the validator
+
+
+def _build_dataset(
+    m: Any,
+    root: Path,
+    source: _DiskSource | _MemorySource,
+    on_bad_frame: str,
+    file: str = MANIFEST_NAME,
+) -> tuple[Dataset, list[str]]:
+    """Validate a parsed manifest; return the Dataset and its warnings."""
+    if on_bad_frame not in ("raise", "drop"):
+        raise ValueError(f"on_bad_frame must be 'raise' or 'drop', got {on_bad_frame!r}")
+    c = _Checker(file)
+    if not isinstance(m, dict):
+        raise c.error(None, f"the manifest must be a JSON object, got {_typename(m)}")
+
+    # format / version first: a future version may legitimately differ everywhere else
+    fmt = c.require(m, "format", "format")
+    if fmt != FORMAT:
+        raise c.error("format", f"unknown format {fmt!r}; expected {FORMAT!r}")
+    ver = c.require(m, "version", "version")
+    if not (isinstance(ver, int) and not isinstance(ver, bool) and ver == VERSION):
+        raise c.error("version", f"unsupported version {ver!r}; this basecal reads version {VERSION}")
+
+    # NaN / infinity anywhere outside frames[] (frames are checked one by one)
+    bad = _find_nonfinite({k: v for k, v in m.items() if k != "frames"}, "")
+    if bad:
+        raise c.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""))
+
+    name = m.get("name")
+    if name is not None:
+        name = c.string(name, "name")
+    else:
+        name = root.name
+
+    # camera
+    cam = c.obj(c.require(m, "camera", "camera"), "camera")
+    size_raw = c.require(cam, "image_size", "camera.image_size")
+    if not (isinstance(size_raw, list) and len(size_raw) == 2):
+        raise c.error("camera.image_size", f"expected [width, height], got {size_raw!r}")
+    image_size = tuple(c.integer(v, "camera.image_size", minimum=1) for v in size_raw)
+    K = c.matrix(c.require(cam, "K", "camera.K"), "camera.K", (3, 3))
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise c.error("camera.K", f"not a camera matrix: fx = {float(K[0, 0])!r} and fy = {float(K[1, 1])!r} must be > 0")
+    if not (np.allclose(K[2], [0.0, 0.0, 1.0], rtol=0, atol=1e-9) and abs(K[1, 0]) <= 1e-9):
+        raise c.error(
+            "camera.K", f"not a camera matrix: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}"
+        )
+    if cam.get("dist") is None:
+        dist = np.zeros(5)
+    else:
+        dist = c.array(cam["dist"], "camera.dist", "a list of numbers")
+        if dist.ndim != 1 or dist.shape[0] not in DIST_COUNTS:
+            raise c.error(
+                "camera.dist", f"expected 4, 5, 8, 12 or 14 distortion coefficients, got {_shape_str(dist)}"
+            )
+    T_base_camera = c.rigid(c.require(cam, "T_base_camera", "camera.T_base_camera"), "camera.T_base_camera")
+    camera = CameraSpec(image_size=image_size, K=K, dist=dist, T_base_camera=T_base_camera)
+
+    # target
+    tgt = c.obj(c.require(m, "target", "target"), "target")
+    shape = c.require(tgt, "shape", "target.shape")
+    if shape not in ("sphere", "disc"):
+        raise c.error("target.shape", f"unknown shape {shape!r}; expected 'sphere' or 'disc'")
+    radius = c.number(c.require(tgt, "radius", "target.radius"), "target.radius", positive=True)
+    area_law = None
+    if tgt.get("area_law") is not None:
+        al = c.obj(tgt["area_law"], "target.area_law")
+        A0 = c.number(c.require(al, "A0", "target.area_law.A0"), "target.area_law.A0", positive=True)
+        z0 = c.number(c.require(al, "z0", "target.area_law.z0"), "target.area_law.z0", positive=True)
+        area_law = AreaLaw(A0=A0, z0=z0)
+    target = TargetSpec(shape=shape, radius=radius, area_law=area_law)
+
+    # robot
+    rob = c.obj(c.require(m, "robot", "robot"), "robot")
+    rname = rob.get("name")
+    if rname is not None:
+        rname = c.string(rname, "robot.name")
+    if rob.get("dh") is None and rob.get("urdf") is None:
+        raise c.error("robot.dh", "required field is missing: the robot needs 'dh' rows or a 'urdf' file")
+    dh = None
+    if rob.get("dh") is not None:
+        rows = rob["dh"]
+        if not isinstance(rows, list) or not rows:
+            raise c.error("robot.dh", f"expected a non-empty list of DH rows, got {_typename(rows) if not isinstance(rows, list) else 'an empty list'}")
+        dh = []
+        for j, row in enumerate(rows):
+            p = f"robot.dh[{j}]"
+            c.obj(row, p)
+            out = {k: c.number(c.require(row, k, f"{p}.{k}"), f"{p}.{k}") for k in ("a", "alpha", "d")}
+            out["offset"] = 0.0 if row.get("offset") is None else c.number(row["offset"], f"{p}.offset")
+            out.update({k: v for k, v in row.items() if k not in out})
+            dh.append(out)
+    urdf = tip = None
+    if rob.get("urdf") is not None:
+        urdf_norm = c.relpath(rob["urdf"], "robot.urdf")
+        urdf = rob["urdf"]
+        if not source.contained(urdf_norm):
+            raise c.error("robot.urdf", f"path {urdf!r} resolves outside the dataset folder (a symlink?)")
+        tip = c.string(c.require(rob, "tip", "robot.tip"), "robot.tip")
+        if not tip:
+            raise c.error("robot.tip", "empty link name")
+        try:
+            text = source.urdf_text(urdf_norm)
+        except _ImageProblem as e:
+            raise c.error("robot.urdf", f"URDF file {urdf!r}: {e}") from None
+        _check_urdf(c, urdf, text, tip)
+    elif rob.get("tip") is not None:
+        c.string(rob["tip"], "robot.tip")
+        tip = rob["tip"]
+    T_base_link0 = np.eye(4) if rob.get("T_base_link0") is None else c.rigid(rob["T_base_link0"], "robot.T_base_link0")
+    T_flange_tool = (
+        np.eye(4) if rob.get("T_flange_tool") is None else c.rigid(rob["T_flange_tool"], "robot.T_flange_tool")
+    )
+    robot = RobotSpec(
+        name=rname, dh=dh, urdf=urdf, tip=tip, T_base_link0=T_base_link0, T_flange_tool=T_flange_tool, raw=rob
+    )
+
+    # grid
+    grid = None
+    if m.get("grid") is not None:
+        grid = c.array(m["grid"], "grid", "an (M, 3) list of points")
+        if grid.ndim != 2 or grid.shape[1] != 3 or grid.shape[0] == 0:
+            raise c.error("grid", f"expected an (M, 3) list of points, got {_shape_str(grid)}")
+
+    # noise
+    noise: dict = {"pixel_std": None, "joint_std": None}
+    if m.get("noise") is not None:
+        nz = c.obj(m["noise"], "noise")
+        noise.update({k: v for k, v in nz.items() if k not in noise})
+        if nz.get("pixel_std") is not None:
+            noise["pixel_std"] = c.number(nz["pixel_std"], "noise.pixel_std", nonneg=True)
+        js = nz.get("joint_std")
+        if js is not None:
+            if isinstance(js, list):
+                arr = c.array(js, "noise.joint_std", "a number or a list of numbers, one a joint")
+                if arr.ndim != 1 or (arr < 0).any():
+                    raise c.error("noise.joint_std", "expected a list of numbers >= 0, one a joint")
+                noise["joint_std"] = _frozen_array(arr)
+            else:
+                noise["joint_std"] = c.number(js, "noise.joint_std", nonneg=True)
+
+    # frames
+    frames_raw = c.require(m, "frames", "frames")
+    if not isinstance(frames_raw, list):
+        raise c.error("frames", f"expected a list of frames, got {_typename(frames_raw)}")
+    n_joints = len(dh) if dh is not None else None
+    joints_from = "one per robot.dh row" if dh is not None else None
+    seen: dict[tuple[str, int], int] = {}
+    frames: list[Frame] = []
+    rejected: list[tuple[int, str]] = []
+    notes: list[str] = []
+    for i, fr in enumerate(frames_raw):
+        fp = f"frames[{i}]"
+        raw_session = fr.get("session") if isinstance(fr, dict) else None
+        raw_point = fr.get("point") if isinstance(fr, dict) else None
+        if isinstance(raw_point, float) and np.isfinite(raw_point) and raw_point == int(raw_point):
+            raw_point = int(raw_point)
+        fc = c.for_frame(i, _frame_context(raw_session, raw_point))
+        if not isinstance(fr, dict):
+            raise fc.error(fp, f"expected an object, got {_typename(fr)}")
+        session = fc.require(fr, "session", f"{fp}.session")
+        if session not in SESSIONS:
+            raise fc.error(f"{fp}.session", f"unknown session {session!r}; expected 'planned' or 'actual'")
+        point = fc.integer(fc.require(fr, "point", f"{fp}.point"), f"{fp}.point", minimum=0)
+        if grid is not None and point >= grid.shape[0]:
+            raise fc.error(f"{fp}.point", f"point {point} is beyond the grid ({grid.shape[0]} points: 0..{grid.shape[0] - 1})")
+        if (session, point) in seen:
+            raise fc.error(
+                f"{fp}.point", f"duplicate (session, point) = ({session}, {point}): also frames[{seen[(session, point)]}]"
+            )
+        seen[(session, point)] = i
+        image = fr.get("image")
+        image_norm = None
+        if image is not None:
+            image_norm = fc.relpath(image, f"{fp}.image")
+            if not source.contained(image_norm):
+                raise fc.error(f"{fp}.image", f"path {image!r} resolves outside the dataset folder (a symlink?)")
+        joints_raw = fr.get("joints")
+        if joints_raw is not None:
+            if not isinstance(joints_raw, list) or not all(_is_number(q) for q in joints_raw):
+                raise fc.error(f"{fp}.joints", "expected a list of numbers, one a joint")
+            if n_joints is None:
+                n_joints, joints_from = len(joints_raw), f"as in frames[{i}]"
+            if len(joints_raw) != n_joints:
+                raise fc.error(f"{fp}.joints", f"expected {n_joints} numbers ({joints_from}), got {len(joints_raw)}")
+        if image is None and joints_raw is None:
+            raise fc.error(f"{fp}.image", "the frame has neither an image nor joints: it needs at least one")
+        # per-frame (droppable) problems
+        try:
+            bad = _find_nonfinite(fr, fp)
+            if bad:
+                raise fc.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""), BadFrameError)
+            if image_norm is not None and source.check_images:
+                try:
+                    w, h = source.image_size(image_norm)
+                except _ImageProblem as e:
+                    raise fc.error(f"{fp}.image", str(e), BadFrameError, file=image_norm) from None
+                if (w, h) != camera.image_size:
+                    raise fc.error(
+                        f"{fp}.image",
+                        f"image is {w}x{h}, expected {image_size[0]}x{image_size[1]} (camera.image_size)",
+                        BadFrameError,
+                        file=image_norm,
+                    )
+        except BadFrameError as e:
+            if on_bad_frame == "raise":
+                raise
+            rejected.append((i, str(e)))
+            notes.append(f"{e} (frame dropped)")
+            continue
+        try:
+            joints = None if joints_raw is None else np.array(joints_raw, dtype=float)
+        except OverflowError:
+            raise fc.error(f"{fp}.joints", "number too large") from None
+        frames.append(Frame(index=i, session=session, point=point, image=image, joints=joints))
+
+    js = noise["joint_std"]
+    if isinstance(js, np.ndarray) and n_joints is not None and js.shape[0] != n_joints:
+        raise c.error("noise.joint_std", f"expected {n_joints} numbers ({joints_from}), got {js.shape[0]}")
+
+    # pairing
+    by_session = {s: {f.point: f.index for f in frames if f.session == s} for s in SESSIONS}
+    for s, other in (("planned", "actual"), ("actual", "planned")):
+        lonely = sorted(p for p in by_session[s] if p not in by_session[other])
+        if lonely:
+            where = ", ".join(f"{p} (frames[{by_session[s][p]}])" for p in lonely)
+            notes.append(f"{file}: unpaired: point(s) {where} have a {s} frame but no {other} frame; left out of pairs()")
+    if not frames:
+        notes.append(f"{file}: the dataset has no usable frames")
+
+    ds = Dataset(
+        root=root,
+        name=name,
+        camera=camera,
+        target=target,
+        robot=robot,
+        grid=grid,
+        noise=noise,
+        frames=tuple(frames),
+        warnings=tuple(notes),
+        manifest=m,
+        rejected_frames=tuple(rejected),
+    )
+    return ds, notes
+
+
+def _check_urdf(c: _Checker, urdf: str, text: bytes, tip: str) -> None:
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as e:
+        raise c.error("robot.urdf", f"URDF file {urdf!r} is not valid XML ({e})") from None
+    if root.tag != "robot":
+        raise c.error("robot.urdf", f"URDF file {urdf!r}: root element is <{root.tag}>, expected <robot>")
+    links = {el.get("name") for el in root.iter("link")}
+    if tip not in links:
+        raise c.error("robot.tip", f"{tip!r} is not a link of {urdf!r}")
+
+
+def _parse_json(data: bytes, file: str) -> Any:
+    def no_duplicates(pairs):
+        out = {}
+        for k, v in pairs:
+            if k in out:
+                raise DatasetError(file, f"invalid JSON: duplicate key {k!r} in an object", field=k)
+            out[k] = v
+        return out
+
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise DatasetError(file, f"not UTF-8 text (bad byte at offset {e.start})") from None
+    try:
+        return json.loads(text, object_pairs_hook=no_duplicates)
+    except json.JSONDecodeError as e:
+        raise DatasetError(file, f"invalid JSON: {e.msg}", line=e.lineno, column=e.colno) from None
+    except RecursionError:
+        raise DatasetError(file, "invalid JSON: nested too deeply") from None
+
+
+# --------------------------------------------------------------------------- public: loading
+
+
+def _locate(path: str | os.PathLike) -> tuple[Path, Path]:
+    p = Path(path)
+    if p.is_file() and p.name == MANIFEST_NAME:
+        p = p.parent
+    if not p.exists():
+        raise DatasetError(str(p), "no such dataset folder")
+    if not p.is_dir():
+        raise DatasetError(str(p), f"not a dataset folder (expected a folder holding {MANIFEST_NAME})")
+    root = p.absolute()
+    mpath = root / MANIFEST_NAME
+    if not mpath.is_file():
+        raise DatasetError(MANIFEST_NAME, f"missing from {root} (every dataset folder needs its manifest)")
+    return root, mpath
+
+
+def load_dataset(
+    path: str | os.PathLike, *, check_images: bool = True, on_bad_frame: str = "raise"
+) -> Dataset:
+    """Load and validate a dataset folder.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The dataset folder (or its ``dataset.json``).
+    check_images : bool
+        When True (default) every referenced image must exist, be a complete
+        PNG/TIFF/JPEG and have ``camera.image_size`` (PNG and JPEG: header and
+        integrity checks without decoding pixels). When False images are not
+        opened; their paths are still checked to stay inside the folder.
+    on_bad_frame : {"raise", "drop"}
+        What to do with a problem confined to one frame (non-finite joints;
+        a missing, unreadable or wrongly sized image): raise a
+        :class:`BadFrameError` (default), or leave the frame out, record
+        ``(index, reason)`` in :attr:`Dataset.rejected_frames` and a line in
+        :attr:`Dataset.warnings`, and go on.
+
+    Returns
+    -------
+    Dataset
+
+    Raises
+    ------
+    DatasetError
+        When the folder or manifest is missing or breaks the format; the
+        message names the file, the frame and the field.
+
+    Warns
+    -----
+    DatasetWarning
+        For each entry of :attr:`Dataset.warnings` (points present in only one
+        session, dropped frames).
+
+    Notes
+    -----
+    Nothing in the folder is modified; ``truth.json`` is never read.
+    """
+    root, mpath = _locate(path)
+    try:
+        data = mpath.read_bytes()
+    except OSError as e:
+        raise DatasetError(MANIFEST_NAME, f"cannot be read ({e.strerror or e})") from None
+    manifest = _parse_json(data, MANIFEST_NAME)
+    ds, notes = _build_dataset(manifest, root, _DiskSource(root, check_images), on_bad_frame)
+    for note in notes:
+        warnings.warn(note, DatasetWarning, stacklevel=2)
+    return ds
+
+
+def validate_manifest(
+    manifest: dict, root: str | os.PathLike = ".", *, check_images: bool = False, on_bad_frame: str = "raise"
+) -> Dataset:
+    """Validate a manifest dict against files under ``root`` without reading ``dataset.json``.
+
+    Parameters
+    ----------
+    manifest : dict
+        A parsed manifest (numpy arrays allowed; converted as for writing).
+    root : str or path-like
+        Folder the manifest's relative paths refer to.
+    check_images : bool
+        Open and check the referenced images under ``root`` (default False).
+    on_bad_frame : {"raise", "drop"}
+        As for :func:`load_dataset`.
+
+    Returns
+    -------
+    Dataset
+        The dataset the manifest describes (``root`` as given). Warnings are
+        returned in :attr:`Dataset.warnings`, not emitted.
+    """
+    m = json.loads(json.dumps(_to_jsonable(manifest, MANIFEST_NAME, ""), allow_nan=True))
+    root = Path(root).absolute()
+    ds, _ = _build_dataset(m, root, _DiskSource(root, check_images), on_bad_frame)
+    return ds
+
+
+def read_image(dataset: Dataset, frame: Frame) -> np.ndarray:
+    """Read a frame's image as stored (``cv2.IMREAD_UNCHANGED``).
+
+    Parameters
+    ----------
+    dataset : Dataset
+    frame : Frame
+        A frame of ``dataset`` that has an image.
+
+    Returns
+    -------
+    img : (H, W) or (H, W, C) uint8 or uint16
+        Grey or colour (OpenCV channel order, BGR / BGRA), 8 or 16 bit.
+
+    Raises
+    ------
+    DatasetError
+        Naming the image file, the frame and field ``image`` when the frame
+        has no image, or the file is missing, unreadable, corrupt, empty,
+        truncated, not 8/16-bit, or not of ``camera.image_size``.
+    """
+    fp = f"frames[{frame.index}].image"
+    ctx = _frame_context(frame.session, frame.point)
+    if frame.image is None:
+        raise DatasetError(MANIFEST_NAME, "this frame has no image", frame=frame.index, field=fp, context=ctx)
+    rel = posixpath.normpath(frame.image)
+
+    def err(reason: str) -> DatasetError:
+        return BadFrameError(rel, reason, frame=frame.index, field=fp, context=ctx)
+
+    path = dataset.image_path(frame)
+    if not path.exists():
+        raise err("no such file")
+    if not path.is_file():
+        raise err("not a regular file")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise err(f"cannot be read ({e.strerror or e})") from None
+    try:
+        img = _decode(data)
+    except _ImageProblem as e:
+        raise err(str(e)) from None
+    if img.dtype not in (np.uint8, np.uint16):
+        raise err(f"expected an 8- or 16-bit image, got {img.dtype}")
+    w, h = dataset.camera.image_size
+    if img.shape[:2] != (h, w):
+        raise err(f"image is {img.shape[1]}x{img.shape[0]}, expected {w}x{h} (camera.image_size)")
+    return img
+
+
+def _parse_truth(t: Any, file: str) -> dict:
+    c = _Checker(file)
+    if not isinstance(t, dict):
+        raise c.error(None, f"expected a JSON object, got {_typename(t)}")
+    out = dict(t)
+    out["T_planned_actual"] = c.rigid(c.require(t, "T_planned_actual", "T_planned_actual"), "T_planned_actual")
+    if t.get("joints_true") is not None:
+        jt = c.obj(t["joints_true"], "joints_true")
+        conv = {}
+        for s, rows in jt.items():
+            if s not in SESSIONS:
+                raise c.error(f"joints_true.{s}", f"unknown session {s!r}; expected 'planned' or 'actual'")
+            a = c.array(rows, f"joints_true.{s}", "a list of joint vectors")
+            if a.ndim != 2 and a.size:
+                raise c.error(f"joints_true.{s}", f"expected a list of joint vectors, got {_shape_str(a)}")
+            conv[s] = a
+        out["joints_true"] = conv
+    return out
+
+
+def load_truth(path: str | os.PathLike) -> dict:
+    """Read a synthetic dataset's ``truth.json`` (accuracy reports and tests only).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The dataset folder or the ``truth.json`` file.
+
+    Returns
+    -------
+    dict
+        ``T_planned_actual`` as a (4, 4) float64 array, ``joints_true`` (when
+        present) as ``{session: (N, n) float64}``; every other key as parsed.
+
+    Raises
+    ------
+    DatasetError
+        When the file is missing or malformed.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / TRUTH_NAME
+    if not p.is_file():
+        raise DatasetError(str(p), "no such truth file")
+    return _parse_truth(_parse_json(p.read_bytes(), p.name), p.name)
+
+
+# --------------------------------------------------------------------------- public: writing
+
+
+def _to_jsonable(x: Any, file: str, path: str) -> Any:
+    """numpy arrays/scalars -> lists/Python numbers, tuples -> lists, paths -> str; key order kept."""
+    if x is None or isinstance(x, (bool, str)):
+        return x
+    if isinstance(x, (int, float)):
+        return x
+    if isinstance(x, np.ndarray):
+        return _to_jsonable(x.tolist(), file, path)
+    if isinstance(x, np.generic):
+        return _to_jsonable(x.item(), file, path)
+    if isinstance(x, os.PathLike):
+        return Path(x).as_posix()
+    if isinstance(x, Mapping):
+        out = {}
+        for k, v in x.items():
+            if not isinstance(k, str):
+                raise DatasetError(file, f"object keys must be strings, got {k!r}", field=path or None)
+            out[k] = _to_jsonable(v, file, f"{path}.{k}" if path else k)
+        return out
+    if isinstance(x, (list, tuple)):
+        return [_to_jsonable(v, file, path) for v in x]
+    raise DatasetError(file, f"cannot be written to JSON: {type(x).__name__}", field=path or None)
+
+
+def _json_bytes(obj: Any) -> bytes:
+    # key order as given, floats by repr (json uses float.__repr__), no NaN
+    return (json.dumps(obj, indent=1, ensure_ascii=False, allow_nan=False) + "\n").encode("utf-8")
+
+
+def _encode_image(rel: str, img: Any, field: str) -> tuple[bytes, tuple[int, int]]:
+    def err(reason: str) -> DatasetError:
+        return DatasetError(rel, reason, field=field)
+
+    ext = posixpath.splitext(rel)[1].lower()
+    if ext not in IMAGE_EXTENSIONS:
+        raise err(f"unsupported image extension {ext!r}; use one of {', '.join(IMAGE_EXTENSIONS)}")
+    a = np.asarray(img)
+    if a.dtype not in (np.uint8, np.uint16):
+        raise err(f"expected a uint8 or uint16 array, got {a.dtype}")
+    if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (1, 3, 4))):
+        raise err(f"expected an (H, W) or (H, W, 1|3|4) array, got shape {a.shape}")
+    if a.shape[0] == 0 or a.shape[1] == 0:
+        raise err(f"empty image, shape {a.shape}")
+    if ext in (".jpg", ".jpeg") and (a.dtype != np.uint8 or (a.ndim == 3 and a.shape[2] == 4)):
+        raise err("JPEG holds 8-bit grey or colour only")
+    params = {".png": _PNG_PARAMS, ".jpg": _JPEG_PARAMS, ".jpeg": _JPEG_PARAMS}.get(ext, _TIFF_PARAMS)
+    ok, buf = cv2.imencode(ext, np.ascontiguousarray(a), params)
+    if not ok:
+        raise err("OpenCV could not encode the image")
+    return buf.tobytes(), (int(a.shape[1]), int(a.shape[0]))
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); False when unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    fn.restype = ctypes.c_int
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    if fn(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0:
+        return True
+    e = ctypes.get_errno()
+    if e in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EPERM):
+        return False
+    raise OSError(e, os.strerror(e), str(a))
+
+
+def _sibling(path: Path, tag: str) -> Path:
+    while True:
+        p = path.parent / f".{path.name}.{tag}-{secrets.token_hex(4)}"
+        if not os.path.lexists(p):
+            return p
+
+
+def write_dataset(
+    path: str | os.PathLike,
+    manifest: Mapping,
+    images: Mapping[str, np.ndarray] | None = None,
+    truth: Mapping | None = None,
+    *,
+    overwrite: bool = False,
+    files: Mapping[str, bytes | str] | None = None,
+) -> Path:
+    """Write a dataset folder atomically and deterministically.
+
+    The manifest is validated first with the same code as :func:`load_dataset`
+    (images checked against the ``images`` given); nothing is written when it
+    fails. Everything is then written into a temporary sibling folder, loaded
+    back as a check, and renamed into place.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The dataset folder to create. Its parent is created when missing.
+    manifest : dict
+        The content of ``dataset.json``. numpy arrays and scalars become
+        nested lists and Python numbers; key order is kept; floats are written
+        by ``repr`` so they read back exactly; ``indent=1``.
+    images : dict of str to ndarray, optional
+        Image arrays by path relative to the folder (``"planned/000.png"``);
+        uint8 or uint16, (H, W) or (H, W, C) in OpenCV channel order. Encoded
+        by extension (PNG with fixed compression; TIFF uncompressed; JPEG
+        quality 95). Every image a frame references must be here.
+    truth : dict, optional
+        The content of ``truth.json`` (synthetic data only); must hold a rigid
+        ``T_planned_actual``.
+    overwrite : bool
+        Replace an existing folder (default False: refuse). As a safeguard only
+        a folder that is empty or holds a ``dataset.json`` is replaced. On
+        Linux the swap is a single atomic ``renameat2``; elsewhere two renames.
+    files : dict of str to bytes or str, optional
+        Other files by relative path, e.g. the URDF named by ``robot.urdf``.
+
+    Returns
+    -------
+    Path
+        The dataset folder.
+
+    Raises
+    ------
+    DatasetError
+        When the manifest, an image or the truth breaks the format.
+    FileExistsError
+        When ``path`` exists and ``overwrite`` is False (or it is not a
+        dataset folder).
+    """
+    path = Path(path).absolute()
+    if os.path.lexists(path):
+        if not overwrite:
+            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+        if path.is_symlink() or not path.is_dir():
+            raise FileExistsError(f"{path} exists and is not a folder; refusing to replace it")
+        if any(path.iterdir()) and not (path / MANIFEST_NAME).is_file():
+            raise FileExistsError(f"{path} is a non-empty folder without {MANIFEST_NAME}; refusing to replace it")
+
+    # ---- everything is prepared in memory before anything is written
+    m = _to_jsonable(manifest, MANIFEST_NAME, "")
+    manifest_bytes = json.dumps(m, allow_nan=True)  # NaN survives to the validator, which names it
+    m = _parse_json(manifest_bytes.encode("utf-8"), MANIFEST_NAME)
+
+    c = _Checker(MANIFEST_NAME)
+    blobs: dict[str, bytes] = {}
+    sizes: dict[str, tuple[int, int]] = {}
+    for rel, img in (images or {}).items():
+        rel_s = Path(rel).as_posix() if isinstance(rel, os.PathLike) else rel
+        norm = c.relpath(rel_s, "images")
+        if norm in blobs:
+            raise DatasetError(norm, "given twice in `images`", field="images")
+        blobs[norm], sizes[norm] = _encode_image(norm, img, "images")
+    others: dict[str, bytes] = {}
+    for rel, content in (files or {}).items():
+        rel_s = Path(rel).as_posix() if isinstance(rel, os.PathLike) else rel
+        norm = c.relpath(rel_s, "files")
+        if norm in blobs or norm in others:
+            raise DatasetError(norm, "given twice in `images`/`files`", field="files")
+        others[norm] = content.encode("utf-8") if isinstance(content, str) else bytes(content)
+    for reserved in (MANIFEST_NAME, TRUTH_NAME):
+        if reserved in blobs or reserved in others:
+            raise DatasetError(reserved, "is written by write_dataset itself; not allowed in `images`/`files`")
+
+    ds, notes = _build_dataset(m, path, _MemorySource(sizes, others), "raise")
+    for note in notes:
+        warnings.warn(note, DatasetWarning, stacklevel=2)
+    out_files = {MANIFEST_NAME: _json_bytes(m)}
+    if truth is not None:
+        t = _parse_json(json.dumps(_to_jsonable(truth, TRUTH_NAME, "")).encode("utf-8"), TRUTH_NAME)
+        _parse_truth(t, TRUTH_NAME)
+        out_files[TRUTH_NAME] = _json_bytes(t)
+    out_files.update(blobs)
+    out_files.update(others)
+
+    # ---- write into a temporary sibling, check it, rename it into place
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _sibling(path, "tmp")
+    os.mkdir(tmp)
+    try:
+        for rel in sorted(out_files):
+            target = tmp / rel
+            target.parent.mkdir(parents=True, exist_ok=True)
+            with open(target, "wb") as fh:
+                fh.write(out_files[rel])
+                fh.flush()
+                os.fsync(fh.fileno())
+        for d in sorted({str((tmp / rel).parent) for rel in out_files}, key=len, reverse=True):
+            _fsync_dir(Path(d))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DatasetWarning)
+            load_dataset(tmp, check_images=True)  # what was written must load
+        _rename_into_place(tmp, path, overwrite)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def _rename_into_place(tmp: Path, path: Path, overwrite: bool) -> None:
+    if not os.path.lexists(path):
+        os.rename(tmp, path)  # fails (ENOTEMPTY/EEXIST) if someone created a non-empty folder meanwhile
+        return
+    if not overwrite:
+        raise FileExistsError(f"{path} appeared while writing; pass overwrite=True to replace it")
+    if _exchange(tmp, path):  # tmp now holds the old dataset
+        shutil.rmtree(tmp, ignore_errors=True)
+        return
+    old = _sibling(path, "old")
+    os.rename(path, old)
+    try:
+        os.rename(tmp, path)
+    except BaseException:
+        os.rename(old, path)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _frame_extras(ds: Dataset, f: Frame) -> dict:
+    raw_frames = ds.manifest.get("frames") if isinstance(ds.manifest, dict) else None
+    if isinstance(raw_frames, list) and 0 <= f.index < len(raw_frames) and isinstance(raw_frames[f.index], dict):
+        raw = raw_frames[f.index]
+        if raw.get("session") == f.session:
+            return {k: v for k, v in raw.items() if k not in ("session", "point", "image", "joints")}
+    return {}
+
+
+def manifest_from_dataset(dataset: Dataset) -> dict:
+    """A manifest describing a :class:`Dataset`, ready for :func:`write_dataset`.
+
+    Built from the typed fields (so a dataset changed with
+    ``dataclasses.replace`` is described as changed); keys of the original
+    manifest that basecal does not interpret are carried over. Dropped frames
+    are left out. Arrays are converted to nested lists.
+
+    Parameters
+    ----------
+    dataset : Dataset
+
+    Returns
+    -------
+    dict
+    """
+    ds = dataset
+    raw = ds.manifest if isinstance(ds.manifest, dict) else {}
+    known = {"format", "version", "name", "camera", "target", "robot", "grid", "noise", "frames"}
+    m: dict[str, Any] = {"format": FORMAT, "version": VERSION, "name": ds.name}
+    cam = ds.camera
+    raw_cam = raw.get("camera") if isinstance(raw.get("camera"), dict) else {}
+    m["camera"] = {
+        "image_size": [int(v) for v in cam.image_size],
+        "K": cam.K.tolist(),
+        "dist": cam.dist.tolist(),
+        "T_base_camera": cam.T_base_camera.tolist(),
+        **{k: v for k, v in raw_cam.items() if k not in ("image_size", "K", "dist", "T_base_camera")},
+    }
+    raw_tgt = raw.get("target") if isinstance(raw.get("target"), dict) else {}
+    tgt: dict[str, Any] = {"shape": ds.target.shape, "radius": float(ds.target.radius)}
+    if ds.target.area_law is not None:
+        tgt["area_law"] = {"A0": float(ds.target.area_law.A0), "z0": float(ds.target.area_law.z0)}
+    tgt.update({k: v for k, v in raw_tgt.items() if k not in ("shape", "radius", "area_law")})
+    m["target"] = tgt
+    r = ds.robot
+    rob: dict[str, Any] = {}
+    if r.name is not None:
+        rob["name"] = r.name
+    rob["T_base_link0"] = r.T_base_link0.tolist()
+    if r.dh is not None:
+        rob["dh"] = [dict(row) for row in r.dh]
+    if r.urdf is not None:
+        rob["urdf"] = r.urdf
+    if r.tip is not None:
+        rob["tip"] = r.tip
+    rob["T_flange_tool"] = r.T_flange_tool.tolist()
+    robot_known = ("name", "T_base_link0", "dh", "urdf", "tip", "T_flange_tool")
+    rob.update({k: v for k, v in (r.raw or {}).items() if k not in robot_known})
+    m["robot"] = rob
+    if ds.grid is not None:
+        m["grid"] = ds.grid.tolist()
+    noise = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in ds.noise.items() if v is not None}
+    if noise:
+        m["noise"] = noise
+    frames = []
+    for f in ds.frames:
+        fr: dict[str, Any] = {"session": f.session, "point": int(f.point)}
+        if f.image is not None:
+            fr["image"] = f.image
+        if f.joints is not None:
+            fr["joints"] = f.joints.tolist()
+        fr.update(_frame_extras(ds, f))
+        frames.append(fr)
+    m["frames"] = frames
+    m.update({k: v for k, v in raw.items() if k not in known})
+    return m
+
+
+#: Alias of :func:`manifest_from_dataset`.
+dataset_to_manifest = manifest_from_dataset
