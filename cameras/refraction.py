@@ -1,0 +1,259 @@
+"""Flat-port refractive camera: an ideal pinhole in air behind a flat glass port, water outside.
+
+Geometry (camera frame, mm): the camera centre is the origin; the port's inner
+face (air | glass) is the plane ``z = d`` and its outer face (glass | water) is
+``z = d + t``, both perpendicular to the optical axis. A pixel's ray leaves the
+centre in air along the pinhole bearing, refracts at both faces (Snell's law,
+vector form) and continues straight in the water.
+
+The system is axially symmetric about the optical axis. Along a ray the
+invariant ``q = n_air sin(theta_air) = n_glass sin(theta_glass) = n_water sin(theta_water)``
+holds, and the radial distance reached at depth ``z`` is::
+
+    r(q) = sum_i L_i q / sqrt(n_i^2 - q^2),   L = (d, t, z - d - t)
+
+which is increasing and convex in ``q``: projection is a 1-D root in ``q``
+(safeguarded Newton, vectorised).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .pinhole import _out, _points, bearings, check_K, project
+
+__all__ = [
+    "FlatPort",
+    "N_AIR",
+    "N_GLASS",
+    "N_WATER",
+    "snell_refract",
+    "unproject_flat_port",
+    "project_flat_port",
+    "point_at_depth",
+]
+
+N_AIR = 1.0
+N_GLASS = 1.49
+N_WATER = 1.333
+#: Relative accuracy (of the point's largest coordinate, at least 1 mm) of the radial
+#: distance solved by :func:`project_flat_port`: 1e-10 mm for a point 1 m away.
+_REL_TOL = 1e-13
+_MAX_ITER = 200
+
+
+@dataclass(frozen=True)
+class FlatPort:
+    """A flat refractive port perpendicular to the optical axis.
+
+    Attributes
+    ----------
+    d : float, mm
+        Distance from the camera centre to the inner (air | glass) face, >= 0.
+    t : float, mm
+        Glass thickness, >= 0.
+    n_air, n_glass, n_water : float
+        Refractive indices (> 0) inside the housing, of the port and outside.
+    """
+
+    d: float
+    t: float
+    n_air: float = N_AIR
+    n_glass: float = N_GLASS
+    n_water: float = N_WATER
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.d) and np.isfinite(self.t) and self.d >= 0 and self.t >= 0):
+            raise ValueError(f"FlatPort needs finite d >= 0 and t >= 0 (mm), got d={self.d}, t={self.t}")
+        n = (self.n_air, self.n_glass, self.n_water)
+        if not all(np.isfinite(x) and x > 0 for x in n):
+            raise ValueError(f"FlatPort refractive indices must be finite and > 0, got {n}")
+
+    @property
+    def z_water(self) -> float:
+        """Depth (mm) of the outer face: points must lie beyond it."""
+        return self.d + self.t
+
+
+def snell_refract(direction: np.ndarray, normal: np.ndarray, n1: float, n2: float) -> np.ndarray:
+    """Refract unit directions at an interface (vector form of Snell's law).
+
+    Parameters
+    ----------
+    direction : (N, 3) float, unit
+        Incident directions.
+    normal : (3,) or (N, 3) float, unit
+        Interface normal pointing *along* the propagation (``direction . normal > 0``).
+    n1, n2 : float
+        Indices of the incident and transmitted media.
+
+    Returns
+    -------
+    refracted : (N, 3) float, unit
+        ``eta i + (cos_t - eta cos_i) n`` with ``eta = n1 / n2``.
+
+    Raises
+    ------
+    ValueError
+        On total internal reflection.
+    """
+    i = np.asarray(direction, dtype=float)
+    n = np.broadcast_to(np.asarray(normal, dtype=float), i.shape)
+    eta = n1 / n2
+    cos_i = np.sum(i * n, axis=-1, keepdims=True)
+    k = 1.0 - eta**2 * (1.0 - cos_i**2)
+    if np.any(k < 0):
+        raise ValueError(
+            f"total internal reflection for {int((k < 0).sum())} ray(s) going from n={n1} to n={n2}: "
+            f"those pixels see no point beyond the interface"
+        )
+    return eta * i + (np.sqrt(k) - eta * cos_i) * n
+
+
+def unproject_flat_port(K: np.ndarray, port: FlatPort, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact rays in the water of pixels of a flat-port camera.
+
+    Parameters
+    ----------
+    K : (3, 3) float, px
+        Camera matrix of the pinhole camera in air.
+    port : FlatPort
+    uv : (N, 2) or (2,) float, px
+
+    Returns
+    -------
+    origin_camera : (N, 3) or (3,) float, mm, camera frame
+        Where the ray leaves the port's outer face (``z = d + t``).
+    direction_camera : (N, 3) or (3,) float, unit, camera frame
+        Ray direction in the water (``z > 0``).
+    """
+    uv2, single = _points(uv, 2, "uv")
+    b = bearings(K, uv2)
+    ez = np.array([0.0, 0.0, 1.0])
+    a = b * (port.d / b[:, 2:3])  # hits the inner face
+    g = snell_refract(b, ez, port.n_air, port.n_glass)
+    o = a + g * (port.t / g[:, 2:3])  # hits the outer face
+    w = snell_refract(g, ez, port.n_glass, port.n_water)
+    w = w / np.linalg.norm(w, axis=1, keepdims=True)
+    return _out(o, single), _out(w, single)
+
+
+def point_at_depth(origin: np.ndarray, direction: np.ndarray, z: np.ndarray | float) -> np.ndarray:
+    """Points of rays at a given camera-frame depth.
+
+    Parameters
+    ----------
+    origin : (N, 3) or (3,) float, mm, camera frame
+    direction : (N, 3) or (3,) float, camera frame (need not be unit; ``z`` component != 0)
+    z : float or (N,) float, mm
+
+    Returns
+    -------
+    p_camera : (N, 3) or (3,) float, mm, with ``p_camera[..., 2] == z``.
+    """
+    o = np.asarray(origin, dtype=float)
+    w = np.asarray(direction, dtype=float)
+    if np.any(w[..., 2] == 0):
+        raise ValueError("point_at_depth: a ray is parallel to the image plane (direction z == 0)")
+    z = np.asarray(z, dtype=float)
+    s = (z - o[..., 2]) / w[..., 2]
+    p = o + s[..., None] * w
+    p[..., 2] = np.broadcast_to(z, p[..., 2].shape)
+    return p
+
+
+def _radial(q: np.ndarray, L: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """r(q) and dr/dq for q (N,), layer lengths L (N, 3), indices n (3,); empty layers add 0."""
+    c = np.sqrt(np.maximum(n**2 - q[:, None] ** 2, 0.0))  # n_i cos(theta_i)
+    live = L > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.sum(np.where(live, L * q[:, None] / c, 0.0), axis=1)
+        dr = np.sum(np.where(live, L * n**2 / c**3, 0.0), axis=1)
+    return r, dr
+
+
+def project_flat_port(K: np.ndarray, port: FlatPort, p_camera: np.ndarray) -> np.ndarray:
+    """Pixels of points in the water seen through a flat port.
+
+    Solves, per point, for the ray invariant ``q`` with ``r(q) = r_point``
+    (see the module docstring) by safeguarded Newton; the radial error at the
+    point's depth is below ``1e-13 * max(|p|_inf, 1 mm)`` (1e-10 mm at 1 m), or at
+    floating-point resolution.
+
+    Parameters
+    ----------
+    K : (3, 3) float, px
+    port : FlatPort
+    p_camera : (N, 3) or (3,) float, mm, camera frame
+        Points in the water: ``z > d + t``.
+
+    Returns
+    -------
+    uv : (N, 2) or (2,) float, px
+
+    Raises
+    ------
+    ValueError
+        For points not in the water, or (only when ``d = 0`` and the air is the
+        densest medium) outside the cone of rays the port can pass.
+    """
+    K = check_K(K)
+    p, single = _points(p_camera, 3, "p_camera")
+    zw = port.z_water
+    bad = ~(p[:, 2] > zw)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"{int(bad.sum())} point(s) are not in the water (z <= d + t = {zw} mm), first at index {i} "
+            f"with z = {p[i, 2]!r} mm; a flat-port camera only images points beyond its port"
+        )
+    n = np.array([port.n_air, port.n_glass, port.n_water])
+    L = np.column_stack([np.full(len(p), port.d), np.full(len(p), port.t), p[:, 2] - zw])
+    rho = np.hypot(p[:, 0], p[:, 1])
+
+    # q ranges over [0, q_max): the ray starts in air (q < n_air) and a layer of
+    # positive length needs q < its index. r(q) -> inf at q_max when the layer that
+    # sets q_max has positive length; otherwise (d = 0 and air the densest medium)
+    # r(q_max) is finite and points beyond that cone are unreachable.
+    lengths = np.array([port.d, port.t, np.inf])
+    q_max = float(min(n[0], *(n[i] for i in (1, 2) if lengths[i] > 0)))
+    if not np.any((n == q_max) & (lengths > 0)):
+        r_sup, _ = _radial(np.full(len(p), q_max), L, n)
+        out = rho >= r_sup
+        if np.any(out):
+            i = int(np.flatnonzero(out)[0])
+            raise ValueError(
+                f"{int(out.sum())} point(s) lie outside the cone of rays this port passes (d = 0 and the air "
+                f"is the densest medium); first at index {i}, radius {rho[i]:.6g} mm >= {r_sup[i]:.6g} mm"
+            )
+
+    # bracket: r(q) >= q * sum(L_i / n_i), so q_root <= rho / S; Newton from the right is
+    # monotone for an increasing convex function.
+    S = np.sum(L / n, axis=1)
+    lo = np.zeros(len(p))
+    hi = np.minimum(rho / S, q_max * (1.0 - 4e-16))
+    q = hi.copy()
+    tol = _REL_TOL * np.maximum(np.abs(p).max(axis=1), 1.0)
+    for _ in range(_MAX_ITER):
+        r, dr = _radial(q, L, n)
+        f = r - rho
+        todo = ~(np.abs(f) <= tol)
+        if not np.any(todo):
+            break
+        hi = np.where(todo & (f > 0), q, hi)
+        lo = np.where(todo & (f < 0), q, lo)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            q_new = q - f / dr
+        q_new = np.where((q_new > lo) & (q_new < hi), q_new, 0.5 * (lo + hi))
+        q_new = np.where(todo, q_new, q)
+        if np.array_equal(q_new, q):  # floating-point resolution reached
+            break
+        q = q_new
+    # air-side ray and its pixel
+    tan_air = q / np.sqrt(port.n_air**2 - q**2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        radial_dir = np.where(rho[:, None] > 0, p[:, :2] / rho[:, None], 0.0)
+    ray = np.column_stack([radial_dir * tan_air[:, None], np.ones(len(p))])
+    return _out(project(K, ray), single)

@@ -1,0 +1,230 @@
+"""Round trips and identities of cameras.transforms."""
+
+import numpy as np
+import pytest
+
+from cameras.transforms import (
+    RIGIDITY_TOL,
+    R_to_euler_zyx,
+    R_to_quat,
+    T_from_vec6,
+    adjoint,
+    apply_T,
+    check_rigid,
+    euler_zyx_to_R,
+    exp_se3,
+    exp_so3,
+    invert_T,
+    is_rigid,
+    log_se3,
+    log_so3,
+    make_T,
+    quat_conjugate,
+    quat_multiply,
+    quat_to_R,
+    rotation_angle,
+    skew,
+    vec6_from_T,
+)
+
+R_TOL = 1e-12  # rotation-matrix elements
+ANGLE_TOL = 1e-9  # rad (Euler extraction loses digits near the edges)
+MM_TOL = 1e-9  # mm
+
+
+def random_T(rng, scale=500.0):
+    return make_T(exp_so3(rng.normal(size=3)), rng.uniform(-scale, scale, 3))
+
+
+def wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def Rz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def Ry(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
+
+
+def Rx(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def test_invert_and_apply():
+    rng = np.random.default_rng(40)
+    for _ in range(10):
+        T = random_T(rng)
+        np.testing.assert_allclose(invert_T(T) @ T, np.eye(4), rtol=0, atol=R_TOL)
+        p = rng.uniform(-100, 100, (20, 3))
+        np.testing.assert_allclose(apply_T(invert_T(T), apply_T(T, p)), p, rtol=0, atol=MM_TOL)
+        p_h = np.column_stack([p, np.ones(20)])
+        np.testing.assert_allclose(apply_T(T, p), (p_h @ T.T)[:, :3], rtol=0, atol=MM_TOL)
+        assert apply_T(T, p[0]).shape == (3,)
+
+
+def test_names_cancel():
+    rng = np.random.default_rng(41)
+    T_a_b, T_b_c = random_T(rng), random_T(rng)
+    p_c = rng.uniform(-50, 50, (5, 3))
+    np.testing.assert_allclose(apply_T(T_a_b @ T_b_c, p_c), apply_T(T_a_b, apply_T(T_b_c, p_c)), rtol=0, atol=MM_TOL)
+
+
+def test_euler_convention_is_Rz_Ry_Rx():
+    phi, theta, psi = 0.3, -0.7, 1.1
+    np.testing.assert_allclose(euler_zyx_to_R([phi, theta, psi]), Rz(phi) @ Ry(theta) @ Rx(psi), rtol=0, atol=R_TOL)
+    # the paper's experiment [pi/9, 0, 0] is a rotation about z
+    np.testing.assert_allclose(euler_zyx_to_R([np.pi / 9, 0, 0]), Rz(np.pi / 9), rtol=0, atol=R_TOL)
+
+
+@pytest.mark.parametrize(
+    "angles",
+    [
+        [0.0, 0.0, 0.0],
+        [1e-12, -1e-12, 1e-12],
+        [0.3, -0.2, 0.1],
+        [np.pi - 1e-9, 0.1, -(np.pi - 1e-9)],
+        [-np.pi + 1e-9, -0.4, np.pi - 1e-6],
+        [np.pi, 0.2, np.pi],
+        [2.0, np.pi / 2 - 1e-6, -1.0],
+    ],
+)
+def test_euler_round_trip(angles):
+    R = euler_zyx_to_R(angles)
+    e = R_to_euler_zyx(R)
+    assert -np.pi / 2 <= e[1] <= np.pi / 2
+    np.testing.assert_allclose(euler_zyx_to_R(e), R, rtol=0, atol=R_TOL)
+    np.testing.assert_allclose(wrap(e - np.asarray(angles)), 0.0, rtol=0, atol=ANGLE_TOL)
+
+
+@pytest.mark.parametrize("theta", [np.pi / 2, -np.pi / 2])
+def test_euler_gimbal_lock_sets_psi_zero(theta):
+    R = euler_zyx_to_R([0.4, theta, 0.3])
+    e = R_to_euler_zyx(R)
+    assert e[2] == 0.0
+    assert e[1] == pytest.approx(theta, abs=ANGLE_TOL)
+    np.testing.assert_allclose(euler_zyx_to_R(e), R, rtol=0, atol=R_TOL)
+    # only phi - psi (theta = +pi/2) or phi + psi (theta = -pi/2) is defined
+    expected_phi = 0.4 - 0.3 if theta > 0 else 0.4 + 0.3
+    assert wrap(e[0] - expected_phi) == pytest.approx(0.0, abs=ANGLE_TOL)
+
+
+def test_quaternion_round_trip_and_sign():
+    rng = np.random.default_rng(42)
+    for _ in range(20):
+        R = exp_so3(rng.normal(size=3) * 2)
+        q = R_to_quat(R)
+        assert q[0] >= 0
+        assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-15 * 10)
+        np.testing.assert_allclose(quat_to_R(q), R, rtol=0, atol=R_TOL)
+        np.testing.assert_allclose(quat_to_R(-q), R, rtol=0, atol=R_TOL)  # q and -q: the same rotation
+    np.testing.assert_allclose(R_to_quat(np.eye(3)), [1, 0, 0, 0], rtol=0, atol=R_TOL)
+    np.testing.assert_allclose(R_to_quat(Rz(0.5)), [np.cos(0.25), 0, 0, np.sin(0.25)], rtol=0, atol=R_TOL)
+    # a rotation of more than pi about z: the stored quaternion flips to w >= 0
+    q = R_to_quat(Rz(1.5 * np.pi))
+    assert q[0] >= 0 and q[3] < 0
+
+
+def test_quaternion_product_is_hamilton_and_composes_rotations():
+    rng = np.random.default_rng(43)
+    q1, q2 = R_to_quat(exp_so3(rng.normal(size=3))), R_to_quat(exp_so3(rng.normal(size=3)))
+    np.testing.assert_allclose(quat_to_R(quat_multiply(q1, q2)), quat_to_R(q1) @ quat_to_R(q2), rtol=0, atol=R_TOL)
+    i, j, k = np.eye(4)[1], np.eye(4)[2], np.eye(4)[3]
+    np.testing.assert_allclose(quat_multiply(i, j), k, rtol=0, atol=R_TOL)  # Hamilton: ij = k
+    np.testing.assert_allclose(quat_multiply(q1, quat_conjugate(q1)), [1, 0, 0, 0], rtol=0, atol=R_TOL)
+
+
+def test_vec6_round_trip():
+    rng = np.random.default_rng(44)
+    for _ in range(10):
+        angles = [rng.uniform(-3, 3), rng.uniform(-1.5, 1.5), rng.uniform(-3, 3)]
+        x = np.concatenate([rng.uniform(-500, 500, 3), angles])
+        T = T_from_vec6(x)
+        np.testing.assert_allclose(vec6_from_T(T), x, rtol=0, atol=ANGLE_TOL)
+        np.testing.assert_allclose(T[:3, 3], x[:3], rtol=0, atol=MM_TOL)
+    np.testing.assert_allclose(T_from_vec6([1, 2, 3, np.pi / 9, 0, 0])[:3, :3], Rz(np.pi / 9), rtol=0, atol=R_TOL)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-10, 0.5, 2.0, np.pi - 1e-6])
+def test_exp_log_so3_round_trip(angle):
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    w = angle * axis
+    R = exp_so3(w)
+    np.testing.assert_allclose(log_so3(R), w, rtol=0, atol=1e-9)
+    assert rotation_angle(R) == pytest.approx(angle, abs=1e-7)
+    np.testing.assert_allclose(exp_so3(log_so3(R)), R, rtol=0, atol=R_TOL)
+
+
+def test_log_so3_at_pi_gives_a_valid_rotation_vector():
+    R = exp_so3([0.0, 0.0, np.pi])
+    w = log_so3(R)
+    assert np.linalg.norm(w) == pytest.approx(np.pi, abs=1e-12)
+    np.testing.assert_allclose(exp_so3(w), R, rtol=0, atol=R_TOL)
+
+
+def test_exp_se3_is_decoupled_and_log_inverts_it():
+    rng = np.random.default_rng(45)
+    xi = np.concatenate([rng.uniform(-50, 50, 3), rng.uniform(-1, 1, 3)])
+    T = exp_se3(xi)
+    np.testing.assert_allclose(T[:3, 3], xi[:3], rtol=0, atol=MM_TOL)
+    np.testing.assert_allclose(T[:3, :3], exp_so3(xi[3:]), rtol=0, atol=R_TOL)
+    np.testing.assert_allclose(log_se3(T), xi, rtol=0, atol=1e-12)
+
+
+def test_adjoint_is_a_homomorphism():
+    rng = np.random.default_rng(46)
+    T1, T2 = random_T(rng), random_T(rng)
+    np.testing.assert_allclose(adjoint(T1 @ T2), adjoint(T1) @ adjoint(T2), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(adjoint(invert_T(T1)), np.linalg.inv(adjoint(T1)), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(adjoint(np.eye(4)), np.eye(6), rtol=0, atol=0)
+
+
+def test_adjoint_maps_twists():
+    """Ad(T) [v; w] is the twist of T xi^ T^-1 (the adjoint action on se(3))."""
+    rng = np.random.default_rng(47)
+    T = random_T(rng, 100.0)
+    v, w = rng.normal(size=3), rng.normal(size=3)
+    xi_hat = np.zeros((4, 4))
+    xi_hat[:3, :3], xi_hat[:3, 3] = skew(w), v
+    conj = T @ xi_hat @ invert_T(T)
+    twist = np.concatenate([conj[:3, 3], [conj[2, 1], conj[0, 2], conj[1, 0]]])
+    np.testing.assert_allclose(adjoint(T) @ np.concatenate([v, w]), twist, rtol=0, atol=1e-9)
+
+
+def test_skew():
+    a, b = np.array([1.0, -2.0, 3.0]), np.array([0.5, 4.0, -1.0])
+    np.testing.assert_allclose(skew(a) @ b, np.cross(a, b), rtol=0, atol=1e-15)
+
+
+def test_check_rigid_refusals():
+    good = T_from_vec6([1, 2, 3, 0.1, 0.2, 0.3])
+    assert is_rigid(good)
+    np.testing.assert_array_equal(check_rigid(good), good)
+    with pytest.raises(ValueError, match="4x4"):
+        check_rigid(np.eye(3))
+    bad = good.copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        check_rigid(bad)
+    bad = good.copy()
+    bad[:3, :3] *= 1.01
+    with pytest.raises(ValueError, match="orthonormal"):
+        check_rigid(bad, "T_planned_actual")
+    with pytest.raises(ValueError, match="T_planned_actual"):
+        check_rigid(bad, "T_planned_actual")
+    bad = np.diag([1.0, 1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match="reflection"):
+        check_rigid(bad)
+    bad = good.copy()
+    bad[3, 0] = 0.5
+    with pytest.raises(ValueError, match="last row"):
+        check_rigid(bad)
+    assert not is_rigid(bad)
+    # within tolerance is accepted
+    nearly = good.copy()
+    nearly[:3, :3] += RIGIDITY_TOL / 10
+    assert is_rigid(nearly)
