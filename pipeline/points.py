@@ -1,0 +1,292 @@
+"""3-D points with covariances, from the camera and from the encoders.
+
+Camera (paper section 3.2, and beyond it)
+    The blob's centroid is undistorted with the manifest's ``dist``; its area
+    is corrected by the local area scale of the undistortion. The depth then
+    comes from one of two models:
+
+    ``"area-law"``
+        the paper's eq 17, ``z = z0 sqrt(A0 / A)``, with the centroid
+        back-projected to that depth (eqs 9-15). Exact for a disc facing the
+        camera; for a sphere it is biased off-axis, because the image of a
+        sphere is an ellipse whose area grows with the field angle (and
+        whose centre is not the projection of the sphere's centre).
+    ``"silhouette"`` (the default)
+        the exact model of :mod:`cameras.silhouette`: the sphere (or facing
+        disc) whose silhouette has this centre and area. No off-axis bias.
+
+    Each point carries a 3x3 covariance propagated from the centroid's
+    one-sigma (``pixel_std``, px, lateral) and the area's one-sigma (px², the
+    depth): ``Sigma = J diag(s_u², s_v², s_A²) J^T`` with ``J = d p / d(u, v, A)``
+    (central differences through the whole chain, undistortion included).
+    Depth is far noisier than x, y, and the estimators see it.
+
+Encoders
+    Forward kinematics of each frame's joints, covariance ``J Sigma_q J^T`` from
+    ``noise.joint_std``.
+
+Everything here is pure: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cameras.distortion import is_ideal, undistort_pixels
+from cameras.silhouette import (
+    area_law_constant,
+    area_law_depth,
+    disc_from_ellipse,
+    sphere_from_ellipse,
+)
+from cameras.transforms import apply_T
+
+__all__ = [
+    "DEPTH_MODELS",
+    "CameraModel",
+    "camera_points",
+    "encoder_points",
+    "self_calibrate_area_law",
+    "default_area_std",
+    "FD_STEP_PX",
+]
+
+DEPTH_MODELS = ("silhouette", "area-law")
+
+#: Relative floor of the area's one-sigma (0.5 %).
+AREA_STD_REL_FLOOR = 0.005
+
+#: Central-difference step for the covariance Jacobian: px for u, v, and the
+#: same relative step (of sqrt(A)) for the area.
+FD_STEP_PX = 1e-3
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """What turns a blob into a 3-D point.
+
+    Attributes
+    ----------
+    K : (3, 3) float, px
+    dist : (k,) float or None
+        OpenCV distortion coefficients.
+    T_base_camera : (4, 4) float
+    shape : {"sphere", "disc"}
+    radius : float, mm
+    A0, z0 : float
+        Area-law constant: area ``A0`` (px²) at depth ``z0`` (mm).
+    """
+
+    K: np.ndarray
+    dist: np.ndarray | None
+    T_base_camera: np.ndarray
+    shape: str
+    radius: float
+    A0: float
+    z0: float
+
+    @classmethod
+    def from_dataset(cls, ds, *, A0: float | None = None, z0: float | None = None) -> "CameraModel":
+        """From a loaded :class:`pipeline.dataset.Dataset`; the area law from the
+        manifest, or derived from the radius and K (at z0 = 1000 mm) when absent."""
+        law = ds.target.area_law
+        if A0 is None:
+            if law is not None:
+                A0, z0 = float(law.A0), float(law.z0)
+            else:
+                z0 = 1000.0 if z0 is None else float(z0)
+                A0 = float(area_law_constant(ds.camera.K, ds.target.shape, ds.target.radius, z0))
+        return cls(
+            K=np.asarray(ds.camera.K, float),
+            dist=None if is_ideal(ds.camera.dist) else np.asarray(ds.camera.dist, float),
+            T_base_camera=np.asarray(ds.camera.T_base_camera, float),
+            shape=ds.target.shape,
+            radius=float(ds.target.radius),
+            A0=float(A0),
+            z0=float(z0),
+        )
+
+
+def _undistort(model: CameraModel, uv: np.ndarray, area: np.ndarray):
+    """Ideal-pinhole centroid and area (the area scaled by the local Jacobian of the undistortion)."""
+    if model.dist is None:
+        return uv, area
+    h = 0.5
+    base = undistort_pixels(model.K, model.dist, uv)
+    du = undistort_pixels(model.K, model.dist, uv + [h, 0.0]) - undistort_pixels(model.K, model.dist, uv - [h, 0.0])
+    dv = undistort_pixels(model.K, model.dist, uv + [0.0, h]) - undistort_pixels(model.K, model.dist, uv - [0.0, h])
+    det = np.abs(du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0]) / (2 * h) ** 2
+    return base, area * det
+
+
+def _p_camera(model: CameraModel, uv: np.ndarray, area: np.ndarray, depth: str) -> np.ndarray:
+    uv_i, area_i = _undistort(model, uv, area)
+    if depth == "silhouette":
+        if model.shape == "sphere":
+            return sphere_from_ellipse(model.K, uv_i, area_i, model.radius)
+        return disc_from_ellipse(model.K, uv_i, area_i, model.radius)
+    z = area_law_depth(area_i, model.A0, model.z0)
+    m = np.linalg.solve(model.K, np.column_stack([uv_i, np.ones(len(uv_i))]).T).T
+    return m * (z / m[:, 2])[:, None]
+
+
+def default_area_std(area_px2: np.ndarray, noise_std: float | np.ndarray | None = None,
+                     plateau: float | np.ndarray | None = None, edge_width_px: float | np.ndarray = 1.0) -> np.ndarray:
+    """One-sigma of a blob's area, px², when nothing better is known.
+
+    The area of a blob measured by partial-pixel coverage sums the band of
+    edge pixels (perimeter ``P = 2 sqrt(pi A)`` times the edge width ``w``);
+    each carries the image noise over the plateau height, so
+    ``s_A = sqrt(P w) * noise_std / plateau``. A floor of
+    :data:`AREA_STD_REL_FLOOR` of the area covers threshold, shading and
+    quantisation effects that the noise term does not see. Without the blob's
+    noise and plateau, the floor alone is used. The centroid's ``pixel_std``
+    is not used: the dataset format defines it as the centroid's one-sigma,
+    which a rigid displacement of the target (no area change) also gives.
+    """
+    area = np.asarray(area_px2, dtype=float)
+    floor = AREA_STD_REL_FLOOR * area
+    if noise_std is None or plateau is None:
+        return floor
+    P = 2.0 * np.sqrt(np.pi * area)
+    s = np.sqrt(P * np.maximum(np.asarray(edge_width_px, float), 1.0)) * np.asarray(noise_std, float) / np.maximum(
+        np.asarray(plateau, float), 1e-12)
+    return np.sqrt(s**2 + floor**2)
+
+
+def camera_points(
+    model: CameraModel,
+    centroid_uv: np.ndarray,
+    area_px2: np.ndarray,
+    *,
+    pixel_std: float | np.ndarray = 0.5,
+    area_std_px2: float | np.ndarray | None = None,
+    depth: str = "silhouette",
+    components: bool = False,
+):
+    """Target centres in the base frame from blob centroids and areas.
+
+    Parameters
+    ----------
+    model : CameraModel
+    centroid_uv : (N, 2) float, px (as measured, distorted)
+    area_px2 : (N,) float, px²
+    pixel_std : float or (N,) float, px
+        One-sigma of each centroid coordinate.
+    area_std_px2 : float or (N,) float, px², optional
+        One-sigma of each area; default :func:`default_area_std`.
+    depth : {"silhouette", "area-law"}
+
+    components : bool
+        Also return the lateral (centroid) and depth (area) parts of the covariance.
+
+    Returns
+    -------
+    p_base : (N, 3) float, mm, base frame (the base the camera is fixed to)
+    cov_base : (N, 3, 3) float, mm²
+    cov_lateral, cov_area : (N, 3, 3) float, mm², only with ``components=True``
+        ``cov_base == cov_lateral + cov_area``.
+    """
+    if depth not in DEPTH_MODELS:
+        raise ValueError(f"depth model must be one of {DEPTH_MODELS}, got {depth!r}")
+    uv = np.asarray(centroid_uv, dtype=float).reshape(-1, 2)
+    area = np.asarray(area_px2, dtype=float).reshape(-1)
+    n = len(uv)
+    if len(area) != n:
+        raise ValueError(f"{n} centroids but {len(area)} areas")
+    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(area)) and np.all(area > 0)):
+        raise ValueError("centroids and areas must be finite, areas > 0 px²")
+    s_uv = np.broadcast_to(np.asarray(pixel_std, float), (n,))
+    s_A = default_area_std(area) if area_std_px2 is None else np.broadcast_to(np.asarray(area_std_px2, float), (n,))
+    p_cam = _p_camera(model, uv, area, depth)
+    # Jacobian d p_camera / d(u, v, A) by central differences
+    J = np.empty((n, 3, 3))
+    steps = [FD_STEP_PX, FD_STEP_PX]
+    for k in range(3):
+        if k < 2:
+            d = np.zeros((n, 2))
+            d[:, k] = steps[k]
+            plus = _p_camera(model, uv + d, area, depth)
+            minus = _p_camera(model, uv - d, area, depth)
+            J[:, :, k] = (plus - minus) / (2 * steps[k])
+        else:
+            hA = FD_STEP_PX * 2.0 * np.sqrt(np.pi * area)
+            plus = _p_camera(model, uv, area + hA, depth)
+            minus = _p_camera(model, uv, area - hA, depth)
+            J[:, :, k] = (plus - minus) / (2 * hA)[:, None]
+    Jl, Ja = J[:, :, :2], J[:, :, 2:]
+    cov_lat = (Jl * (s_uv**2)[:, None, None]) @ np.transpose(Jl, (0, 2, 1))
+    cov_area = (Ja * (s_A**2)[:, None, None]) @ np.transpose(Ja, (0, 2, 1))
+    R = model.T_base_camera[:3, :3]
+    p_base = apply_T(model.T_base_camera, p_cam)
+    cov_lat = R @ cov_lat @ R.T
+    cov_area = R @ cov_area @ R.T
+    if components:
+        return p_base, cov_lat + cov_area, cov_lat, cov_area
+    return p_base, cov_lat + cov_area
+
+
+def encoder_points(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tool points in the base frame from joint readings, with ``J Sigma_q J^T``.
+
+    Parameters
+    ----------
+    robot : pipeline.kinematics.DHRobot
+    Q : (N, n) float, rad
+    joint_std : float or (n,) float, rad
+
+    Returns
+    -------
+    p_base : (N, 3) float, mm
+    cov_base : (N, 3, 3) float, mm²
+    """
+    from pipeline.kinematics import fk_points, position_jacobian_batch
+
+    Q = np.atleast_2d(np.asarray(Q, dtype=float))
+    s = np.broadcast_to(np.asarray(joint_std, dtype=float), (Q.shape[1],))
+    p = fk_points(robot, Q)
+    J = position_jacobian_batch(robot, Q)
+    cov = (J * (s**2)[None, None, :]) @ np.transpose(J, (0, 2, 1))
+    return p, cov
+
+
+def self_calibrate_area_law(
+    model: CameraModel, area_px2: np.ndarray, p_base_encoders: np.ndarray, *, z0: float | None = None
+) -> tuple[float, float, float]:
+    """Fit the area-law constant from frames seen by both sensors.
+
+    With the depths ``z_i`` of the encoder points in the camera frame, the law
+    ``A_i = A0 (z0 / z_i)^2`` is linear in ``A0``: least squares in the
+    relative residual gives ``A0 = z0^-2 * mean(A_i z_i^2)``-like weighting
+    (exactly: minimise sum((A_i z_i^2 / z0^2 - A0) / A0)^2).
+
+    Parameters
+    ----------
+    model : CameraModel
+    area_px2 : (N,) float, px²
+    p_base_encoders : (N, 3) float, mm
+    z0 : float, mm, optional
+        Reference depth; default the median depth.
+
+    Returns
+    -------
+    A0 : float, px²
+    z0 : float, mm
+    rel_rms : float
+        RMS relative misfit of the law over the frames (how well it holds).
+    """
+    from cameras.transforms import invert_T
+
+    area = np.asarray(area_px2, float)
+    if len(area) < 2:
+        raise ValueError("self-calibrating the area law needs at least 2 frames seen by both sensors")
+    p_cam = apply_T(invert_T(model.T_base_camera), np.asarray(p_base_encoders, float))
+    z = p_cam[:, 2]
+    if np.any(z <= 0):
+        raise ValueError("an encoder point lies behind the camera: check T_base_camera")
+    z0 = float(np.median(z)) if z0 is None else float(z0)
+    k = area * z**2 / z0**2
+    A0 = float(np.mean(k))
+    return A0, z0, float(np.sqrt(np.mean((k / A0 - 1.0) ** 2)))

@@ -1,0 +1,416 @@
+"""basecal's main job: a dataset folder in, ``T_planned_actual`` with covariance out.
+
+Stages, in data-flow order (each one a module of its own):
+
+1. :mod:`pipeline.dataset`: load and validate; a frame with NaN joints or a
+   bad image is dropped with its reason, the rest go on;
+2. :mod:`pipeline.blobs`: the target in every image (rejections keep their reason);
+3. :mod:`pipeline.points`: 3-D points with covariances, camera (centroid +
+   depth from area) and encoders (forward kinematics);
+4. :mod:`pipeline.estimators`: per sensor, the covariance-weighted robust
+   maximum-likelihood estimate from a closed-form start (the default), and
+   the paper's Gauss-Newton (eqs 4-6) as the reference;
+5. :mod:`pipeline.fusion`: the Kalman filter over both sensors' pairs in the
+   order the frames arrive, with the online estimate after every update.
+
+:func:`run_pipeline` returns a :class:`RunResult`; :func:`write_result`
+writes ``result.json`` atomically. Nothing here reads ``truth.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cameras.transforms import R_to_quat, invert_T, log_se3, skew, vec6_from_T
+from pipeline.dataset import DatasetError, load_dataset, read_image
+from pipeline.points import (
+    DEPTH_MODELS,
+    CameraModel,
+    camera_points,
+    default_area_std,
+    encoder_points,
+    self_calibrate_area_law,
+)
+
+__all__ = ["RunError", "RunResult", "run_pipeline", "write_result", "SENSORS", "DEFAULT_PIXEL_STD", "DEFAULT_JOINT_STD"]
+
+SENSORS = ("camera", "encoders", "fused")
+
+#: Centroid one-sigma assumed when the manifest's ``noise.pixel_std`` is absent, px.
+DEFAULT_PIXEL_STD = 0.5
+#: Encoder one-sigma assumed when the manifest's ``noise.joint_std`` is absent, rad.
+DEFAULT_JOINT_STD = 1.0e-3
+
+RESULT_FORMAT = "basecal-result"
+RESULT_VERSION = 1
+
+COVARIANCE_DOC = (
+    "covariance of xi = [rho (mm), omega (rad)] with T = exp_se3(xi) @ T_hat, "
+    "exp_se3(xi) = [[exp(omega), rho], [0, 1]]; order [x, y, z, rx, ry, rz]; "
+    "translation_covariance_mm2 is the covariance of T's translation itself"
+)
+
+
+class RunError(RuntimeError):
+    """The run cannot produce an estimate; the message says why and what to fix."""
+
+
+@dataclass
+class RunResult:
+    """Everything a run produced (``to_json`` gives result.json)."""
+
+    dataset: str
+    name: str
+    sensors: dict
+    frames_used: list
+    frames_rejected: list
+    depth_model: str
+    area_law: dict
+    noise: dict
+    online: list
+    warnings: list = field(default_factory=list)
+    timing_s: dict = field(default_factory=dict)
+
+    @property
+    def fused(self) -> dict | None:
+        return self.sensors.get("fused")
+
+    def best(self) -> dict:
+        """The fused estimate, else the first sensor that ran."""
+        for key in ("fused", "encoders", "camera"):
+            if key in self.sensors:
+                return self.sensors[key]
+        raise RunError("no estimate")
+
+    def to_json(self) -> dict:
+        best = self.best()
+        return {
+            "format": RESULT_FORMAT,
+            "version": RESULT_VERSION,
+            "dataset": self.dataset,
+            "name": self.name,
+            "source": best["source"],
+            "T_planned_actual": best["T_planned_actual"],
+            "translation_mm": best["translation_mm"],
+            "euler_zyx_rad": best["euler_zyx_rad"],
+            "quaternion_wxyz": best["quaternion_wxyz"],
+            "covariance": best["covariance"],
+            "covariance_parameterisation": COVARIANCE_DOC,
+            "std": best["std"],
+            "sensors": self.sensors,
+            "frames": {"used": self.frames_used, "rejected": self.frames_rejected},
+            "depth_model": self.depth_model,
+            "area_law": self.area_law,
+            "noise": self.noise,
+            "online": self.online,
+            "warnings": self.warnings,
+            "timing_s": self.timing_s,
+        }
+
+
+def _pose_json(T: np.ndarray, cov: np.ndarray) -> dict:
+    T = np.asarray(T, float)
+    cov = np.asarray(cov, float)
+    G = np.hstack([np.eye(3), -skew(T[:3, 3])])  # d t / d xi
+    return {
+        "T_planned_actual": T.tolist(),
+        "translation_mm": T[:3, 3].tolist(),
+        "euler_zyx_rad": vec6_from_T(T)[3:].tolist(),
+        "quaternion_wxyz": R_to_quat(T[:3, :3]).tolist(),
+        "covariance": cov.tolist(),
+        "std": np.sqrt(np.clip(np.diag(cov), 0, None)).tolist(),
+        "translation_covariance_mm2": (G @ cov @ G.T).tolist(),
+    }
+
+
+def _estimate_json(res, points: list[int], source: str) -> dict:
+    out = _pose_json(res.T_planned_actual, res.covariance)
+    out.update(
+        {
+            "source": source,
+            "method": res.method,
+            "iterations": int(res.iterations),
+            "converged": bool(res.converged),
+            "n_pairs": len(points),
+            "residuals": [
+                {
+                    "point": int(p),
+                    "residual_mm": np.asarray(res.residuals_mm[k]).tolist(),
+                    "norm_mm": float(res.residual_norms_mm[k]),
+                    "mahalanobis": None if res.mahalanobis is None else float(res.mahalanobis[k]),
+                    "inlier": bool(res.inliers[k]),
+                }
+                for k, p in enumerate(points)
+            ],
+            "rms_residual_mm": float(np.sqrt(np.mean(np.square(res.residual_norms_mm)))),
+            "history": [np.asarray(h).tolist() for h in res.history],
+            "cost_history": [float(c) for c in res.cost_history],
+        }
+    )
+    return out
+
+
+def _frame_label(f) -> dict:
+    return {"frame": int(f.index), "session": f.session, "point": int(f.point), "image": f.image}
+
+
+def run_pipeline(
+    path: str | os.PathLike,
+    *,
+    sensors: tuple[str, ...] = SENSORS,
+    depth: str = "silhouette",
+    self_calibrate: bool = False,
+    reference: bool = True,
+) -> RunResult:
+    """Estimate ``T_planned_actual`` from a dataset folder.
+
+    Parameters
+    ----------
+    path : path-like
+        The dataset folder (``dataset.json`` inside).
+    sensors : tuple of {"camera", "encoders", "fused"}
+        What to estimate; ``fused`` needs both sensors' data.
+    depth : {"silhouette", "area-law"}
+        Depth model of the camera points.
+    self_calibrate : bool
+        Fit the area-law constant from the planned session's frames that have
+        both an image and joints (reported in ``area_law``).
+    reference : bool
+        Also run the paper's Gauss-Newton on each sensor (``paper`` entries).
+
+    Returns
+    -------
+    RunResult
+
+    Raises
+    ------
+    pipeline.dataset.DatasetError
+        The folder is not a valid dataset.
+    RunError
+        Too few usable pairs, degenerate geometry, or bad options.
+    """
+    from pipeline.blobs import BlobParams, BlobRejected, extract_blob
+    from pipeline.estimators import DegenerateGeometryError, estimate_paper_gauss_newton, estimate_weighted
+    from pipeline.fusion import KalmanFusion, Measurement
+    from pipeline.kinematics import DHRobot
+
+    t0 = time.perf_counter()
+    for s in sensors:
+        if s not in SENSORS:
+            raise RunError(f"unknown sensor {s!r}; choose from {', '.join(SENSORS)}")
+    if not sensors:
+        raise RunError("no sensor selected")
+    if depth not in DEPTH_MODELS:
+        raise RunError(f"unknown depth model {depth!r}; choose from {', '.join(DEPTH_MODELS)}")
+    ds = load_dataset(path, on_bad_frame="drop")
+    warnings = list(ds.warnings)
+    rejected = []
+    for i, reason in ds.rejected_frames:
+        raw = ds.manifest["frames"][i] if i < len(ds.manifest.get("frames", [])) else {}
+        raw = raw if isinstance(raw, dict) else {}
+        rejected.append({"frame": int(i), "session": raw.get("session"), "point": raw.get("point"),
+                         "image": raw.get("image"), "reason": reason})
+    t_load = time.perf_counter()
+
+    want_camera = "camera" in sensors or "fused" in sensors
+    want_encoders = "encoders" in sensors or "fused" in sensors or self_calibrate
+
+    # --- camera: blobs ---------------------------------------------------------
+    blobs: dict[int, object] = {}
+    params = BlobParams(channel_order="bgr")
+    if want_camera:
+        for f in ds.frames:
+            if f.image is None:
+                continue
+            try:
+                img = read_image(ds, f)
+                blobs[f.index] = extract_blob(img, params=params)
+            except BlobRejected as exc:
+                rejected.append({**_frame_label(f), "reason": f"image rejected ({exc.reason}): {exc.message}"})
+            except DatasetError as exc:
+                rejected.append({**_frame_label(f), "reason": str(exc)})
+    t_blobs = time.perf_counter()
+
+    noise = ds.noise or {}
+    pixel_std = noise.get("pixel_std")
+    joint_std = noise.get("joint_std")
+    noise_used = {
+        "pixel_std": float(pixel_std) if pixel_std is not None else DEFAULT_PIXEL_STD,
+        "pixel_std_source": "manifest" if pixel_std is not None else "default (manifest has no noise.pixel_std)",
+        "joint_std": (np.asarray(joint_std, float).tolist() if joint_std is not None else DEFAULT_JOINT_STD),
+        "joint_std_source": "manifest" if joint_std is not None else "default (manifest has no noise.joint_std)",
+    }
+    if pixel_std is None and want_camera:
+        warnings.append(f"noise.pixel_std absent: assumed {DEFAULT_PIXEL_STD} px")
+    if joint_std is None and want_encoders:
+        warnings.append(f"noise.joint_std absent: assumed {DEFAULT_JOINT_STD} rad")
+    s_px = max(float(noise_used["pixel_std"]), 1e-3)
+    s_q = np.maximum(np.asarray(noise_used["joint_std"], float), 1e-7)
+
+    # --- encoders: points --------------------------------------------------------
+    enc: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    robot = None
+    if want_encoders:
+        if ds.robot.dh is None:
+            raise RunError(
+                "the robot is given by URDF only; basecal's kinematics read DH tables: add robot.dh to the manifest"
+            )
+        robot = DHRobot.from_manifest(ds.robot.raw)
+        with_joints = [f for f in ds.frames if f.joints is not None]
+        if with_joints:
+            Q = np.array([f.joints for f in with_joints])
+            p, C = encoder_points(robot, Q, s_q)
+            for k, f in enumerate(with_joints):
+                enc[f.index] = (p[k], C[k])
+
+    # --- camera: points ------------------------------------------------------------
+    model = CameraModel.from_dataset(ds)
+    law = ds.target.area_law
+    area_law = {
+        "A0": model.A0,
+        "z0": model.z0,
+        "source": "manifest" if law is not None else "derived from target.radius and camera.K",
+    }
+    if self_calibrate:
+        both = [f for f in ds.frames_of("planned") if f.index in blobs and f.index in enc]
+        if len(both) < 2:
+            raise RunError("--self-calibrate needs at least 2 planned frames with both a usable image and joints")
+        A0, z0, rel = self_calibrate_area_law(
+            model, np.array([blobs[f.index].area_px2 for f in both]), np.array([enc[f.index][0] for f in both])
+        )
+        import dataclasses
+
+        model = dataclasses.replace(model, A0=A0, z0=z0)
+        area_law = {"A0": A0, "z0": z0, "source": f"self-calibrated from {len(both)} planned frames", "rel_rms": rel}
+    cam: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    if blobs:
+        idx = sorted(blobs)
+        uv = np.array([blobs[i].centroid_uv for i in idx])
+        A = np.array([blobs[i].area_px2 for i in idx])
+        q = [blobs[i].quality for i in idx]
+        s_A = default_area_std(A, [x.noise_std for x in q], [x.plateau for x in q], [x.edge_width_px for x in q])
+        try:
+            p, C = camera_points(model, uv, A, pixel_std=s_px, area_std_px2=s_A, depth=depth)
+        except ValueError as exc:
+            raise RunError(f"camera points: {exc}") from None
+        for k, i in enumerate(idx):
+            cam[i] = (p[k], C[k])
+    t_points = time.perf_counter()
+
+    # --- pairs ------------------------------------------------------------------------
+    by_point: dict[int, dict[str, object]] = {}
+    for f in ds.frames:
+        by_point.setdefault(f.point, {})[f.session] = f
+
+    def pairs_of(source: dict) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        pts, pp, pa, cp, ca = [], [], [], [], []
+        for point in sorted(by_point):
+            fr = by_point[point]
+            if "planned" in fr and "actual" in fr and fr["planned"].index in source and fr["actual"].index in source:
+                a, b = source[fr["planned"].index], source[fr["actual"].index]
+                pts.append(point)
+                pp.append(a[0]); cp.append(a[1]); pa.append(b[0]); ca.append(b[1])  # noqa: E702
+        return pts, np.array(pp).reshape(-1, 3), np.array(pa).reshape(-1, 3), np.array(cp).reshape(-1, 3, 3), np.array(ca).reshape(-1, 3, 3)
+
+    results: dict[str, dict] = {}
+    errors: dict[str, str] = {}
+    for sensor, source in (("camera", cam), ("encoders", enc)):
+        if sensor not in sensors:
+            continue
+        pts, pp, pa, cp, ca = pairs_of(source)
+        if len(pts) < 3:
+            errors[sensor] = f"{sensor}: only {len(pts)} usable pair(s) of planned/actual frames; need at least 3"
+            continue
+        try:
+            res = estimate_weighted(pp, pa, cp, ca)
+            entry = _estimate_json(res, pts, sensor)
+            if reference:
+                ref = estimate_paper_gauss_newton(pp, pa)
+                entry["paper"] = _estimate_json(ref, pts, f"{sensor} (paper's Gauss-Newton, eqs 4-6)")
+                entry["paper"]["iterations_practical"] = ref.info.get("iterations_practical")
+            results[sensor] = entry
+        except (DegenerateGeometryError, ValueError) as exc:
+            errors[sensor] = f"{sensor}: {exc}"
+
+    online: list[dict] = []
+    if "fused" in sensors:
+        kf = KalmanFusion()
+        seen: set[int] = set()
+        for f in ds.frames:  # arrival order
+            seen.add(f.index)
+            fr = by_point.get(f.point, {})
+            other = fr.get("actual" if f.session == "planned" else "planned")
+            if other is None or other.index not in seen:
+                continue
+            plan, act = (f, other) if f.session == "planned" else (other, f)
+            for sensor, source in (("camera", cam), ("encoders", enc)):
+                if plan.index in source and act.index in source:
+                    m = Measurement(source[plan.index][0], source[act.index][0], source[plan.index][1],
+                                    source[act.index][1], sensor, f.point, frame=f.index)
+                    online.append(kf.update(m).to_json())
+        try:
+            fres = kf.result()
+            entry = _pose_json(fres.T_planned_actual, fres.covariance)
+            entry.update({"source": "fused", "method": "kalman", "n_updates": fres.n_updates})
+            # the batch weighted estimate on all the data, for comparison
+            parts = [pairs_of(cam), pairs_of(enc)]
+            pp = np.vstack([p[1] for p in parts]); pa = np.vstack([p[2] for p in parts])  # noqa: E702
+            cp = np.vstack([p[3] for p in parts]); ca = np.vstack([p[4] for p in parts])  # noqa: E702
+            batch = estimate_weighted(pp, pa, cp, ca, T0=fres.T_planned_actual)
+            entry["batch"] = _estimate_json(batch, [p for part in parts for p in part[0]], "batch weighted, both sensors")
+            d = log_se3(fres.T_planned_actual @ invert_T(batch.T_planned_actual))
+            entry["batch_difference_sigma"] = (np.abs(d) / np.sqrt(np.diag(fres.covariance))).tolist()
+            results["fused"] = entry
+        except ValueError as exc:
+            errors["fused"] = f"fused: {exc}"
+    t_est = time.perf_counter()
+
+    if not results:
+        used_rej = f"; {len(rejected)} frame(s) rejected" if rejected else ""
+        raise RunError("; ".join(errors.values()) + used_rej)
+    warnings.extend(errors.values())
+    rejected_idx = {r["frame"] for r in rejected}
+    used = [_frame_label(f) for f in ds.frames if f.index not in rejected_idx]
+    return RunResult(
+        dataset=str(Path(path)),
+        name=ds.name or Path(path).name,
+        sensors=results,
+        frames_used=used,
+        frames_rejected=sorted(rejected, key=lambda r: r["frame"]),
+        depth_model=depth,
+        area_law=area_law,
+        noise=noise_used,
+        online=online,
+        warnings=warnings,
+        timing_s={
+            "load": t_load - t0,
+            "blobs": t_blobs - t_load,
+            "points": t_points - t_blobs,
+            "estimation": t_est - t_points,
+            "total": t_est - t0,
+        },
+    )
+
+
+def write_result(result: RunResult, out_dir: str | os.PathLike) -> Path:
+    """Write ``out_dir/result.json`` atomically (temporary file, then rename)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(result.to_json(), indent=1)
+    fd, tmp = tempfile.mkstemp(prefix=".result-", suffix=".json", dir=out)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text + "\n")
+        os.replace(tmp, out / "result.json")
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return out / "result.json"
