@@ -128,8 +128,8 @@ class GeneratedDataset:
         Relative path -> (H, W) uint8 or uint16 image.
     truth : dict
         The truth.json content.
-    masks : dict of str -> (H, W) bool
-        Relative image path -> exact silhouette (not written to disk).
+    masks : dict of str -> (H, W) float
+        Relative image path -> exact silhouette coverage in [0, 1] (not written to disk).
     """
 
     manifest: dict
@@ -183,7 +183,7 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
 
     from cameras.silhouette import area_law_constant
     from pipeline.kinematics import DHRobot, IKError, fk, ik, zebra_zero_like
-    from synth.render import TargetRenderer
+    from synth.render import TargetRenderer, coverage_centroid
 
     cfg.validate()
     rng = np.random.default_rng(cfg.seed)
@@ -258,14 +258,12 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
                 T_render[0, 3] += z * duv[0] / cam_true.K[0, 0]
                 T_render[1, 3] += z * duv[1] / cam_true.K[1, 1]
                 out = renderer.render(cam_true.K, T_render)
-                radiance, mask = out.radiance, out.mask
+                radiance, coverage = out.radiance, out.coverage
                 if distorted:
                     radiance = cv2.remap(
                         radiance, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg_level
                     )
-                    mask = (
-                        cv2.remap(mask.astype(np.float32), map_u, map_v, cv2.INTER_LINEAR, borderValue=0.0) > 0.5
-                    )
+                    coverage = cv2.remap(coverage, map_u, map_v, cv2.INTER_LINEAR, borderValue=0.0)
                 ctx = FrameContext(depth_mm=float(z), K=cam_true.K)
                 for e in image_effects:
                     radiance = e.image(radiance, ctx)
@@ -273,17 +271,17 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
                 img = _quantise(radiance + noise, cfg.bit_depth)
                 rel = f"{session}/{i:03d}.png"
                 images[rel] = img
-                masks[rel] = mask
+                masks[rel] = coverage
                 frames.append(
                     {"session": session, "point": i, "image": rel, "joints": [float(x) for x in q_read]}
                 )
-                vv, uu = np.nonzero(mask)
+                area_true = float(coverage.sum())
                 frame_truth.append(
                     {
                         "image": rel,
                         "pixel_offset": [float(duv[0]), float(duv[1])],
-                        "mask_area_px2": float(mask.sum()),
-                        "mask_centroid_uv": [float(uu.mean()), float(vv.mean())] if uu.size else None,
+                        "mask_area_px2": area_true,
+                        "mask_centroid_uv": coverage_centroid(coverage).tolist() if area_true > 0 else None,
                         "p_camera_true": _to_list(T_camera_tool[:3, 3]),
                     }
                 )

@@ -8,11 +8,13 @@ axis) seen by an ideal pinhole camera, in the OpenCV camera frame of
   target lit by a light at the camera plus its own emission, on a flat
   background level; image-formation effects and sensor noise are added later
   by :mod:`synth.effects` and :mod:`synth.generate`;
-* ``mask``: (H, W) bool, the exact silhouette sampled at pixel centres (a
-  separate segmentation pass with no multisampling): pixel ``[v, u]`` is True
-  when the ray through the centre of that pixel hits the target. Its sum is
-  the silhouette area in px² and its moments the true centroid, to within the
-  quantisation of pixel-centre sampling.
+* ``coverage``: (H, W) float in [0, 1], the exact silhouette: the fraction of
+  each pixel covered by the target, from a separate segmentation pass (no
+  shading, no multisampling) rendered at :data:`MASK_SUPERSAMPLE` times the
+  resolution over a window around the target and averaged back. Its sum is
+  the silhouette area in px² and its first moments the true centroid (a
+  pixel-centre mask alone is off by up to 2 % in area for a 13 px radius);
+  ``mask`` is ``coverage >= 0.5``.
 
 pyrender is imported inside :class:`TargetRenderer` so that importing this
 module is cheap. Rendering needs EGL (``PYOPENGL_PLATFORM=egl``; Mesa's
@@ -27,11 +29,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RenderOutput", "TargetRenderer", "egl_available", "RenderError", "SPHERE_SUBDIVISIONS"]
+__all__ = ["RenderOutput", "TargetRenderer", "egl_available", "RenderError", "coverage_centroid", "SPHERE_SUBDIVISIONS",
+           "MASK_SUPERSAMPLE"]
 
 #: Icosphere subdivisions of the sphere mesh: 5 gives 20480 faces, whose
 #: silhouette area is within 0.02 % of the true sphere's.
 SPHERE_SUBDIVISIONS = 5
+
+#: Sub-samples a pixel side of the silhouette pass (64 samples a pixel).
+MASK_SUPERSAMPLE = 8
 
 #: Segments of the disc's polygon.
 DISC_SEGMENTS = 512
@@ -51,24 +57,35 @@ class RenderOutput:
     Attributes
     ----------
     radiance : (H, W) float64 in [0, 1]
-    mask : (H, W) bool, exact silhouette at pixel centres
+    coverage : (H, W) float64 in [0, 1], exact silhouette coverage of each pixel
     """
 
     radiance: np.ndarray
-    mask: np.ndarray
+    coverage: np.ndarray
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool: pixels at least half covered."""
+        return self.coverage >= 0.5
 
     @property
     def mask_area_px2(self) -> float:
-        """Silhouette area, px² (pixel count)."""
-        return float(self.mask.sum())
+        """Silhouette area, px² (sum of the coverage)."""
+        return float(self.coverage.sum())
 
     @property
     def mask_centroid_uv(self) -> np.ndarray:
         """Silhouette centroid ``(u, v)``, px, OpenCV convention."""
-        v, u = np.nonzero(self.mask)
-        if u.size == 0:
-            return np.array([np.nan, np.nan])
-        return np.array([u.mean(), v.mean()])
+        return coverage_centroid(self.coverage)
+
+
+def coverage_centroid(coverage: np.ndarray) -> np.ndarray:
+    """Centroid ``(u, v)`` (px) of a coverage image; NaN when empty."""
+    total = coverage.sum()
+    if total <= 0:
+        return np.array([np.nan, np.nan])
+    v, u = np.indices(coverage.shape)
+    return np.array([(coverage * u).sum() / total, (coverage * v).sum() / total])
 
 
 def egl_available() -> bool:
@@ -166,6 +183,7 @@ class TargetRenderer:
             self._renderer.delete()
             self._renderer = None
 
+
     def __enter__(self):
         return self
 
@@ -200,9 +218,46 @@ class TargetRenderer:
         self._cam_node = self._scene.add(cam, pose=_T_CV_GL)
         self._scene.set_pose(self._node, np.asarray(T_camera_tool, dtype=float))
         color, _ = self._renderer.render(self._scene)
-        seg, _ = self._renderer.render(
-            self._scene, flags=pyrender.RenderFlags.SEG, seg_node_map={self._node: (255, 255, 255)}
-        )
         radiance = color[..., 0].astype(np.float64) / 255.0
-        mask = seg[..., 0] > 127
-        return RenderOutput(radiance=radiance, mask=mask)
+        coverage = self._coverage(K, np.asarray(T_camera_tool, dtype=float))
+        return RenderOutput(radiance=radiance, coverage=coverage)
+
+    def _coverage(self, K: np.ndarray, T_camera_tool: np.ndarray) -> np.ndarray:
+        """Supersampled silhouette coverage over a window around the target."""
+        pyrender = self._pyrender
+        ss = MASK_SUPERSAMPLE
+        c = T_camera_tool[:3, 3]
+        corners = c + self.radius * np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+        corners = corners[corners[:, 2] > 1.0]
+        coverage = np.zeros((self.height, self.width))
+        if len(corners) < 8:
+            raise RenderError("the target reaches behind the camera")
+        uv = (K @ (corners / corners[:, 2:]).T).T[:, :2]
+        u0 = int(np.floor(uv[:, 0].min())) - 2
+        v0 = int(np.floor(uv[:, 1].min())) - 2
+        u1 = int(np.ceil(uv[:, 0].max())) + 2
+        v1 = int(np.ceil(uv[:, 1].max())) + 2
+        u0, v0 = max(u0, 0), max(v0, 0)
+        u1, v1 = min(u1, self.width - 1), min(v1, self.height - 1)
+        if u1 < u0 or v1 < v0:
+            return coverage  # entirely outside the image
+        w, h = u1 - u0 + 1, v1 - v0 + 1
+        # sub-pixel j of window pixel i sits at u = u0 + i - 0.5 + (j + 0.5) / ss
+        Kw = np.array(K, dtype=float)
+        Kw[0, 0] *= ss
+        Kw[1, 1] *= ss
+        Kw[0, 2] = (K[0, 2] - u0 + 0.5) * ss - 0.5
+        Kw[1, 2] = (K[1, 2] - v0 + 0.5) * ss - 0.5
+        cam = pyrender.IntrinsicsCamera(fx=Kw[0, 0], fy=Kw[1, 1], cx=Kw[0, 2] + 0.5, cy=Kw[1, 2] + 0.5,
+                                        znear=1.0, zfar=1.0e5)
+        self._scene.remove_node(self._cam_node)
+        self._cam_node = self._scene.add(cam, pose=_T_CV_GL)
+        r = self._renderer
+        r.viewport_width, r.viewport_height = w * ss, h * ss
+        try:
+            seg, _ = r.render(self._scene, flags=pyrender.RenderFlags.SEG, seg_node_map={self._node: (255, 255, 255)})
+        finally:
+            r.viewport_width, r.viewport_height = self.width, self.height
+        sub = (seg[..., 0] > 127).astype(np.float64)
+        coverage[v0 : v1 + 1, u0 : u1 + 1] = sub.reshape(h, ss, w, ss).mean(axis=(1, 3))
+        return coverage
