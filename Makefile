@@ -34,6 +34,8 @@ test: $(TSTAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_generate.py
+	$(PY) benchmarks/bench_run.py
+	$(PY) benchmarks/accuracy.py
 
 clean:
 	rm -rf $(VENV) *.egg-info
