@@ -210,8 +210,19 @@ def vec6_from_T(T: np.ndarray) -> np.ndarray:
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector (rad)."""
-    return Rotation.from_rotvec(np.asarray(w, dtype=float).reshape(3)).as_matrix()
+    """Rotation matrix of a rotation vector (rad), by Rodrigues' formula.
+
+    (Plain numpy: this sits in the estimators' inner loops, where scipy's
+    ``Rotation.from_rotvec`` costs ten times more per call.)
+    """
+    w = np.asarray(w, dtype=float).reshape(3)
+    th2 = float(w @ w)
+    W = skew(w)
+    if th2 < 1e-12:
+        # Taylor: sin(t)/t = 1 - t^2/6, (1 - cos t)/t^2 = 1/2 - t^2/24
+        return np.eye(3) + (1.0 - th2 / 6.0) * W + (0.5 - th2 / 24.0) * (W @ W)
+    th = np.sqrt(th2)
+    return np.eye(3) + (np.sin(th) / th) * W + ((1.0 - np.cos(th)) / th2) * (W @ W)
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:

@@ -45,9 +45,16 @@ from cameras.transforms import exp_so3, make_T, skew, vec6_from_T
 
 __all__ = ["Measurement", "FilterStep", "FusionResult", "KalmanFusion", "kalman_fuse", "so3_left_jacobian"]
 
-#: Gauss-Newton stopping rule: step below 1e-9 mm / 1e-12 rad.
+#: Gauss-Newton stopping rule: step below 1e-9 mm / 1e-12 rad, or a cost
+#: decrease below COST_RTOL of the cost (the floating-point floor of the
+#: accumulated quadratic form).
 ITER_TOL = 1.0e-9
+COST_RTOL = 1.0e-13
 MAX_ITER = 30
+
+#: Updates after the state first becomes observable during which every solve
+#: also starts from the projected linear solution.
+SETTLE_UPDATES = 6
 
 #: Measurements are held (and re-weighted at every update) until the rotation's
 #: largest one-sigma falls below this, rad; then their weights are frozen.
@@ -216,6 +223,7 @@ class KalmanFusion:
         self.n_added = 0
         self._pending: list[Measurement] = []
         self._frozen = (self.A.copy(), self.b.copy(), 0.0, 0)
+        self._settled_after = 0
         self._observable = False
         self.steps: list[FilterStep] = []
 
@@ -254,26 +262,35 @@ class KalmanFusion:
             g = M.T @ (self.A @ _theta(T) - self.b)
             H = M.T @ self.A @ M
             scale = np.maximum(np.diag(H), 1e-12)
-            while True:
+            accepted = False
+            for _ in range(12):
                 step = -np.linalg.solve(H + lam * np.diag(scale), g)
-                T_new = make_T(exp_so3(step[3:]) @ T[:3, :3], exp_so3(step[3:]) @ T[:3, 3] + step[:3])
+                Rs = exp_so3(step[3:])
+                T_new = make_T(Rs @ T[:3, :3], Rs @ T[:3, 3] + step[:3])
                 f_new = self.cost(T_new)
-                if f_new <= f + 1e-12 * max(1.0, abs(f)) or lam > 1e12:
+                if f_new <= f + 1e-12 * max(1.0, abs(f)):
+                    accepted = True
                     break
                 lam *= 10.0
+            if not accepted:
+                break  # no step lowers the cost: at the minimum to rounding
+            decrease = f - f_new
             T, f = T_new, f_new
             lam = max(lam / 10.0, 1e-12)
-            if np.linalg.norm(step[:3]) < ITER_TOL and np.linalg.norm(step[3:]) < ITER_TOL * 1e-3:
+            small = np.linalg.norm(step[:3]) < ITER_TOL and np.linalg.norm(step[3:]) < ITER_TOL * 1e-3
+            if small or decrease <= COST_RTOL * max(1.0, abs(f)):
                 break
         return T, it
 
-    def _estimate(self) -> int:
-        """Re-solve from the previous estimate and from the projected linear solution."""
+    def _estimate(self, global_start: bool = True) -> int:
+        """Re-solve from the previous estimate and (``global_start``) from the
+        linear solution projected onto SO(3), keeping the lower cost."""
         starts = [self.T]
-        th, *_ = np.linalg.lstsq(self.A, self.b, rcond=None)
-        Rm = th[:9].reshape(3, 3, order="F")
-        if np.all(np.isfinite(Rm)) and np.linalg.norm(Rm) > 0:
-            starts.append(make_T(_project_so3(Rm), th[9:]))
+        if global_start:
+            th, *_ = np.linalg.lstsq(self.A, self.b, rcond=None)
+            Rm = th[:9].reshape(3, 3, order="F")
+            if np.all(np.isfinite(Rm)) and np.linalg.norm(Rm) > 0:
+                starts.append(make_T(_project_so3(Rm), th[9:]))
         best, best_it, best_f = None, 0, np.inf
         for T0 in starts:
             T, it = self._solve(T0)
@@ -307,14 +324,19 @@ class KalmanFusion:
         frozen = self._frozen
         it = 0
         # held measurements are weighted at the current rotation, twice: the
-        # second pass uses the rotation that the first pass found
+        # second pass uses the rotation that the first pass found. Until the
+        # state is well determined, every solve also starts from the linear
+        # solution (global convergence for any rotation, yaw near pi included).
+        settled = self._observable and len(self.steps) >= self._settled_after
         for _ in range(2):
             self.A, self.b, self.c, self.n_added = frozen[0].copy(), frozen[1].copy(), frozen[2], frozen[3]
             R_w = self.T[:3, :3]
             for p in self._pending:
                 self._add(p, R_w)
-            it += self._estimate()
-        self._observable = self._is_observable(self.T)
+            it += self._estimate(global_start=not settled)
+        if not self._observable and self._is_observable(self.T):
+            self._observable = True
+            self._settled_after = len(self.steps) + SETTLE_UPDATES
         if self._observable and np.sqrt(np.linalg.eigvalsh(self.covariance()[3:, 3:])[-1]) < FREEZE_ROT_STD:
             # the rotation is known well enough for the weights to stay: fold the held ones in
             self.A, self.b, self.c, self.n_added = frozen[0].copy(), frozen[1].copy(), frozen[2], frozen[3]
