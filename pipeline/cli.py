@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -93,7 +94,7 @@ def _cmd_generate(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from pipeline.dataset import DatasetError
+    from pipeline.dataset import DatasetError, DatasetWarning
     from pipeline.demo import format_summary
     from pipeline.run import RunError, run_pipeline, write_result
 
@@ -103,7 +104,9 @@ def _cmd_run(args) -> int:
     if out.resolve() == dataset.resolve() or dataset.resolve() in out.resolve().parents:
         raise CLIError(f"--out {out} lies inside the input dataset; the input folder is never written to")
     try:
-        result = run_pipeline(dataset, sensors=sensors, depth=args.depth, self_calibrate=args.self_calibrate)
+        with warnings.catch_warnings():  # dropped frames are reported in the summary, not as Python warnings
+            warnings.simplefilter("ignore", DatasetWarning)
+            result = run_pipeline(dataset, sensors=sensors, depth=args.depth, self_calibrate=args.self_calibrate)
     except (DatasetError, RunError) as exc:
         raise CLIError(str(exc)) from None
     path = write_result(result, out)

@@ -21,9 +21,13 @@ __all__ = ["run_demo", "format_summary", "accuracy_table"]
 
 def format_summary(result) -> str:
     """A short human summary of a run (what ``basecal run`` prints)."""
-    lines = [f"dataset {result.name}: {len(result.frames_used)} frames used, {len(result.frames_rejected)} rejected"]
+    n_cam = sum(1 for f in result.frames_used if f["camera"])
+    n_enc = sum(1 for f in result.frames_used if f["encoders"])
+    lines = [f"dataset {result.name}: {len(result.frames_used)} frames used ({n_cam} images, {n_enc} joint readings), "
+             f"{len(result.frames_rejected)} rejected"]
     for r in result.frames_rejected:
-        lines.append(f"  rejected frame {r['frame']} ({r.get('session')}, point {r.get('point')}): {r['reason']}")
+        what = "the camera's part" if r.get("sensor") == "camera" else "the whole frame"
+        lines.append(f"  rejected {what} of frame {r['frame']} ({r.get('session')}, point {r.get('point')}): {r['reason']}")
     lines.append(f"{'sensor':<10} {'x mm':>9} {'y mm':>9} {'z mm':>9} {'phi deg':>9} {'theta deg':>9} {'psi deg':>9}  "
                  f"{'std xyz mm':>22}  iters")
     for key in ("camera", "encoders", "fused"):

@@ -48,6 +48,13 @@ DEFAULT_PIXEL_STD = 0.5
 #: Encoder one-sigma assumed when the manifest's ``noise.joint_std`` is absent, rad.
 DEFAULT_JOINT_STD = 1.0e-3
 
+#: Chi-square tail probability below which a point set is "collinear within its
+#: noise": the perpendicular scatter about its best-fit line is no larger than
+#: the points' own covariances explain, so the rotation about that line is
+#: fixed by noise alone (the estimators' purely geometric test passes noisy
+#: points that are nominally collinear).
+COLLINEAR_NOISE_P = 1.0e-3
+
 RESULT_FORMAT = "basecal-result"
 RESULT_VERSION = 1
 
@@ -64,7 +71,16 @@ class RunError(RuntimeError):
 
 @dataclass
 class RunResult:
-    """Everything a run produced (``to_json`` gives result.json)."""
+    """Everything a run produced (``to_json`` gives result.json).
+
+    ``frames_used`` lists every frame that gave data, with flags ``camera``
+    (its image gave a target) and ``encoders`` (its joints were used).
+    ``frames_rejected`` lists what was refused, with ``sensor``: ``"camera"``
+    when only the image was unusable (missing, corrupt, wrong size, no single
+    clean target; the joints still count) or ``"all"`` when the loader dropped
+    the whole frame (NaN in its joints); and the reason, naming file, frame
+    and field.
+    """
 
     dataset: str
     name: str
@@ -157,6 +173,44 @@ def _estimate_json(res, points: list[int], source: str) -> dict:
     return out
 
 
+def _noise_degeneracy(p: np.ndarray, C: np.ndarray, name: str) -> str | None:
+    """Why points ``p`` (N, 3) with covariances ``C`` (N, 3, 3) cannot fix a rotation
+    given their noise (collinear within the noise), or None."""
+    from scipy.stats import chi2
+
+    n = len(p)
+    w = 1.0 / np.maximum(np.trace(C, axis1=1, axis2=2), 1e-12)  # precise points steer the line
+    c = p - (w @ p) / w.sum()
+    u = np.linalg.svd(np.sqrt(w)[:, None] * c, full_matrices=False)[2][0]
+    P = np.eye(3) - np.outer(u, u)
+    r = c @ P
+    stat = float(sum(r[k] @ np.linalg.pinv(P @ C[k] @ P, hermitian=True) @ r[k] for k in range(n)))
+    dof = 2 * (n - 2)
+    if dof <= 0 or stat < chi2.ppf(1.0 - COLLINEAR_NOISE_P, dof):
+        return (f"need at least 3 non-collinear grid points; the {n} points in {name} lie on a line "
+                f"within their noise (chi-square {stat:.3g} on {dof} dof): the rotation about it is undetermined "
+                "(degenerate geometry); add grid points off that line")
+    return None
+
+
+def _per_point(parts) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each grid point's measurements over the sensors (``pairs_of`` tuples), combined
+    by information weighting: ``p_planned, p_actual, cov_planned, cov_actual``."""
+    acc: dict[int, list] = {}
+    for pts, pp, pa, cp, ca in parts:
+        for k, pt in enumerate(pts):
+            acc.setdefault(pt, []).append((pp[k], pa[k], cp[k], ca[k]))
+    out = []
+    for j in (0, 1):  # planned, actual
+        P, C = [], []
+        for pt in sorted(acc):
+            Ck = np.linalg.inv(sum(np.linalg.inv(m[2 + j]) for m in acc[pt]))
+            P.append(Ck @ sum(np.linalg.inv(m[2 + j]) @ m[j] for m in acc[pt]))
+            C.append(Ck)
+        out += [np.array(P).reshape(-1, 3), np.array(C).reshape(-1, 3, 3)]
+    return out[0], out[2], out[1], out[3]
+
+
 def _frame_label(f) -> dict:
     return {"frame": int(f.index), "session": f.session, "point": int(f.point), "image": f.image}
 
@@ -209,14 +263,16 @@ def run_pipeline(
         raise RunError("no sensor selected")
     if depth not in DEPTH_MODELS:
         raise RunError(f"unknown depth model {depth!r}; choose from {', '.join(DEPTH_MODELS)}")
-    ds = load_dataset(path, on_bad_frame="drop")
+    # images are checked frame by frame below, so that a bad image costs the
+    # camera its frame but the encoders keep the frame's joints
+    ds = load_dataset(path, check_images=False, on_bad_frame="drop")
     warnings = list(ds.warnings)
     rejected = []
     for i, reason in ds.rejected_frames:
         raw = ds.manifest["frames"][i] if i < len(ds.manifest.get("frames", [])) else {}
         raw = raw if isinstance(raw, dict) else {}
         rejected.append({"frame": int(i), "session": raw.get("session"), "point": raw.get("point"),
-                         "image": raw.get("image"), "reason": reason})
+                         "image": raw.get("image"), "sensor": "all", "reason": reason})
     t_load = time.perf_counter()
 
     want_camera = "camera" in sensors or "fused" in sensors
@@ -233,9 +289,10 @@ def run_pipeline(
                 img = read_image(ds, f)
                 blobs[f.index] = extract_blob(img, params=params)
             except BlobRejected as exc:
-                rejected.append({**_frame_label(f), "reason": f"image rejected ({exc.reason}): {exc.message}"})
+                rejected.append({**_frame_label(f), "sensor": "camera",
+                                 "reason": f"{f.image}: frames[{f.index}]: image rejected ({exc.reason}): {exc.message}"})
             except DatasetError as exc:
-                rejected.append({**_frame_label(f), "reason": str(exc)})
+                rejected.append({**_frame_label(f), "sensor": "camera", "reason": str(exc)})
     t_blobs = time.perf_counter()
 
     noise = ds.noise or {}
@@ -329,6 +386,9 @@ def run_pipeline(
             errors[sensor] = f"{sensor}: only {len(pts)} usable pair(s) of planned/actual frames; need at least 3"
             continue
         try:
+            why = _noise_degeneracy(pp, cp, "p_planned") or _noise_degeneracy(pa, ca, "p_actual")
+            if why:
+                raise DegenerateGeometryError(why)
             res = estimate_weighted(pp, pa, cp, ca)
             entry = _estimate_json(res, pts, sensor)
             if reference:
@@ -356,6 +416,12 @@ def run_pipeline(
                                     source[act.index][1], sensor, f.point, frame=f.index)
                     online.append(kf.update(m).to_json())
         try:
+            gp, ga, gcp, gca = _per_point([pairs_of(cam), pairs_of(enc)])
+            if len(gp) < 3:
+                raise ValueError(f"only {len(gp)} grid point(s) with a usable pair of planned/actual frames; need at least 3")
+            why = _noise_degeneracy(gp, gcp, "p_planned") or _noise_degeneracy(ga, gca, "p_actual")
+            if why:
+                raise DegenerateGeometryError(why)
             fres = kf.result()
             entry = _pose_json(fres.T_planned_actual, fres.covariance)
             entry.update({"source": "fused", "method": "kalman", "n_updates": fres.n_updates})
@@ -376,8 +442,8 @@ def run_pipeline(
         used_rej = f"; {len(rejected)} frame(s) rejected" if rejected else ""
         raise RunError("; ".join(errors.values()) + used_rej)
     warnings.extend(errors.values())
-    rejected_idx = {r["frame"] for r in rejected}
-    used = [_frame_label(f) for f in ds.frames if f.index not in rejected_idx]
+    used = [{**_frame_label(f), "camera": f.index in cam, "encoders": f.index in enc}
+            for f in ds.frames if f.index in cam or f.index in enc]
     return RunResult(
         dataset=str(Path(path)),
         name=ds.name or Path(path).name,
