@@ -52,6 +52,10 @@ ITER_TOL = 1.0e-9
 COST_RTOL = 1.0e-13
 MAX_ITER = 30
 
+#: Innovation gate: chi-square with 3 dof at 1 - 1e-4 (a true measurement is
+#: refused once in 10,000).
+NIS_GATE = 21.108
+
 #: Updates after the state first becomes observable during which every solve
 #: also starts from the projected linear solution.
 SETTLE_UPDATES = 6
@@ -127,6 +131,8 @@ class FilterStep:
     iterations : int
     observable : bool
         True once the information matrix is well conditioned (>= 3 non-collinear points).
+    gated : bool
+        The measurement was refused as an outlier (NIS above the gate) and not fused.
     """
 
     measurement: Measurement
@@ -136,6 +142,7 @@ class FilterStep:
     nis: float | None
     iterations: int
     observable: bool
+    gated: bool = False
 
     def to_json(self) -> dict:
         x = vec6_from_T(self.T_planned_actual)
@@ -150,6 +157,7 @@ class FilterStep:
             "nis": self.nis,
             "iterations": int(self.iterations),
             "observable": bool(self.observable),
+            "gated": bool(self.gated),
         }
 
 
@@ -210,13 +218,17 @@ class KalmanFusion:
     T0 : (4, 4) float
         Starting point of the first Gauss-Newton solve; default identity (the
         robot stands where planned). It carries no information.
+    gate : float, optional
+        NIS above which an update is refused as an outlier, once the state is
+        observable; default :data:`NIS_GATE`; ``np.inf`` fuses everything.
     """
 
     #: Relative eigenvalue floor of the 6x6 information for "observable".
     OBSERVABLE_RCOND = 1.0e-10
 
-    def __init__(self, T0: np.ndarray | None = None):
+    def __init__(self, T0: np.ndarray | None = None, gate: float | None = None):
         self.T = np.eye(4) if T0 is None else np.asarray(T0, dtype=float).copy()
+        self.gate = NIS_GATE if gate is None else (None if gate == np.inf else float(gate))
         self.A = np.zeros((12, 12))
         self.b = np.zeros(12)
         self.c = 0.0
@@ -320,6 +332,14 @@ class KalmanFusion:
             H = np.hstack([np.eye(3), -skew(R_hat @ pa + self.T[:3, 3])])
             Sinn = H @ self.covariance() @ H.T + S
             nis = float(innovation @ np.linalg.solve(Sinn, innovation))
+        settled = self._observable and len(self.steps) >= self._settled_after
+        if settled and nis is not None and self.gate is not None and nis > self.gate:
+            # an innovation this unlikely is an outlier (a reflection taken for the
+            # target, a bumped joint): keep it out of the state and say so
+            step = FilterStep(measurement=m, T_planned_actual=self.T.copy(), covariance=self.covariance(),
+                              innovation_mm=innovation, nis=nis, iterations=0, observable=True, gated=True)
+            self.steps.append(step)
+            return step
         self._pending.append(m)
         frozen = self._frozen
         it = 0
@@ -327,7 +347,6 @@ class KalmanFusion:
         # second pass uses the rotation that the first pass found. Until the
         # state is well determined, every solve also starts from the linear
         # solution (global convergence for any rotation, yaw near pi included).
-        settled = self._observable and len(self.steps) >= self._settled_after
         for _ in range(2):
             self.A, self.b, self.c, self.n_added = frozen[0].copy(), frozen[1].copy(), frozen[2], frozen[3]
             R_w = self.T[:3, :3]
@@ -366,7 +385,7 @@ class KalmanFusion:
         return FusionResult(T_planned_actual=self.T.copy(), covariance=self.covariance(), steps=list(self.steps))
 
 
-def kalman_fuse(measurements, *, T0: np.ndarray | None = None) -> FusionResult:
+def kalman_fuse(measurements, *, T0: np.ndarray | None = None, gate: float | None = None) -> FusionResult:
     """Fuse measurements in the order given.
 
     Parameters
@@ -375,6 +394,8 @@ def kalman_fuse(measurements, *, T0: np.ndarray | None = None) -> FusionResult:
         In arrival order.
     T0 : (4, 4) float, optional
         Where the first solve starts (default identity); carries no information.
+    gate : float, optional
+        NIS outlier gate (default :data:`NIS_GATE`; ``np.inf``: none).
 
     Returns
     -------
@@ -385,7 +406,7 @@ def kalman_fuse(measurements, *, T0: np.ndarray | None = None) -> FusionResult:
     ValueError
         Not observable at the end (fewer than 3 non-collinear points), or a NaN measurement.
     """
-    kf = KalmanFusion(T0=T0)
+    kf = KalmanFusion(T0=T0, gate=gate)
     for m in measurements:
         kf.update(m)
     return kf.result()

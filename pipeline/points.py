@@ -49,6 +49,7 @@ __all__ = [
     "camera_points",
     "encoder_points",
     "self_calibrate_area_law",
+    "self_calibrate_radius",
     "default_area_std",
     "FD_STEP_PX",
 ]
@@ -290,3 +291,43 @@ def self_calibrate_area_law(
     k = area * z**2 / z0**2
     A0 = float(np.mean(k))
     return A0, z0, float(np.sqrt(np.mean((k / A0 - 1.0) ** 2)))
+
+
+def self_calibrate_radius(
+    model: CameraModel, centroid_uv: np.ndarray, area_px2: np.ndarray, p_base_encoders: np.ndarray
+) -> tuple[float, float]:
+    """Fit the target's effective radius for the silhouette depth model from encoder points.
+
+    The exact sphere (and facing-disc) model puts the centre at a distance
+    proportional to the radius for a given image (centre and area), so an
+    area biased by the target's look (shading, blur, threshold) is a scale
+    error of the depth. With the encoder depths ``z_enc`` of frames seen by
+    both sensors, ``z_enc ~ s * z_cam`` in the least-squares sense, and the
+    effective radius is ``s * radius``.
+
+    Parameters
+    ----------
+    model : CameraModel
+    centroid_uv : (N, 2) float, px
+    area_px2 : (N,) float, px²
+    p_base_encoders : (N, 3) float, mm
+
+    Returns
+    -------
+    radius_mm : float
+        The effective radius.
+    rel_rms : float
+        RMS relative misfit of the depths after the fit.
+    """
+    from cameras.transforms import invert_T
+
+    uv = np.asarray(centroid_uv, float).reshape(-1, 2)
+    if len(uv) < 2:
+        raise ValueError("self-calibrating the target radius needs at least 2 frames seen by both sensors")
+    p_cam = _p_camera(model, uv, np.asarray(area_px2, float).reshape(-1), "silhouette")
+    z_enc = apply_T(invert_T(model.T_base_camera), np.asarray(p_base_encoders, float))[:, 2]
+    if np.any(z_enc <= 0):
+        raise ValueError("an encoder point lies behind the camera: check T_base_camera")
+    z_cam = p_cam[:, 2]
+    s = float(z_enc @ z_cam / (z_cam @ z_cam))
+    return s * model.radius, float(np.sqrt(np.mean((s * z_cam / z_enc - 1.0) ** 2)))

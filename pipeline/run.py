@@ -37,6 +37,7 @@ from pipeline.points import (
     default_area_std,
     encoder_points,
     self_calibrate_area_law,
+    self_calibrate_radius,
 )
 
 __all__ = ["RunError", "RunResult", "run_pipeline", "write_result", "SENSORS", "DEFAULT_PIXEL_STD", "DEFAULT_JOINT_STD"]
@@ -234,8 +235,11 @@ def run_pipeline(
     depth : {"silhouette", "area-law"}
         Depth model of the camera points.
     self_calibrate : bool
-        Fit the area-law constant from the planned session's frames that have
-        both an image and joints (reported in ``area_law``).
+        Calibrate the camera's depth scale from the planned session's frames
+        that have both an image and joints (reported in ``area_law``): the
+        area-law constant ``A0`` for ``depth="area-law"``, the target's
+        effective radius for ``depth="silhouette"``. The camera estimate then
+        leans on the encoders for its scale.
     reference : bool
         Also run the paper's Gauss-Newton on each sensor (``paper`` entries).
 
@@ -339,13 +343,22 @@ def run_pipeline(
         both = [f for f in ds.frames_of("planned") if f.index in blobs and f.index in enc]
         if len(both) < 2:
             raise RunError("--self-calibrate needs at least 2 planned frames with both a usable image and joints")
-        A0, z0, rel = self_calibrate_area_law(
-            model, np.array([blobs[f.index].area_px2 for f in both]), np.array([enc[f.index][0] for f in both])
-        )
         import dataclasses
 
-        model = dataclasses.replace(model, A0=A0, z0=z0)
-        area_law = {"A0": A0, "z0": z0, "source": f"self-calibrated from {len(both)} planned frames", "rel_rms": rel}
+        both_uv = np.array([blobs[f.index].centroid_uv for f in both])
+        both_A = np.array([blobs[f.index].area_px2 for f in both])
+        both_p = np.array([enc[f.index][0] for f in both])
+        if depth == "area-law":
+            A0, z0, rel = self_calibrate_area_law(model, both_A, both_p)
+            model = dataclasses.replace(model, A0=A0, z0=z0)
+            area_law = {"A0": A0, "z0": z0, "source": f"self-calibrated from {len(both)} planned frames",
+                        "rel_rms": rel}
+        else:
+            radius, rel = self_calibrate_radius(model, both_uv, both_A, both_p)
+            area_law["target_radius_mm"] = radius
+            area_law["nominal_radius_mm"] = model.radius
+            area_law["radius_source"] = f"self-calibrated from {len(both)} planned frames (rel. rms {rel:.2g})"
+            model = dataclasses.replace(model, radius=radius)
     cam: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     if blobs:
         idx = sorted(blobs)
@@ -429,7 +442,8 @@ def run_pipeline(
             parts = [pairs_of(cam), pairs_of(enc)]
             pp = np.vstack([p[1] for p in parts]); pa = np.vstack([p[2] for p in parts])  # noqa: E702
             cp = np.vstack([p[3] for p in parts]); ca = np.vstack([p[4] for p in parts])  # noqa: E702
-            batch = estimate_weighted(pp, pa, cp, ca, T0=fres.T_planned_actual)
+            # the same objective as the filter: plain weighted least squares, no robust loss
+            batch = estimate_weighted(pp, pa, cp, ca, T0=fres.T_planned_actual, loss="linear", outlier_threshold=None)
             entry["batch"] = _estimate_json(batch, [p for part in parts for p in part[0]], "batch weighted, both sensors")
             d = log_se3(fres.T_planned_actual @ invert_T(batch.T_planned_actual))
             entry["batch_difference_sigma"] = (np.abs(d) / np.sqrt(np.diag(fres.covariance))).tolist()

@@ -142,3 +142,23 @@ def test_left_jacobian_finite_difference():
             dw[k] = h
             num = log_so3(exp_so3(w + dw) @ exp_so3(w).T) / h
             assert np.allclose(num, Jl[:, k], atol=FD_TOL * 10), (w, k)
+
+
+def test_gross_outlier_is_gated():
+    rng = np.random.default_rng(4)
+    T = DEFAULT_T_PLANNED_ACTUAL
+    ms = _measurements(T, rng)
+    clean = kalman_fuse(ms)
+    bad = list(ms)
+    k = len(bad) - 5
+    m = bad[k]
+    bad[k] = Measurement(m.p_planned + [15.0, 0, 0], m.p_actual, m.cov_planned, m.cov_actual, m.sensor, m.point)
+    res = kalman_fuse(bad)
+    assert res.steps[k].gated and sum(s.gated for s in res.steps) == 1
+    d = log_se3(res.T_planned_actual @ invert_T(clean.T_planned_actual))
+    assert np.all(np.abs(d) / np.sqrt(np.diag(res.covariance)) < 1.0)
+    # without the gate it pulls the estimate away
+    ungated = kalman_fuse(bad, gate=np.inf)
+    assert not any(s.gated for s in ungated.steps)
+    d2 = log_se3(ungated.T_planned_actual @ invert_T(clean.T_planned_actual))
+    assert np.abs(d2[:3]).max() > np.abs(d[:3]).max()

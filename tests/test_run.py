@@ -424,3 +424,32 @@ def test_write_result_is_atomic(ds, tmp_path, monkeypatch):
         write_result(r, out)
     assert path.read_bytes() == first  # the old result is intact
     assert sorted(os.listdir(out)) == ["result.json"]  # and no temporary file is left
+
+
+# --------------------------------------------------------------------------- self-calibration and fusion
+
+
+@pytest.mark.parametrize("depth", ["silhouette", "area-law"])
+def test_self_calibration_fixes_a_wrong_depth_scale(ds, truth, depth):
+    """A manifest whose radius / area law is 5 % off biases the camera; --self-calibrate removes it."""
+    m = _manifest(ds)
+    m["target"]["radius"] *= 1.05
+    m["target"]["area_law"]["A0"] *= 1.05**2
+    _save_manifest(ds, m)
+    off = run_pipeline(ds, sensors=("camera",), depth=depth)
+    cal = run_pipeline(ds, sensors=("camera",), depth=depth, self_calibrate=True)
+    e_off, _ = _errors(off.sensors["camera"]["T_planned_actual"], truth)
+    e_cal, _ = _errors(cal.sensors["camera"]["T_planned_actual"], truth)
+    assert "self-calibrated" in json.dumps(cal.area_law)
+    assert e_cal < e_off
+    if depth == "silhouette":
+        assert abs(cal.area_law["target_radius_mm"] / m["target"]["radius"] - 1 / 1.05) < 0.02
+
+
+def test_fused_beats_each_sensor_on_the_demo(ds, truth):
+    r = run_pipeline(ds)
+    err = {k: _errors(v["T_planned_actual"], truth) for k, v in r.sensors.items()}
+    assert err["fused"][0] < min(err["camera"][0], err["encoders"][0]), err
+    assert err["fused"][1] < min(err["camera"][1], err["encoders"][1]), err
+    # and agrees with the batch weighted estimate on all the data
+    assert max(r.sensors["fused"]["batch_difference_sigma"]) < 0.1
