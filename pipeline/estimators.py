@@ -49,7 +49,6 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.stats import chi2
 
 from cameras.transforms import (
     R_to_euler_zyx,
@@ -107,12 +106,12 @@ JACOBIAN_RCOND = 1e-8
 #: Mahalanobis distance above which a pair is flagged as an outlier by
 #: :func:`estimate_weighted`: ``sqrt(chi2.ppf(0.999, 3))`` ~= 4.03, so an
 #: inlier pair with correct covariances is rejected with probability 1e-3.
-OUTLIER_THRESHOLD = float(np.sqrt(chi2.ppf(0.999, 3)))
+OUTLIER_THRESHOLD = 4.0331422236561565  # sqrt(scipy.stats.chi2.ppf(0.999, 3)); a literal keeps scipy.stats out of start-up
 
 #: Default robust-loss scale of :func:`estimate_weighted`, in whitened
 #: (Mahalanobis) units: ``sqrt(chi2.ppf(0.95, 3))`` ~= 2.80, so 95 % of the
 #: inliers sit in the quadratic part of the loss and keep full weight.
-DEFAULT_F_SCALE = float(np.sqrt(chi2.ppf(0.95, 3)))
+DEFAULT_F_SCALE = 2.7954834829151074  # sqrt(scipy.stats.chi2.ppf(0.95, 3))
 
 #: "Practical" convergence of the paper's Gauss-Newton: the first iteration
 #: whose step is below this in translation (mm) ...

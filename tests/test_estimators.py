@@ -581,3 +581,10 @@ def test_dispatcher():
         estimate(pp, pa, method="weighted")
     with pytest.raises(ValueError, match="method must be"):
         estimate(pp, pa, method="ransac")
+
+
+def test_threshold_literals_are_the_chi_square_quantiles():
+    from pipeline.estimators import DEFAULT_F_SCALE, OUTLIER_THRESHOLD
+
+    assert np.isclose(OUTLIER_THRESHOLD, np.sqrt(chi2.ppf(0.999, 3)), rtol=1e-12)
+    assert np.isclose(DEFAULT_F_SCALE, np.sqrt(chi2.ppf(0.95, 3)), rtol=1e-12)
