@@ -234,21 +234,27 @@ def encoder_points(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> tuple
 
     Parameters
     ----------
-    robot : pipeline.kinematics.DHRobot
-    Q : (N, n) float, rad
-    joint_std : float or (n,) float, rad
+    robot : pipeline.kinematics.DHRobot or pipeline.urdf.URDFRobot
+        A URDF robot (or any object with ``fk_points(Q)`` and
+        ``position_jacobian_batch(Q)`` methods) takes its joints in chain order.
+    Q : (N, n) float, rad (mm for a URDF robot's prismatic joints)
+    joint_std : float or (n,) float, rad (mm for prismatic joints)
 
     Returns
     -------
     p_base : (N, 3) float, mm
     cov_base : (N, 3, 3) float, mm²
     """
-    from pipeline.kinematics import fk_points, position_jacobian_batch
+    from pipeline.kinematics import DHRobot, fk_points, position_jacobian_batch
 
     Q = np.atleast_2d(np.asarray(Q, dtype=float))
     s = np.broadcast_to(np.asarray(joint_std, dtype=float), (Q.shape[1],))
-    p = fk_points(robot, Q)
-    J = position_jacobian_batch(robot, Q)
+    if isinstance(robot, DHRobot):
+        p = fk_points(robot, Q)
+        J = position_jacobian_batch(robot, Q)
+    else:  # a URDF robot: the same quantities as methods
+        p = robot.fk_points(Q)
+        J = robot.position_jacobian_batch(Q)
     cov = (J * (s**2)[None, None, :]) @ np.transpose(J, (0, 2, 1))
     return p, cov
 

@@ -319,11 +319,12 @@ def run_pipeline(
     enc: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     robot = None
     if want_encoders:
-        if ds.robot.dh is None:
-            raise RunError(
-                "the robot is given by URDF only; basecal's kinematics read DH tables: add robot.dh to the manifest"
-            )
-        robot = DHRobot.from_manifest(ds.robot.raw)
+        if ds.robot.dh is None:  # URDF only (DH rows win when both are given)
+            from pipeline.urdf import URDFRobot
+
+            robot = URDFRobot.from_dataset(ds)  # DatasetError naming the URDF file and field
+        else:
+            robot = DHRobot.from_manifest(ds.robot.raw)
         with_joints = [f for f in ds.frames if f.joints is not None]
         if with_joints:
             Q = np.array([f.joints for f in with_joints])
