@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from cameras.transforms import check_rigid
+from pipeline.kinematics import _frozen_array
 
 __all__ = [
     "URDFError",
@@ -97,12 +98,6 @@ class URDFError(ValueError):
         super().__init__(f"URDF file {self.file!r}: {reason}")
 
 
-def _frozen(x) -> np.ndarray:
-    a = np.array(x, dtype=float, copy=True)
-    a.setflags(write=False)
-    return a
-
-
 @dataclass(frozen=True, eq=False)
 class URDFJoint:
     """One actuated joint of the chain, with the fixed transform before it.
@@ -133,9 +128,9 @@ class URDFJoint:
     limits: np.ndarray
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "T_prev_joint", _frozen(self.T_prev_joint))
-        object.__setattr__(self, "axis", _frozen(self.axis))
-        object.__setattr__(self, "limits", _frozen(self.limits))
+        object.__setattr__(self, "T_prev_joint", _frozen_array(self.T_prev_joint))
+        object.__setattr__(self, "axis", _frozen_array(self.axis))
+        object.__setattr__(self, "limits", _frozen_array(self.limits))
 
     @property
     def revolute(self) -> bool:
@@ -188,9 +183,9 @@ class URDFRobot:
             raise URDFError(self.path, f"no actuated joint between root link {self.root!r} and tip {self.tip!r}",
                             "robot.tip")
         object.__setattr__(self, "links", tuple(self.links))
-        object.__setattr__(self, "T_tip_after", _frozen(check_rigid(self.T_tip_after, "T_tip_after")))
-        object.__setattr__(self, "T_base_link0", _frozen(check_rigid(self.T_base_link0, "T_base_link0")))
-        object.__setattr__(self, "T_flange_tool", _frozen(check_rigid(self.T_flange_tool, "T_flange_tool")))
+        object.__setattr__(self, "T_tip_after", _frozen_array(check_rigid(self.T_tip_after, "T_tip_after")))
+        object.__setattr__(self, "T_base_link0", _frozen_array(check_rigid(self.T_base_link0, "T_base_link0")))
+        object.__setattr__(self, "T_flange_tool", _frozen_array(check_rigid(self.T_flange_tool, "T_flange_tool")))
         # precomputed stacks for the batched kinematics
         object.__setattr__(self, "_pre", np.stack([j.T_prev_joint for j in self.joints]))
         object.__setattr__(self, "_axes", np.stack([j.axis for j in self.joints]))
