@@ -159,6 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fit the area-law constant from the planned frames' encoder points")
     r.set_defaults(func=_cmd_run)
 
+    from pipeline.replan_cli import add_replan_parser
+
+    add_replan_parser(sub)
+
     d = sub.add_parser("demo", help="the embedded default dataset through the pipeline")
     d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     d.set_defaults(func=_cmd_demo)

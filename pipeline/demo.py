@@ -79,4 +79,12 @@ def run_demo(dataset: Path, out: Path) -> int:
         print(accuracy_table(result, T_true))
     print()
     print(f"result written to {path}")
+    # the main job ends with the replanned circle and its tracking error
+    from pipeline.replan_cli import format_replan_summary, replan, write_outputs
+
+    outcome = replan(path, dataset=dataset)
+    write_outputs(outcome, Path(out) / "replan")
+    print()
+    print(format_replan_summary(outcome))
+    print(f"replanned trajectory, tracking and plots written to {Path(out) / 'replan'}")
     return 0
