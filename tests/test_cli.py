@@ -292,8 +292,13 @@ def test_demo(tmp_path):
     assert "fused" in p.stdout and "truth:" in p.stdout and "translation error mm" in p.stdout
     rows = [ln for ln in p.stdout.splitlines() if ln.startswith("fused")]
     assert len(rows) >= 2  # the summary row and the accuracy row
-    assert sorted(os.listdir(out)) == ["result.json"]
+    assert sorted(os.listdir(out)) == ["replan", "result.json"]
     assert json.loads((out / "result.json").read_text())["source"] == "fused"
+    # the main job ends with the replanned circle and its tracking error
+    assert "replan (velocity-space) of circle" in p.stdout and "steady state" in p.stdout
+    summary = json.loads((out / "replan" / "summary.json").read_text())
+    assert summary["metrics"]["steady_state_error_mm"] < 0.3
+    assert {"path_world.png", "vc_error.png", "tracking.csv", "replanned_trajectory.csv"} <= set(os.listdir(out / "replan"))
 
 
 @pytest.mark.parametrize(
