@@ -29,13 +29,18 @@ install-test: $(TSTAMP)
 demo: $(STAMP)
 	$(VENV)/bin/basecal demo
 
+# the report's screenshot test needs Debian's headless Chromium: installed here
+# (it skips without it outside CI, and fails without it in CI)
 test: $(TSTAMP)
+	bash .ci/install-chromium.sh || echo "warning: could not install chromium; the report screenshot test will skip (or fail in CI)"
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_generate.py
 	$(PY) benchmarks/bench_run.py
 	$(PY) benchmarks/accuracy.py
+	$(PY) benchmarks/bench_blobs.py
+	$(PY) benchmarks/bench_report.py
 
 clean:
 	rm -rf $(VENV) *.egg-info

@@ -160,8 +160,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     from pipeline.replan_cli import add_replan_parser
+    from pipeline.report_cli import add_report_parser
 
     add_replan_parser(sub)
+    add_report_parser(sub)
 
     d = sub.add_parser("demo", help="the embedded default dataset through the pipeline")
     d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")

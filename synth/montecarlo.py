@@ -1,0 +1,1845 @@
+"""Monte-Carlo accuracy sweeps of the base-displacement estimators.
+
+A sweep varies one figure of a *rig* (camera, robot, grid, displacement and
+noise) over levels and, at every level, runs many trials of the whole
+measurement chain, each estimator on the same draws. Two levels of realism:
+
+``measurement``
+    Noise is drawn directly on what the sensors report, from the rig's exact
+    geometry: each blob's centroid ``(u, v)`` (``N(0, pixel_std)`` px) and
+    area (``N(0, area_std_rel * A)`` px², the depth-from-area noise) around the
+    exact silhouette of :mod:`cameras.silhouette`, and each encoder reading
+    (``N(0, joint_std)`` rad) around the true joints. Points and covariances
+    follow as in :mod:`pipeline.points`; everything is vectorised over the
+    trials (10,000 trials, all six estimators: about 4 s on one core here).
+``image``
+    Every trial renders both sessions' images with :func:`synth.generate.generate`
+    (pyrender) and runs the real extraction of :mod:`pipeline.run`'s stages
+    (:func:`pipeline.blobs.extract_blob`, :func:`pipeline.points.camera_points`
+    with the blob's own area noise, :func:`pipeline.points.encoder_points`), then
+    the library estimators. About 2.2 s a trial here (36 frames), so a few
+    hundred trials a level; the difference from the measurement level is what
+    the images and the extraction add.
+
+The six estimators (:data:`ESTIMATORS`), as ``basecal run`` reports them:
+
+``camera``, ``encoders``
+    :func:`pipeline.estimators.estimate_weighted` (robust ML, library
+    defaults) on one sensor's pairs.
+``fused``
+    :func:`pipeline.fusion.kalman_fuse` over both sensors' pairs, in the
+    arrival order of ``basecal run``. At the measurement level in its
+    batch-equivalent form (the filter's final estimate minimises the same
+    Mahalanobis cost; see :mod:`pipeline.fusion`): weighted least squares over
+    SE(3) on all pairs, every weight at the final rotation. The filter folds
+    its first measurements with weights at an intermediate rotation; the two
+    agree to ~0.002 sigma on the median draw, but on about one draw in 300
+    (default rig, 0.1 px) by 0.3-0.7 sigma (tested: median < 0.02, all < 1).
+``weighted``
+    The Gaussian maximum-likelihood estimate from both sensors:
+    :func:`pipeline.estimators.estimate_weighted` (``loss="linear"``, no outlier
+    rejection: the noise is Gaussian by construction) on one pair a grid
+    point, each the information-weighted mean of the two sensors' points
+    (what both sensors say about the same point; the Kalman filter instead
+    takes the two sensors' pairs as independent measurements).
+``paper``
+    :func:`pipeline.estimators.estimate_paper_gauss_newton` (eqs 4-6), unweighted,
+    on the baseline sensor's pairs (the camera by default).
+``closed_form``
+    Unweighted Kabsch (:func:`pipeline.estimators.estimate_closed_form`; scipy's
+    ``Rotation.align_vectors`` is the peer implementation, tested equal) on the
+    baseline sensor's pairs.
+
+At the measurement level the library estimators are replaced by vectorised
+equivalents (:func:`kabsch_batch`, :func:`paper_gauss_newton_batch`,
+:func:`weighted_ml_batch`) that give the same answers (tested on draws: to
+1e-10 for the closed form and the paper's method; within 0.1 sigma, mostly
+1e-6, for the robust weighted one, whose library Levenberg-Marquardt stops a
+little short of the IRLS fixed point that the batch solves to);
+``backend="library"`` runs the library ones trial by trial instead.
+
+Each estimator is scored against the Cramér-Rao bound (:mod:`pipeline.crlb`)
+of the data it uses: camera, encoders, or both (fused).
+
+Reproducibility and scale-out
+-----------------------------
+Level ``l`` of sweep ``s`` is split into chunks of ``chunk_size`` trials; chunk
+``c`` draws from ``np.random.SeedSequence(seed).spawn(...)[s].spawn(...)[l].spawn(...)[c]``.
+A chunk is a pure function of ``(rig, level, trials, seed sequence)``, so the
+results depend on ``seed`` and ``chunk_size`` only: not on the scheduler
+(in-process, a ``dask.distributed`` ``LocalCluster`` with ``scheduler='local'``,
+or a cluster at ``'tcp://HOST:PORT'``), the number of workers or the order
+chunks finish in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from cameras.transforms import apply_T, exp_se3, invert_T, log_se3, make_T, skew
+from pipeline import crlb
+from synth import scene
+
+__all__ = [
+    "ESTIMATORS",
+    "ESTIMATOR_INFO",
+    "SENSOR_BOUNDS",
+    "SWEEP_PARAMS",
+    "PRESETS",
+    "LEVELS",
+    "DEFAULT_CHUNK_SIZE",
+    "Rig",
+    "Sweep",
+    "SweepResults",
+    "preset_rig",
+    "rig_from_dataset",
+    "rig_at",
+    "parse_sweep",
+    "parse_points",
+    "true_blobs",
+    "rig_bounds",
+    "MeasurementDraws",
+    "draw_measurements",
+    "camera_points_batch",
+    "encoder_points_batch",
+    "kabsch_batch",
+    "closed_form_batch",
+    "paper_gauss_newton_batch",
+    "weighted_ml_batch",
+    "estimate_all_batch",
+    "estimate_all_library",
+    "ChunkTask",
+    "simulate_chunk",
+    "summarise_level",
+    "run_sweeps",
+]
+
+#: The estimators compared, in report order.
+ESTIMATORS = ("camera", "encoders", "fused", "weighted", "paper", "closed_form")
+
+#: Label, data used (``camera``, ``encoders``, ``both`` or ``baseline``) of every estimator.
+ESTIMATOR_INFO = {
+    "camera": {"label": "camera only (weighted ML)", "data": "camera"},
+    "encoders": {"label": "encoders only (weighted ML)", "data": "encoders"},
+    "fused": {"label": "fused (Kalman)", "data": "both"},
+    "weighted": {"label": "weighted ML, both sensors fused per point", "data": "per_point"},
+    "paper": {"label": "paper's Gauss-Newton (eqs 4-6)", "data": "baseline"},
+    "closed_form": {"label": "closed form, unweighted (Kabsch)", "data": "baseline"},
+}
+
+#: The bound each data source is scored against.
+SENSOR_BOUNDS = {"camera": "camera", "encoders": "encoders", "both": "fused", "per_point": "fused"}
+
+#: Sweepable figures: unit, value type, what it is.
+SWEEP_PARAMS = {
+    "pixel_std": ("px", float, "centroid noise (one-sigma of u and v)"),
+    "joint_std": ("rad", float, "encoder noise (one-sigma of every joint)"),
+    "area_std_rel": ("", float, "area noise (one-sigma as a fraction of the area)"),
+    "n_points": ("", int, "number of grid points"),
+    "displacement": ("x", float, "displacement size (scale of the preset's translation and rotation)"),
+    "image_noise_std": ("", float, "sensor noise (fraction of full scale; image level only)"),
+}
+_ALIASES = {
+    "pixel": "pixel_std", "pixel_noise": "pixel_std", "joint": "joint_std", "joint_noise": "joint_std",
+    "area_std": "area_std_rel", "area_noise": "area_std_rel", "area": "area_std_rel",
+    "points": "n_points", "grid_points": "n_points", "displacement_scale": "displacement",
+    "image_noise": "image_noise_std",
+}
+
+LEVELS = ("measurement", "image")
+
+#: Trials a chunk (the unit of work and of seeding).
+DEFAULT_CHUNK_SIZE = 1000
+#: Trials a chunk at the image level.
+DEFAULT_IMAGE_CHUNK_SIZE = 4
+
+#: Iterations of the vectorised estimators (fixed, so that every trial's
+#: arithmetic is independent of the others in its chunk).
+WEIGHTED_ITERATIONS = 3
+RESOLVE_ITERATIONS = 3
+FUSED_ITERATIONS = 3
+PAPER_ITERATIONS = 30
+#: Trials go on iterating (robust loss: IRLS converges linearly) while their step exceeds
+#: this (mm and rad together, as the library's ``tol``), up to ``GN_MAX_ITER`` steps.
+GN_TOL = 1e-9
+GN_MAX_ITER = 30
+#: IRLS steps (robust far from the solution) before Newton's Huber curvature is used.
+NEWTON_AFTER = 2
+
+
+# =========================================================================== rigs
+@dataclass(frozen=True, eq=False)
+class Rig:
+    """Everything a trial needs: geometry and noise figures.
+
+    Attributes
+    ----------
+    name : str
+    K : (3, 3) float, px
+        Ideal pinhole (a recorded camera's distortion is not simulated).
+    T_base_camera : (4, 4) float
+    image_size : (int, int)
+        ``(width, height)``, px.
+    shape : {"sphere", "disc"}
+    radius : float, mm
+    A0, z0 : float
+        Area-law constant (px² at mm) for :class:`pipeline.points.CameraModel`.
+    robot : pipeline.kinematics.DHRobot
+    grid : (N, 3) float, mm, planned frame
+        True target positions.
+    R_planned_tool : (N, 3, 3) float
+        Tool orientation at every grid point, planned frame.
+    T_planned_actual : (4, 4) float
+        True displacement.
+    T_nominal : (4, 4) float
+        The displacement that ``displacement`` scales.
+    q_planned, q_actual : (N, n) float, rad
+        True joints reaching the grid from each base.
+    pixel_std : float, px
+    joint_std : float, rad
+    area_std_rel : float
+        One-sigma of the area over the area.
+    image_noise_std : float
+        Image level only: sensor noise, fraction of full scale.
+    source : str
+        ``"preset:NAME"`` or ``"dataset:PATH"``.
+    full_grid, full_R_planned_tool, full_q_planned : arrays or None
+        A recorded rig's points, of which ``n_points`` keeps the first ones.
+    """
+
+    name: str
+    K: np.ndarray
+    T_base_camera: np.ndarray
+    image_size: tuple
+    shape: str
+    radius: float
+    A0: float
+    z0: float
+    robot: Any
+    grid: np.ndarray
+    R_planned_tool: np.ndarray
+    T_planned_actual: np.ndarray
+    T_nominal: np.ndarray
+    q_planned: np.ndarray
+    q_actual: np.ndarray
+    pixel_std: float = 0.3
+    joint_std: float = 2.0e-4
+    area_std_rel: float = 0.005
+    image_noise_std: float = 0.01
+    source: str = "preset:default"
+    full_grid: np.ndarray | None = None
+    full_R_planned_tool: np.ndarray | None = None
+    full_q_planned: np.ndarray | None = None
+
+    @property
+    def n_points(self) -> int:
+        return len(self.grid)
+
+    def camera_model(self):
+        """The :class:`pipeline.points.CameraModel` of this rig (no distortion)."""
+        from pipeline.points import CameraModel
+
+        return CameraModel(K=self.K, dist=None, T_base_camera=self.T_base_camera, shape=self.shape,
+                           radius=float(self.radius), A0=float(self.A0), z0=float(self.z0))
+
+    def to_json(self) -> dict:
+        """A description for the report (plain lists and numbers)."""
+        from cameras.transforms import vec6_from_T
+
+        x = vec6_from_T(self.T_planned_actual)
+        return {
+            "name": self.name,
+            "source": self.source,
+            "camera": {"K": self.K.tolist(), "T_base_camera": self.T_base_camera.tolist(),
+                       "image_size": list(self.image_size)},
+            "target": {"shape": self.shape, "radius_mm": float(self.radius)},
+            "robot": self.robot.name,
+            "n_points": self.n_points,
+            "grid_mm": self.grid.tolist(),
+            "T_planned_actual": self.T_planned_actual.tolist(),
+            "displacement": {"translation_mm": x[:3].tolist(), "euler_zyx_rad": x[3:].tolist(),
+                             "angle_rad": float(np.linalg.norm(log_se3(self.T_planned_actual)[3:]))},
+            "noise": {"pixel_std_px": float(self.pixel_std), "joint_std_rad": float(self.joint_std),
+                      "area_std_rel": float(self.area_std_rel), "image_noise_std": float(self.image_noise_std)},
+        }
+
+
+def _solve_joints(robot, grid, R_tool, T_base_planned, seeds=None) -> np.ndarray:
+    """Joints reaching ``T_base_planned @ (R_tool_i, grid_i)`` for every point, path-seeded."""
+    from pipeline.kinematics import IKError, ik
+
+    qs = []
+    q_prev = None
+    for i, p in enumerate(grid):
+        q0 = seeds[i] if seeds is not None else q_prev
+        T_target = T_base_planned @ make_T(R_tool[i], p)
+        try:
+            res = ik(robot, T_target, q0=q0)
+        except IKError as exc:
+            raise ValueError(f"grid point {i} {np.round(p, 3).tolist()} is not reachable: {exc}") from None
+        qs.append(res.q)
+        q_prev = res.q
+    return np.array(qs)
+
+
+def _preset_base(name: str) -> dict:
+    from cameras.silhouette import area_law_constant
+
+    base = dict(
+        K=scene.DEFAULT_K.copy(), T_base_camera=scene.DEFAULT_T_BASE_CAMERA.copy(),
+        image_size=tuple(scene.DEFAULT_IMAGE_SIZE), shape="sphere", radius=scene.DEFAULT_TARGET_RADIUS,
+        n_points=18, pixel_std=0.3, joint_std=2.0e-4, area_std_rel=0.005, image_noise_std=0.01,
+    )
+    base.update(PRESETS[name])
+    base["A0"] = area_law_constant(base["K"], base["shape"], base["radius"], 750.0)
+    base["z0"] = 750.0
+    return base
+
+
+#: Named rigs: overrides of the demo rig (``synth.scene`` defaults, the
+#: generator's noise figures; the area's one-sigma is
+#: :data:`pipeline.points.AREA_STD_REL_FLOOR` of the area).
+PRESETS: dict[str, dict] = {
+    "default": {},
+    "disc": {"shape": "disc"},
+    "noisy-encoders": {"joint_std": 1.0e-3},
+}
+
+
+def preset_rig(name: str = "default") -> Rig:
+    """A named rig (:data:`PRESETS`) with its true joints solved by inverse kinematics.
+
+    Raises
+    ------
+    ValueError
+        Unknown name.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    from pipeline.kinematics import zebra_zero_like
+
+    b = _preset_base(name)
+    robot = zebra_zero_like()
+    grid = scene.default_grid(b["n_points"])
+    R_tool = np.broadcast_to(scene.DEFAULT_R_PLANNED_TOOL, (len(grid), 3, 3)).copy()
+    T = scene.DEFAULT_T_PLANNED_ACTUAL.copy()
+    qp = _solve_joints(robot, grid, R_tool, np.eye(4))
+    qa = _solve_joints(robot, grid, R_tool, invert_T(T))
+    return Rig(
+        name=name, K=b["K"], T_base_camera=b["T_base_camera"], image_size=b["image_size"], shape=b["shape"],
+        radius=float(b["radius"]), A0=float(b["A0"]), z0=float(b["z0"]), robot=robot, grid=grid,
+        R_planned_tool=R_tool, T_planned_actual=T, T_nominal=T.copy(), q_planned=qp, q_actual=qa,
+        pixel_std=float(b["pixel_std"]), joint_std=float(b["joint_std"]), area_std_rel=float(b["area_std_rel"]),
+        image_noise_std=float(b["image_noise_std"]), source=f"preset:{name}",
+    )
+
+
+def rig_from_dataset(path: str | os.PathLike, *, area_std_rel: float | None = None) -> Rig:
+    """The rig of a recorded dataset folder, for studying one's own set-up.
+
+    Camera (``K``, ``T_base_camera``, image size; distortion is not
+    simulated), target, robot (``robot.dh``) and noise figures come from the
+    manifest (``noise.pixel_std`` / ``noise.joint_std``, or the defaults of
+    :mod:`pipeline.run`). The grid is the manifest's ``grid``, else the
+    forward kinematics of the planned session's joints; the tool orientation
+    at every point is that of the planned joints. The displacement is
+    *estimated* from the recording: the weighted estimate from the encoder
+    pairs, or, without joints, ``basecal run``'s best estimate.
+
+    Parameters
+    ----------
+    path : path-like
+        The dataset folder.
+    area_std_rel : float, optional
+        Area noise; default :data:`pipeline.points.AREA_STD_REL_FLOOR`.
+
+    Returns
+    -------
+    Rig
+
+    Raises
+    ------
+    pipeline.dataset.DatasetError, ValueError
+        Not a dataset, no DH robot, fewer than 3 points, unreachable points.
+    """
+    import warnings
+
+    from pipeline.dataset import DatasetWarning, load_dataset
+    from pipeline.estimators import estimate_weighted
+    from pipeline.kinematics import DHRobot, fk_batch
+    from pipeline.points import AREA_STD_REL_FLOOR, CameraModel, encoder_points
+    from pipeline.run import DEFAULT_JOINT_STD, DEFAULT_PIXEL_STD
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        ds = load_dataset(path, on_bad_frame="drop")
+    if ds.robot.dh is None:
+        raise ValueError("the dataset's robot has no DH table (robot.dh); the simulation needs one")
+    robot = DHRobot.from_manifest(ds.robot.raw)
+    model = CameraModel.from_dataset(ds)
+    noise = ds.noise or {}
+    pixel_std = float(noise.get("pixel_std") if noise.get("pixel_std") is not None else DEFAULT_PIXEL_STD)
+    js = noise.get("joint_std")
+    joint_std = float(np.max(np.asarray(js, float))) if js is not None else DEFAULT_JOINT_STD
+
+    by_point: dict[int, dict] = {}
+    for f in ds.frames:
+        by_point.setdefault(int(f.point), {})[f.session] = f
+    points = sorted(by_point)
+    q_rec = {s: {p: by_point[p][s].joints for p in points if s in by_point[p] and by_point[p][s].joints is not None}
+             for s in ("planned", "actual")}
+    if ds.grid is not None:
+        grid_all = np.asarray(ds.grid, float)
+        idx = [p for p in points if p < len(grid_all)]
+    else:
+        idx = sorted(q_rec["planned"])
+        if not idx:
+            raise ValueError("the dataset has neither a grid nor planned joints to place the points")
+        grid_all = None
+    if len(idx) < 3:
+        raise ValueError(f"the dataset has {len(idx)} usable grid point(s); need at least 3")
+    R_tool, grid, seeds_p = [], [], []
+    for p in idx:
+        q = q_rec["planned"].get(p)
+        if q is not None:
+            T = fk_batch(robot, np.asarray(q, float)[None])[0]
+            R_tool.append(T[:3, :3])
+            grid.append(grid_all[p] if grid_all is not None else T[:3, 3])
+            seeds_p.append(np.asarray(q, float))
+        else:
+            R_tool.append(scene.DEFAULT_R_PLANNED_TOOL)
+            grid.append(grid_all[p])
+            seeds_p.append(None)
+    grid = np.array(grid, float)
+    R_tool = np.array(R_tool, float)
+
+    # the displacement: from the encoder pairs, else the pipeline's estimate
+    both = [p for p in idx if p in q_rec["planned"] and p in q_rec["actual"]]
+    if len(both) >= 3:
+        pp, cp = encoder_points(robot, np.array([q_rec["planned"][p] for p in both], float), max(joint_std, 1e-7))
+        pa, ca = encoder_points(robot, np.array([q_rec["actual"][p] for p in both], float), max(joint_std, 1e-7))
+        T = estimate_weighted(pp, pa, cp, ca).T_planned_actual
+        how = f"estimated from {len(both)} encoder pairs"
+    else:
+        from pipeline.run import run_pipeline
+
+        T = np.asarray(run_pipeline(path).best()["T_planned_actual"], float)
+        how = "basecal run's estimate"
+
+    def seeded(seeds):
+        return None if any(s is None for s in seeds) else np.array(seeds, float)
+
+    qp = _solve_joints(robot, grid, R_tool, np.eye(4), seeded(seeds_p))
+    qa = _solve_joints(robot, grid, R_tool, invert_T(T), seeded([q_rec["actual"].get(p) for p in idx]))
+    name = ds.name or Path(path).name
+    return Rig(
+        name=name, K=np.asarray(model.K, float), T_base_camera=np.asarray(model.T_base_camera, float),
+        image_size=tuple(int(v) for v in ds.camera.image_size), shape=model.shape, radius=float(model.radius),
+        A0=float(model.A0), z0=float(model.z0), robot=robot, grid=grid, R_planned_tool=R_tool,
+        T_planned_actual=T, T_nominal=T.copy(), q_planned=qp, q_actual=qa, pixel_std=pixel_std,
+        joint_std=joint_std, area_std_rel=float(AREA_STD_REL_FLOOR if area_std_rel is None else area_std_rel),
+        image_noise_std=0.01, source=f"dataset:{Path(path)} (displacement {how})",
+        full_grid=grid, full_R_planned_tool=R_tool, full_q_planned=qp,
+    )
+
+
+def rig_at(rig: Rig, param: str, value) -> Rig:
+    """The rig with one figure changed (a sweep level).
+
+    Parameters
+    ----------
+    rig : Rig
+    param : str
+        A key of :data:`SWEEP_PARAMS` (or an alias).
+    value : float or int
+        ``n_points``: a preset takes ``synth.scene.default_grid(n)``, a
+        recorded rig its first ``n`` points. ``displacement``: the nominal
+        displacement's translation and rotation vector scaled by ``value``.
+
+    Returns
+    -------
+    Rig
+        Joints re-solved where the grid or the displacement changed.
+    """
+    param = _canonical(param)
+    if param in ("pixel_std", "joint_std", "area_std_rel", "image_noise_std"):
+        v = float(value)
+        if not v > 0 and param != "image_noise_std":
+            raise ValueError(f"{param} must be > 0, got {value}")
+        return dataclasses.replace(rig, **{param: v})
+    if param == "n_points":
+        n = int(value)
+        if n < 3:
+            raise ValueError(f"n_points must be >= 3, got {n}")
+        if rig.full_grid is not None:
+            if n > len(rig.full_grid):
+                raise ValueError(f"the recorded rig has {len(rig.full_grid)} points; cannot simulate {n}")
+            grid, R_tool, seeds = rig.full_grid[:n], rig.full_R_planned_tool[:n], rig.full_q_planned[:n]
+            qp = seeds
+        else:
+            grid = scene.default_grid(n)
+            R_tool = np.broadcast_to(scene.DEFAULT_R_PLANNED_TOOL, (n, 3, 3)).copy()
+            qp = _solve_joints(rig.robot, grid, R_tool, np.eye(4))
+        qa = _solve_joints(rig.robot, grid, R_tool, invert_T(rig.T_planned_actual))
+        return dataclasses.replace(rig, grid=grid, R_planned_tool=R_tool, q_planned=qp, q_actual=qa)
+    if param == "displacement":
+        s = float(value)
+        T = exp_se3(s * log_se3(rig.T_nominal))
+        qa = _solve_joints(rig.robot, rig.grid, rig.R_planned_tool, invert_T(T), rig.q_actual)
+        return dataclasses.replace(rig, T_planned_actual=T, q_actual=qa)
+    raise ValueError(f"cannot sweep {param!r}")
+
+
+# =========================================================================== sweep specs
+@dataclass(frozen=True)
+class Sweep:
+    """One figure swept over levels.
+
+    Attributes
+    ----------
+    param : str
+        A key of :data:`SWEEP_PARAMS`.
+    values : tuple of float (int for ``n_points``)
+    """
+
+    param: str
+    values: tuple
+
+    @property
+    def unit(self) -> str:
+        return SWEEP_PARAMS[self.param][0]
+
+    @property
+    def description(self) -> str:
+        return SWEEP_PARAMS[self.param][2]
+
+
+def _canonical(name: str) -> str:
+    key = name.strip().lower().replace("-", "_")
+    key = _ALIASES.get(key, key)
+    if key not in SWEEP_PARAMS:
+        raise ValueError(f"unknown sweep figure {name!r}; choose from {', '.join(SWEEP_PARAMS)}")
+    return key
+
+
+def parse_sweep(spec: str) -> Sweep:
+    """Parse ``NAME=LO:HI:N`` (N log-spaced levels), ``NAME=LO:HI:N:lin`` or ``NAME=V1,V2,...``.
+
+    Examples
+    --------
+    ``pixel_std=0.1:3:8`` is 8 levels from 0.1 to 3 px, log-spaced;
+    ``joint_std=1e-4,3e-4,1e-3``; ``n_points=6,12,18,50``; ``displacement=0.5:2:4``.
+
+    Raises
+    ------
+    ValueError
+        A malformed spec, an unknown figure, non-positive log-spaced bounds.
+    """
+    if "=" not in spec:
+        raise ValueError(f"a sweep is NAME=LO:HI:N or NAME=V1,V2,...; got {spec!r}")
+    name, _, rhs = spec.partition("=")
+    param = _canonical(name)
+    kind = SWEEP_PARAMS[param][1]
+    rhs = rhs.strip()
+    try:
+        if ":" in rhs:
+            parts = rhs.split(":")
+            if len(parts) not in (3, 4):
+                raise ValueError
+            lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+            scale = parts[3].strip().lower() if len(parts) == 4 else "log"
+            if n < 1 or scale not in ("log", "lin"):
+                raise ValueError
+            if scale == "log":
+                if not (lo > 0 and hi > 0):
+                    raise ValueError(f"log-spaced levels need LO, HI > 0 in {spec!r}")
+                vals = np.geomspace(lo, hi, n) if n > 1 else np.array([lo])
+            else:
+                vals = np.linspace(lo, hi, n) if n > 1 else np.array([lo])
+        else:
+            vals = np.array([float(v) for v in rhs.split(",") if v.strip()])
+            if len(vals) == 0:
+                raise ValueError
+    except ValueError as exc:
+        msg = str(exc) or f"a sweep is NAME=LO:HI:N[:lin] or NAME=V1,V2,...; got {spec!r}"
+        raise ValueError(msg) from None
+    if kind is int:
+        out = tuple(dict.fromkeys(int(round(v)) for v in vals))
+    else:
+        out = tuple(float(v) for v in vals)
+    if param != "image_noise_std" and any(v <= 0 for v in out):
+        raise ValueError(f"{param} levels must be > 0, got {list(out)}")
+    return Sweep(param, out)
+
+
+def parse_points(text: str) -> Sweep:
+    """``"6,12,18,50"`` as a sweep of the number of grid points."""
+    return parse_sweep(f"n_points={text}")
+
+
+# =========================================================================== exact sensor readings
+def true_blobs(rig: Rig) -> dict:
+    """The noiseless blobs and joints of a rig.
+
+    Returns
+    -------
+    dict
+        ``uv`` (2, N, 2) px and ``area`` (2, N) px² of the exact silhouettes,
+        session 0 planned and 1 actual; ``c_camera`` (2, N, 3) mm; ``q`` (2, N, n) rad.
+    """
+    from cameras.silhouette import disc_ellipse, sphere_ellipse
+
+    T_cb = invert_T(rig.T_base_camera)
+    x_actual = apply_T(invert_T(rig.T_planned_actual), rig.grid)
+    c = np.stack([apply_T(T_cb, rig.grid), apply_T(T_cb, x_actual)])
+    ell = (sphere_ellipse if rig.shape == "sphere" else disc_ellipse)(rig.K, c.reshape(-1, 3), rig.radius)
+    n = rig.n_points
+    return {"uv": ell.centre_uv.reshape(2, n, 2), "area": ell.area.reshape(2, n), "c_camera": c,
+            "q": np.stack([rig.q_planned, rig.q_actual])}
+
+
+def rig_bounds(rig: Rig) -> dict:
+    """Cramér-Rao bounds (6, 6) of ``xi`` for the camera, the encoders and both (fused).
+
+    The measurement-level noise model of the rig (:mod:`pipeline.crlb`).
+    """
+    tb = true_blobs(rig)
+    info = {}
+    for s in (0, 1):
+        info[("camera", s)] = crlb.camera_point_information(
+            rig.K, rig.T_base_camera, tb["c_camera"][s], rig.radius, rig.shape, rig.pixel_std,
+            area_std_rel=rig.area_std_rel)
+        info[("encoders", s)] = crlb.encoder_point_information(rig.robot, tb["q"][s], rig.joint_std)
+    out = {}
+    for sensor in ("camera", "encoders"):
+        out[sensor] = crlb.pose_crlb(rig.grid, rig.T_planned_actual, info[(sensor, 0)], info[(sensor, 1)])
+    out["fused"] = crlb.pose_crlb(
+        rig.grid, rig.T_planned_actual,
+        crlb.fused_point_information(info[("camera", 0)], info[("encoders", 0)]),
+        crlb.fused_point_information(info[("camera", 1)], info[("encoders", 1)]))
+    return out
+
+
+# =========================================================================== batched linear algebra
+def _inv3(A: np.ndarray) -> np.ndarray:
+    """Inverse of (..., 3, 3) matrices by cofactors."""
+    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
+    d, e, f = A[..., 1, 0], A[..., 1, 1], A[..., 1, 2]
+    g, h, i = A[..., 2, 0], A[..., 2, 1], A[..., 2, 2]
+    co = np.empty_like(A)
+    co[..., 0, 0] = e * i - f * h
+    co[..., 0, 1] = c * h - b * i
+    co[..., 0, 2] = b * f - c * e
+    co[..., 1, 0] = f * g - d * i
+    co[..., 1, 1] = a * i - c * g
+    co[..., 1, 2] = c * d - a * f
+    co[..., 2, 0] = d * h - e * g
+    co[..., 2, 1] = b * g - a * h
+    co[..., 2, 2] = a * e - b * d
+    det = a * co[..., 0, 0] + b * co[..., 1, 0] + c * co[..., 2, 0]
+    return co / det[..., None, None]
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula, (M, 3) rad -> (M, 3, 3)."""
+    th2 = np.einsum("mi,mi->m", w, w)
+    th = np.sqrt(th2)
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    A = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
+    B = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / np.where(small, 1.0, th2))
+    W = _skew(w)
+    return np.eye(3) + A[:, None, None] * W + B[:, None, None] * (W @ W)
+
+
+def _sym(C: np.ndarray) -> np.ndarray:
+    return 0.5 * (C + np.swapaxes(C, -1, -2))
+
+
+def _T_batch(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+# =========================================================================== points (vectorised pipeline.points)
+def _soa_inv3(H):
+    """Inverse of a 3x3 matrix given as nested lists of (P,) component arrays."""
+    (a, b, c), (d, e, f), (g, h, i) = H
+    A, B, C = e * i - f * h, c * h - b * i, b * f - c * e
+    D, E, F = f * g - d * i, a * i - c * g, c * d - a * f
+    G, Hh, I = d * h - e * g, b * g - a * h, a * e - b * d
+    inv_det = 1.0 / (a * A + b * D + c * G)
+    return [[A * inv_det, B * inv_det, C * inv_det], [D * inv_det, E * inv_det, F * inv_det],
+            [G * inv_det, Hh * inv_det, I * inv_det]]
+
+
+def _soa_cov(J, s2) -> np.ndarray:
+    """``J diag(s2) J^T`` (P, 3, 3) from a 3 x k nested list of (P,) arrays and k variances."""
+    P = len(J[0][0])
+    k = len(J[0])
+    out = np.empty((P, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            acc = J[i][0] * J[j][0] * s2[0]
+            for l in range(1, k):
+                acc = acc + J[i][l] * J[j][l] * s2[l]
+            out[:, i, j] = acc
+            if j != i:
+                out[:, j, i] = acc
+    return out
+
+
+def camera_points_batch(rig: Rig, uv: np.ndarray, area: np.ndarray, pixel_std: float, area_std: np.ndarray):
+    """Vectorised :func:`pipeline.points.camera_points` (silhouette depth, no distortion).
+
+    The centre is :func:`cameras.silhouette.sphere_from_ellipse` (or
+    ``disc_from_ellipse``); the covariance uses the inverse of the analytic
+    Jacobian of the silhouette (the library differentiates numerically; they
+    agree to about 1e-6 relative, tested).
+
+    Parameters
+    ----------
+    rig : Rig
+    uv : (P, 2) float, px
+    area : (P,) float, px²
+    pixel_std : float, px
+    area_std : (P,) float, px²
+
+    Returns
+    -------
+    p_base : (P, 3) float, mm
+    cov_base : (P, 3, 3) float, mm²
+    """
+    from cameras.silhouette import disc_from_ellipse, sphere_from_ellipse
+
+    K = rig.K
+    fx, sk, fy = K[0, 0], K[0, 1], K[1, 1]
+    R0 = float(rig.radius)
+    if rig.shape == "sphere":
+        c = sphere_from_ellipse(K, uv, area, R0)
+        X, Y, Z = c[:, 0].copy(), c[:, 1].copy(), c[:, 2].copy()
+        q = Z * Z - R0 * R0
+        s = X * X + Y * Y + q
+        a_n = np.pi * R0 * R0 * np.sqrt(s) / (q * np.sqrt(q))
+        zq = Z / q
+        w = (Z * Z + R0 * R0) / (q * q)
+        m0 = [zq, 0.0 * zq, -X * w]  # d m_x / d(X, Y, Z)
+        m1 = [0.0 * zq, zq, -Y * w]
+        ff = fx * fy * a_n
+        hA = [ff * X / s, ff * Y / s, ff * (Z / s - 3.0 * zq)]
+    else:
+        c = disc_from_ellipse(K, uv, area, R0)
+        X, Y, Z = c[:, 0].copy(), c[:, 1].copy(), c[:, 2].copy()
+        iz = 1.0 / Z
+        m0 = [iz, 0.0 * iz, -X * iz * iz]
+        m1 = [0.0 * iz, iz, -Y * iz * iz]
+        hA = [0.0 * iz, 0.0 * iz, -2.0 * np.pi * fx * fy * R0 * R0 * iz**3]
+    H = [[fx * m0[k] + sk * m1[k] for k in range(3)], [fy * m1[k] for k in range(3)], hA]
+    J = _soa_inv3(H)  # d c / d(u, v, A), camera frame
+    Rb = rig.T_base_camera[:3, :3]
+    JR = [[Rb[i, 0] * J[0][j] + Rb[i, 1] * J[1][j] + Rb[i, 2] * J[2][j] for j in range(3)] for i in range(3)]
+    sA2 = np.asarray(area_std, float) ** 2
+    cov = _soa_cov(JR, [pixel_std**2, pixel_std**2, sA2])
+    return c @ Rb.T + rig.T_base_camera[:3, 3], cov
+
+
+def _fk_position_jacobian(robot, Q: np.ndarray):
+    """Tool origins and position Jacobians by an element-wise DH chain.
+
+    Returns
+    -------
+    p : list of 3 (P,) arrays, mm
+    J : 3 x n nested list of (P,) arrays, mm/rad
+    """
+    Q = np.asarray(Q, float)
+    P = len(Q)
+    T0 = robot.T_base_link0
+    one = np.ones(P)
+    Rm = [[T0[i, k] * one for i in range(3)] for k in range(3)]  # Rm[k] = column k (x, y, z axes)
+    p = [T0[i, 3] * one for i in range(3)]
+    zs, os_ = [], []
+    for j, row in enumerate(robot.rows):
+        zs.append(Rm[2])
+        os_.append(p)
+        th = Q[:, j] + row.offset
+        ct, st = np.cos(th), np.sin(th)
+        ca, sa = math.cos(row.alpha), math.sin(row.alpha)
+        x0 = [Rm[0][i] * ct + Rm[1][i] * st for i in range(3)]
+        y0 = [Rm[1][i] * ct - Rm[0][i] * st for i in range(3)]
+        p = [p[i] + row.a * x0[i] + row.d * Rm[2][i] for i in range(3)]
+        Rm = [x0, [y0[i] * ca + Rm[2][i] * sa for i in range(3)], [Rm[2][i] * ca - y0[i] * sa for i in range(3)]]
+    tt = robot.T_flange_tool[:3, 3]
+    p = [p[i] + Rm[0][i] * tt[0] + Rm[1][i] * tt[1] + Rm[2][i] * tt[2] for i in range(3)]
+    J = [[None] * len(zs) for _ in range(3)]
+    for j, (z, o) in enumerate(zip(zs, os_)):
+        dx, dy, dz = p[0] - o[0], p[1] - o[1], p[2] - o[2]
+        J[0][j] = z[1] * dz - z[2] * dy
+        J[1][j] = z[2] * dx - z[0] * dz
+        J[2][j] = z[0] * dy - z[1] * dx
+    return p, J
+
+
+def encoder_points_batch(robot, Q: np.ndarray, joint_std: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised :func:`pipeline.points.encoder_points` (same numbers, tested).
+
+    Parameters
+    ----------
+    robot : pipeline.kinematics.DHRobot
+    Q : (P, n) float, rad
+    joint_std : float, rad
+
+    Returns
+    -------
+    p_base : (P, 3) float, mm
+    cov_base : (P, 3, 3) float, mm²
+    """
+    p, J = _fk_position_jacobian(robot, Q)
+    n = len(J[0])
+    return np.stack(p, axis=1), _soa_cov(J, [joint_std**2] * n)
+
+
+def _fuse_points(p1, C1, p2, C2):
+    """Information-weighted mean of two independent measurements of the same points.
+
+    Parameters
+    ----------
+    p1, p2 : (..., 3) float, mm
+    C1, C2 : (..., 3, 3) float, mm²
+
+    Returns
+    -------
+    p : (..., 3) float, mm
+    C : (..., 3, 3) float, mm²
+        ``(C1^-1 + C2^-1)^-1``.
+    """
+    I1, I2 = _inv_sym3(C1), _inv_sym3(C2)
+    C = _inv_sym3(I1 + I2)
+    b = (I1 @ p1[..., None] + I2 @ p2[..., None])
+    return (C @ b)[..., 0], _sym(C)
+
+
+@dataclass
+class MeasurementDraws:
+    """Point pairs of M trials, both sensors (planned-session points in the planned frame,
+    actual-session points in the actual frame).
+
+    Attributes
+    ----------
+    cam_pp, cam_pa, enc_pp, enc_pa : (M, N, 3) float, mm
+    cam_cp, cam_ca, enc_cp, enc_ca : (M, N, 3, 3) float, mm²
+    ok : (M,) bool
+        False where a draw is unusable (a non-positive area).
+    """
+
+    cam_pp: np.ndarray
+    cam_pa: np.ndarray
+    cam_cp: np.ndarray
+    cam_ca: np.ndarray
+    enc_pp: np.ndarray
+    enc_pa: np.ndarray
+    enc_cp: np.ndarray
+    enc_ca: np.ndarray
+    ok: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.ok)
+
+    def trial(self, m: int) -> "MeasurementDraws":
+        """Trial ``m`` alone (batch of one)."""
+        return MeasurementDraws(*(getattr(self, f.name)[m : m + 1] for f in dataclasses.fields(self)))
+
+    def sensor(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(pp, pa, cp, ca)`` of ``camera``, ``encoders`` or ``both`` (stacked along the points)."""
+        if name == "camera":
+            return self.cam_pp, self.cam_pa, self.cam_cp, self.cam_ca
+        if name == "encoders":
+            return self.enc_pp, self.enc_pa, self.enc_cp, self.enc_ca
+        if name == "both":
+            return (np.concatenate([self.cam_pp, self.enc_pp], 1), np.concatenate([self.cam_pa, self.enc_pa], 1),
+                    np.concatenate([self.cam_cp, self.enc_cp], 1), np.concatenate([self.cam_ca, self.enc_ca], 1))
+        if name == "per_point":
+            pp, cp = _fuse_points(self.cam_pp, self.cam_cp, self.enc_pp, self.enc_cp)
+            pa, ca = _fuse_points(self.cam_pa, self.cam_ca, self.enc_pa, self.enc_ca)
+            return pp, pa, cp, ca
+        raise ValueError(f"unknown sensor {name!r}")
+
+
+def draw_measurements(rig: Rig, n_trials: int, rng: np.random.Generator, *, truth: dict | None = None) -> MeasurementDraws:
+    """Draw ``n_trials`` noisy readings of both sensors and turn them into point pairs.
+
+    Draw order (fixed): centroid noise (M, 2, N, 2), area noise (M, 2, N),
+    joint noise (M, 2, N, n), all standard normal and scaled.
+
+    Parameters
+    ----------
+    rig : Rig
+    n_trials : int
+    rng : numpy.random.Generator
+    truth : dict, optional
+        :func:`true_blobs` of the rig (computed when absent).
+
+    Returns
+    -------
+    MeasurementDraws
+    """
+    tb = true_blobs(rig) if truth is None else truth
+    M, N = int(n_trials), rig.n_points
+    nj = rig.robot.n_joints
+    z_uv = rng.standard_normal((M, 2, N, 2))
+    z_a = rng.standard_normal((M, 2, N))
+    z_q = rng.standard_normal((M, 2, N, nj))
+    uv = tb["uv"][None] + rig.pixel_std * z_uv
+    area = tb["area"][None] * (1.0 + rig.area_std_rel * z_a)
+    ok = np.all(area > 0, axis=(1, 2))
+    area = np.where(area > 0, area, tb["area"][None])  # unusable draws are flagged, kept finite
+    s_A = rig.area_std_rel * area  # what the pipeline assumes: a fraction of the measured area
+    p_c, C_c = camera_points_batch(rig, uv.reshape(-1, 2), area.reshape(-1), rig.pixel_std, s_A.reshape(-1))
+    Q = tb["q"][None] + rig.joint_std * z_q
+    p_e, C_e = encoder_points_batch(rig.robot, Q.reshape(-1, nj), rig.joint_std)  # noqa: E501
+    p_c, C_c = p_c.reshape(M, 2, N, 3), C_c.reshape(M, 2, N, 3, 3)
+    p_e, C_e = p_e.reshape(M, 2, N, 3), C_e.reshape(M, 2, N, 3, 3)
+    return MeasurementDraws(
+        cam_pp=p_c[:, 0], cam_pa=p_c[:, 1], cam_cp=C_c[:, 0], cam_ca=C_c[:, 1],
+        enc_pp=p_e[:, 0], enc_pa=p_e[:, 1], enc_cp=C_e[:, 0], enc_ca=C_e[:, 1], ok=ok,
+    )
+
+
+# =========================================================================== batched estimators
+def kabsch_batch(pp: np.ndarray, pa: np.ndarray, w: np.ndarray | None = None):
+    """Vectorised (weighted) Kabsch: the rigid ``(R, t)`` minimising ``sum w |pp - R pa - t|²``.
+
+    Parameters
+    ----------
+    pp, pa : (M, N, 3) float, mm
+    w : (M, N) float, optional
+        Non-negative weights; uniform by default.
+
+    Returns
+    -------
+    R : (M, 3, 3) float
+    t : (M, 3) float, mm
+    ok : (M,) bool
+        False where the weighted cross-covariance has rank < 2 (the library raises).
+    """
+    M, N = pp.shape[:2]
+    ws = np.ones((M, N)) if w is None else np.asarray(w, float)
+    ws = ws / ws.sum(axis=1, keepdims=True)
+    ca = np.einsum("mn,mni->mi", ws, pa)
+    cp = np.einsum("mn,mni->mi", ws, pp)
+    H = np.einsum("mn,mni,mnj->mij", ws, pa - ca[:, None], pp - cp[:, None])
+    U, S, Vt = np.linalg.svd(H)
+    V = np.transpose(Vt, (0, 2, 1))
+    Ut = np.transpose(U, (0, 2, 1))
+    d = np.sign(np.linalg.det(V @ Ut))
+    d = np.where(d == 0, 1.0, d)
+    D = np.zeros((M, 3, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    R = V @ D @ Ut
+    t = cp - np.einsum("mij,mj->mi", R, ca)
+    ok = (S[:, 1] >= 1e-6 * S[:, 0]) & (S[:, 0] > 0)
+    return R, t, ok
+
+
+def _unit_weight_cov(R, t, pp, pa) -> np.ndarray:
+    """``sigma² (sum J^T J)^-1`` of the unweighted fit, ``sigma² = sum |r|² / (3N - 6)``."""
+    N = pp.shape[1]
+    q = np.einsum("mij,mnj->mni", R, pa) + t[:, None]
+    r = pp - q
+    sq = q.sum(1)
+    H = np.zeros((len(R), 6, 6))
+    H[:, :3, :3] = N * np.eye(3)
+    H[:, :3, 3:] = -_skew(sq)
+    H[:, 3:, :3] = _skew(sq)
+    qq = np.einsum("mni,mnj->mij", q, q)
+    H[:, 3:, 3:] = np.trace(qq, axis1=1, axis2=2)[:, None, None] * np.eye(3) - qq
+    sigma2 = np.einsum("mni,mni->m", r, r) / (3 * N - 6)
+    return _sym(sigma2[:, None, None] * np.linalg.inv(H))
+
+
+def closed_form_batch(pp: np.ndarray, pa: np.ndarray):
+    """Vectorised :func:`pipeline.estimators.estimate_closed_form` without weights.
+
+    Returns
+    -------
+    T : (M, 4, 4) float
+    cov : (M, 6, 6) float
+        The library's ``sigma² (sum J^T J)^-1`` (unit-weight variance from the residuals).
+    ok : (M,) bool
+    """
+    R, t, ok = kabsch_batch(pp, pa)
+    return _T_batch(R, t), _unit_weight_cov(R, t, pp, pa), ok
+
+
+def _euler_partials_batch(ang: np.ndarray):
+    a, b, c = ang[:, 0], ang[:, 1], ang[:, 2]
+    M = len(ang)
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    Rz = np.zeros((M, 3, 3)); Ry = np.zeros((M, 3, 3)); Rx = np.zeros((M, 3, 3))  # noqa: E702
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = ca, -sa, sa, ca, 1.0
+    Ry[:, 0, 0], Ry[:, 0, 2], Ry[:, 1, 1], Ry[:, 2, 0], Ry[:, 2, 2] = cb, sb, 1.0, -sb, cb
+    Rx[:, 0, 0], Rx[:, 1, 1], Rx[:, 1, 2], Rx[:, 2, 1], Rx[:, 2, 2] = 1.0, cc, -sc, sc, cc
+    RyRx = Ry @ Rx
+    R = Rz @ RyRx
+    ez, ey, ex = skew([0, 0, 1.0]), skew([0, 1.0, 0]), skew([1.0, 0, 0])
+    return R, ez @ R, Rz @ ey @ RyRx, R @ ex
+
+
+def paper_gauss_newton_batch(pp: np.ndarray, pa: np.ndarray, *, beta: float = 0.75, n_iter: int = PAPER_ITERATIONS):
+    """Vectorised :func:`pipeline.estimators.estimate_paper_gauss_newton` (eqs 4-6).
+
+    ``x(k+1) = x(k) - beta pinv(J_f) f`` from ``x = 0``, with ``pinv(J_f) f``
+    formed from the normal equations, whose sums reduce to the point sets'
+    moments (``sum pa``, ``sum pa pa^T``, ``sum pp pa^T``); a fixed number of
+    iterations (the error contracts by ``1 - beta`` each).
+
+    Returns
+    -------
+    T : (M, 4, 4) float
+    cov : (M, 6, 6) float
+        ``sigma² (J^T J)^-1`` mapped to ``xi`` as the library does.
+    ok : (M,) bool
+    """
+    M, N = pp.shape[:2]
+    S1 = pa.sum(1)
+    Sp = pp.sum(1)
+    S2 = np.einsum("mni,mnj->mij", pa, pa)
+    X = np.einsum("mni,mnj->mij", pp, pa)
+    x = np.zeros((M, 6))
+    ok = np.ones(M, bool)
+
+    def normal(x):
+        R, *dR = _euler_partials_batch(x[:, 3:])
+        D = np.stack(dR, axis=1)  # (M, 3, 3, 3): D[:, k] = dR / d angle_k
+        t = x[:, :3]
+        JtJ = np.empty((M, 6, 6))
+        JtJ[:, :3, :3] = N * np.eye(3)
+        B = np.einsum("mkij,mj->mik", D, S1)  # column k = dR_k S1
+        JtJ[:, :3, 3:] = B
+        JtJ[:, 3:, :3] = np.swapaxes(B, 1, 2)
+        DS2 = D @ S2[:, None]  # dR_k S2
+        JtJ[:, 3:, 3:] = np.einsum("mkji,mlji->mkl", D, DS2)  # trace(dR_k^T dR_l S2)
+        Jtf = np.empty((M, 6))
+        Jtf[:, :3] = -(Sp - N * t - np.einsum("mij,mj->mi", R, S1))
+        Jtf[:, 3:] = -(np.einsum("mkij,mij->mk", D, X - R @ S2) - np.einsum("mi,mik->mk", t, B))
+        return JtJ, Jtf
+
+    for _ in range(n_iter):
+        JtJ, Jtf = normal(x)
+        step = beta * np.linalg.solve(JtJ, Jtf[..., None])[..., 0]
+        x = x - step
+    ok &= np.all(np.isfinite(x), axis=1)
+    R, *_ = _euler_partials_batch(x[:, 3:])
+    t = x[:, :3]
+    JtJ, _ = normal(x)
+    r = pp - np.einsum("mij,mnj->mni", R, pa) - t[:, None]
+    sigma2 = np.einsum("mni,mni->m", r, r) / (3 * N - 6)
+    cov_x = sigma2[:, None, None] * np.linalg.inv(JtJ)
+    # euler_cov_to_xi_cov, batched: xi = [[I, skew(t) E], [0, E]] dx
+    a, b = x[:, 3], x[:, 4]
+    E = np.zeros((M, 3, 3))
+    E[:, 0, 1], E[:, 0, 2] = -np.sin(a), np.cos(a) * np.cos(b)
+    E[:, 1, 1], E[:, 1, 2] = np.cos(a), np.sin(a) * np.cos(b)
+    E[:, 2, 0], E[:, 2, 2] = 1.0, -np.sin(b)
+    Mx = np.tile(np.eye(6), (M, 1, 1))
+    Mx[:, :3, 3:] = _skew(t) @ E
+    Mx[:, 3:, 3:] = E
+    cov = _sym(Mx @ cov_x @ np.transpose(Mx, (0, 2, 1)))
+    return _T_batch(R, t), cov, ok
+
+
+def _rotate_covs(R: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``R C_n R^T`` for (M, 3, 3) rotations and (M, N, 3, 3) covariances (one matmul a trial)."""
+    M, N = C.shape[:2]
+    A = (R @ np.swapaxes(C, 1, 2).reshape(M, 3, 3 * N)).reshape(M, 3, N, 3).transpose(0, 2, 1, 3)
+    return (A.reshape(M, N * 3, 3) @ np.swapaxes(R, 1, 2)).reshape(M, N, 3, 3)
+
+
+def _inv_sym3(S: np.ndarray) -> np.ndarray:
+    """Inverse of symmetric (..., 3, 3) matrices by cofactors."""
+    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
+    e, f, i = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
+    A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
+    out = np.empty(S.shape)
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = A, B, C
+    out[..., 1, 0], out[..., 2, 0] = B, C
+    out[..., 1, 1] = a * i - c * c
+    out[..., 1, 2] = out[..., 2, 1] = c * b - a * f
+    out[..., 2, 2] = a * e - b * b
+    out /= (a * A + b * B + c * C)[..., None, None]
+    return out
+
+
+def _normal_equations(pp, pa, cp, ca, R, t, mask, loss, f2, newton=False):
+    """Whitened normal equations of the weighted cost at ``(R, t)``.
+
+    ``S_n = cp_n + R ca_n R^T`` evaluated at ``R`` and held (IRLS), the
+    residual Jacobian ``[-I, skew(q_n)]`` with ``q_n = R pa_n + t``.
+
+    With ``newton`` (Huber loss), trials whose pairs lie mostly in the loss's
+    quadratic zone get Newton's curvature instead of IRLS's (below).
+
+    Returns
+    -------
+    H : (M, 6, 6), g : (M, 6), d2 : (M, N) squared Mahalanobis distances.
+    """
+    M, N = pp.shape[:2]
+    W = _inv_sym3(cp + _rotate_covs(R, ca))
+    q = pa @ np.swapaxes(R, 1, 2) + t[:, None]
+    r = pp - q
+    Wr = (W @ r[..., None])[..., 0]
+    d2 = np.einsum("mni,mni->mn", r, Wr)
+    lin = None
+    if loss == "huber":
+        z = d2 / f2
+        w = np.where(z > 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)), 1.0)
+        w = w * mask
+        lin = (z > 1.0) & (mask > 0)
+    else:
+        w = mask
+    Ww = W * w[..., None, None]
+    Wwr = Wr * w[..., None]
+    Q = _skew(q)
+    WQ = Ww @ Q
+    H = np.empty((M, 6, 6))
+    H[:, :3, :3] = Ww.sum(1)
+    Htr = -WQ.sum(1)
+    H[:, :3, 3:] = Htr
+    H[:, 3:, :3] = np.swapaxes(Htr, 1, 2)
+    Qs = np.swapaxes(Q.reshape(M, N * 3, 3), 1, 2)  # (M, 3, 3N): sum_n Q_n^T X_n = Qs @ X stacked
+    H[:, 3:, 3:] = Qs @ WQ.reshape(M, N * 3, 3)
+    g = np.empty((M, 6))
+    g[:, :3] = -Wwr.sum(1)
+    g[:, 3:] = (Qs @ Wwr.reshape(M, N * 3, 1))[..., 0]
+    if newton and lin is not None and lin.any():
+        # Newton's curvature of the Huber loss, not just IRLS's: where the loss is linear
+        # (z > 1) it has none along the residual, H_n -= rho'/d² u u^T with u = J^T W r.
+        # Same stationary point as the library's IRLS, reached quadratically near it; only
+        # where at most a third of the pairs are in the linear zone (H stays well positive).
+        k = np.flatnonzero(lin.any(1) & (lin.sum(1) * 3 <= mask.sum(1)))
+        lk = lin[k]
+        c = np.where(lk, w[k] / np.where(lk, d2[k], 1.0), 0.0)
+        u = np.concatenate([-Wr[k], -np.cross(q[k], Wr[k])], axis=2)  # (K, N, 6)
+        H[k] -= np.einsum("mn,mni,mnj->mij", c, u, u)
+    return H, g, d2
+
+
+def _gauss_newton(pp, pa, cp, ca, R, t, mask, loss, f2, n_iter, tol=GN_TOL, max_iter=GN_MAX_ITER):
+    """``n_iter`` Gauss-Newton (IRLS) steps for every trial, then more, up to ``max_iter``, for
+    the trials whose last step (mm and rad together) is still above ``tol``."""
+    R, t = R.copy(), t.copy()
+    active = np.arange(len(R))
+    for it in range(max_iter):
+        if it >= n_iter and len(active) == 0:
+            break
+        newton = it >= NEWTON_AFTER
+        if len(active) == len(R):
+            H, g, _ = _normal_equations(pp, pa, cp, ca, R, t, mask, loss, f2, newton)
+        else:
+            H, g, _ = _normal_equations(pp[active], pa[active], cp[active], ca[active], R[active], t[active],
+                                        mask[active], loss, f2, newton)
+        delta = -np.linalg.solve(H, g[..., None])[..., 0]
+        Rd = _exp_so3(delta[:, 3:])
+        R[active] = Rd @ R[active]
+        t[active] = np.einsum("mij,mj->mi", Rd, t[active]) + delta[:, :3]
+        if it + 1 >= n_iter:
+            big = ~(np.linalg.norm(delta, axis=1) <= tol)
+            active = active[big]
+    return R, t
+
+
+def weighted_ml_batch(
+    pp: np.ndarray,
+    pa: np.ndarray,
+    cp: np.ndarray,
+    ca: np.ndarray,
+    *,
+    loss: str = "huber",
+    f_scale: float | None = None,
+    outlier_threshold: float | None | str = "default",
+    n_iter: int = WEIGHTED_ITERATIONS,
+    resolve_iter: int = RESOLVE_ITERATIONS,
+):
+    """Vectorised :func:`pipeline.estimators.estimate_weighted`.
+
+    Start: the closed form weighted by ``1 / trace(S_i)``; then ``n_iter``
+    IRLS Gauss-Newton steps on the left perturbation (``S_i = cp_i + R ca_i R^T``
+    re-evaluated each step; Huber weights on the squared Mahalanobis
+    distance); then, where some pair's Mahalanobis distance exceeds
+    ``outlier_threshold``, ``resolve_iter`` more steps without those pairs.
+    Covariance: the inverse of the un-robustified whitened normal matrix of
+    the inliers at the solution.
+
+    Parameters
+    ----------
+    pp, pa : (M, N, 3) float, mm
+    cp, ca : (M, N, 3, 3) float, mm²
+    loss : {"huber", "linear"}
+    f_scale : float, optional
+        Default :data:`pipeline.estimators.DEFAULT_F_SCALE`.
+    outlier_threshold : float or None
+        Default :data:`pipeline.estimators.OUTLIER_THRESHOLD`; None: no rejection.
+    n_iter, resolve_iter : int
+
+    Returns
+    -------
+    T : (M, 4, 4) float
+    cov : (M, 6, 6) float
+    ok : (M,) bool
+    n_outliers : (M,) int
+    """
+    from pipeline.estimators import DEFAULT_F_SCALE, OUTLIER_THRESHOLD
+
+    if loss not in ("huber", "linear"):
+        raise ValueError(f"loss must be 'huber' or 'linear', got {loss!r}")
+    f2 = (DEFAULT_F_SCALE if f_scale is None else float(f_scale)) ** 2
+    thr = OUTLIER_THRESHOLD if outlier_threshold == "default" else outlier_threshold
+    M, N = pp.shape[:2]
+    tr = np.trace(cp, axis1=2, axis2=3) + np.trace(ca, axis1=2, axis2=3)
+    R, t, ok = kabsch_batch(pp, pa, 1.0 / tr)
+    mask = np.ones((M, N))
+    R, t = _gauss_newton(pp, pa, cp, ca, R, t, mask, loss, f2, n_iter)
+    n_out = np.zeros(M, int)
+    H, _, d2 = _normal_equations(pp, pa, cp, ca, R, t, mask, "linear", f2)
+    if thr is not None:
+        out = d2 > thr**2
+        redo = np.flatnonzero(out.any(axis=1))
+        if len(redo):
+            m2 = (~out[redo]).astype(float)
+            n_out[redo] = out[redo].sum(1)
+            ok[redo] &= m2.sum(1) >= 3
+            args = (pp[redo], pa[redo], cp[redo], ca[redo])
+            R2, t2 = _gauss_newton(*args, R[redo], t[redo], m2, loss, f2, resolve_iter)
+            R[redo], t[redo] = R2, t2
+            H[redo] = _normal_equations(*args, R2, t2, m2, "linear", f2)[0]
+    with np.errstate(all="ignore"):
+        cov = _sym(np.linalg.inv(H))
+    ok &= np.all(np.isfinite(cov), axis=(1, 2)) & np.all(np.isfinite(t), axis=1)
+    return _T_batch(R, t), cov, ok, n_out
+
+
+def estimate_all_batch(draws: MeasurementDraws, baseline_sensor: str = "camera") -> dict:
+    """The six estimators (:data:`ESTIMATORS`) on every trial of ``draws``, vectorised.
+
+    Returns
+    -------
+    dict
+        name -> ``(T (M, 4, 4), cov (M, 6, 6), ok (M,) bool, seconds)``.
+    """
+    out = {}
+    for name in ESTIMATORS:
+        data = ESTIMATOR_INFO[name]["data"]
+        data = baseline_sensor if data == "baseline" else data
+        pp, pa, cp, ca = draws.sensor(data)
+        t0 = time.perf_counter()
+        if name in ("camera", "encoders"):
+            T, cov, ok, _ = weighted_ml_batch(pp, pa, cp, ca)
+        elif name == "weighted":
+            T, cov, ok, _ = weighted_ml_batch(pp, pa, cp, ca, loss="linear", outlier_threshold=None,
+                                              n_iter=FUSED_ITERATIONS)
+        elif name == "fused":
+            T, cov, ok, _ = weighted_ml_batch(pp, pa, cp, ca, loss="linear", outlier_threshold=None,
+                                              n_iter=FUSED_ITERATIONS)
+        elif name == "paper":
+            T, cov, ok = paper_gauss_newton_batch(pp, pa)
+        else:
+            T, cov, ok = closed_form_batch(pp, pa)
+        out[name] = (T, cov, ok & draws.ok, time.perf_counter() - t0)
+    return out
+
+
+def _library_one(name: str, pp, pa, cp, ca, cam=None, enc=None):
+    """One library estimate: ``(T, cov)``; raises on failure."""
+    from pipeline.estimators import estimate_closed_form, estimate_paper_gauss_newton, estimate_weighted
+    from pipeline.fusion import Measurement, kalman_fuse
+
+    if name in ("camera", "encoders"):
+        r = estimate_weighted(pp, pa, cp, ca)
+        return r.T_planned_actual, r.covariance
+    if name == "weighted":
+        r = estimate_weighted(pp, pa, cp, ca, loss="linear", outlier_threshold=None)
+        return r.T_planned_actual, r.covariance
+    if name == "paper":
+        r = estimate_paper_gauss_newton(pp, pa)
+        return r.T_planned_actual, r.covariance
+    if name == "closed_form":
+        r = estimate_closed_form(pp, pa)
+        return r.T_planned_actual, r.covariance
+    if name == "fused":
+        ms = []
+        # arrival order of basecal run: the pair of point i completes with its actual frame,
+        # camera measurement first, then the encoders'
+        order = sorted(set(cam[4]) | set(enc[4]))
+        for i in order:
+            for sensor, src in (("camera", cam), ("encoders", enc)):
+                if i in src[4]:
+                    k = src[4].index(i)
+                    ms.append(Measurement(src[0][k], src[1][k], src[2][k], src[3][k], sensor, int(i)))
+        r = kalman_fuse(ms)
+        return r.T_planned_actual, r.covariance
+    raise ValueError(name)
+
+
+def estimate_all_library(pairs: dict, baseline_sensor: str = "camera") -> dict:
+    """The six estimators of the library on one trial.
+
+    Parameters
+    ----------
+    pairs : dict
+        ``camera`` and ``encoders``: ``(pp (N, 3), pa (N, 3), cp (N, 3, 3), ca (N, 3, 3), points list)``;
+        a sensor with fewer than 3 pairs makes its estimators fail.
+
+    Returns
+    -------
+    dict
+        name -> ``(T (4, 4) or None, cov (6, 6) or None, seconds)``; None where the estimator raised.
+    """
+    cam, enc = pairs["camera"], pairs["encoders"]
+
+    def both():
+        return tuple(np.concatenate([cam[k], enc[k]]) for k in range(4))
+
+    def per_point():
+        # one pair a grid point: the information-weighted mean of the sensors that saw it
+        out = [[], [], [], []]
+        for i in sorted(set(cam[4]) | set(enc[4])):
+            srcs = [src for src in (cam, enc) if i in src[4]]
+            ks = [src[4].index(i) for src in srcs]
+            for j, (pj, Cj) in enumerate(((0, 2), (1, 3))):
+                p, C = srcs[0][pj][ks[0]], srcs[0][Cj][ks[0]]
+                for src, k in zip(srcs[1:], ks[1:]):
+                    p, C = _fuse_points(p, C, src[pj][k], src[Cj][k])
+                out[pj].append(p)
+                out[Cj].append(C)
+        return tuple(np.array(o) for o in out)
+
+    out = {}
+    for name in ESTIMATORS:
+        data = ESTIMATOR_INFO[name]["data"]
+        data = baseline_sensor if data == "baseline" else data
+        t0 = time.perf_counter()
+        try:
+            if name == "fused":
+                T, cov = _library_one(name, None, None, None, None, cam, enc)
+            else:
+                src = {"camera": cam, "encoders": enc}.get(data) or (both() if data == "both" else per_point())
+                T, cov = _library_one(name, *src[:4])
+        except (ValueError, np.linalg.LinAlgError):
+            T, cov = None, None
+        out[name] = (T, cov, time.perf_counter() - t0)
+    return out
+
+
+def _draw_pairs(draws: MeasurementDraws, m: int) -> dict:
+    n = draws.cam_pp.shape[1]
+    pts = list(range(n))
+    return {
+        "camera": (draws.cam_pp[m], draws.cam_pa[m], draws.cam_cp[m], draws.cam_ca[m], pts),
+        "encoders": (draws.enc_pp[m], draws.enc_pa[m], draws.enc_cp[m], draws.enc_ca[m], pts),
+    }
+
+
+# =========================================================================== image level
+def _image_trial_pairs(rig: Rig, seed: int) -> dict:
+    """Render one trial (both sessions) and extract its point pairs as ``basecal run`` does."""
+    from pipeline.blobs import BlobParams, BlobRejected, extract_blob
+    from pipeline.kinematics import zebra_zero_like
+    from pipeline.points import camera_points, default_area_std, encoder_points
+    from synth.generate import GeneratorConfig, generate
+
+    if rig.robot != zebra_zero_like():
+        raise ValueError("the image level renders with the generator's robot (zebra-zero-like) only")
+    if not np.allclose(rig.R_planned_tool, scene.DEFAULT_R_PLANNED_TOOL):
+        raise ValueError("the image level needs the generator's tool orientation (target facing the camera)")
+    cfg = GeneratorConfig(
+        n_points=rig.n_points, seed=int(seed), pixel_std=rig.pixel_std, joint_std=rig.joint_std,
+        image_noise_std=rig.image_noise_std, T_planned_actual=rig.T_planned_actual, shape=rig.shape,
+        radius=rig.radius, image_size=tuple(rig.image_size), K=rig.K, T_base_camera=rig.T_base_camera,
+        grid=rig.grid, write_area_law=True, area_law_z0=rig.z0, name="montecarlo",
+    )
+    gen = generate(cfg)
+    params = BlobParams(channel_order="bgr")
+    blobs, joints = {}, {}
+    for f in gen.manifest["frames"]:
+        key = (f["session"], int(f["point"]))
+        joints[key] = np.asarray(f["joints"], float)
+        try:
+            blobs[key] = extract_blob(gen.images[f["image"]], params=params)
+        except BlobRejected:
+            pass
+    model = rig.camera_model()
+    s_px = max(float(rig.pixel_std), 1e-3)
+    s_q = max(float(rig.joint_std), 1e-7)
+    out = {}
+    # camera
+    pts = [i for i in range(rig.n_points) if ("planned", i) in blobs and ("actual", i) in blobs]
+    cam = []
+    for s in ("planned", "actual"):
+        bl = [blobs[(s, i)] for i in pts]
+        if bl:
+            A = np.array([b.area_px2 for b in bl])
+            q = [b.quality for b in bl]
+            s_A = default_area_std(A, [x.noise_std for x in q], [x.plateau for x in q], [x.edge_width_px for x in q])
+            p, C = camera_points(model, np.array([b.centroid_uv for b in bl]), A, pixel_std=s_px, area_std_px2=s_A)
+        else:
+            p, C = np.zeros((0, 3)), np.zeros((0, 3, 3))
+        cam.append((p, C))
+    out["camera"] = (cam[0][0], cam[1][0], cam[0][1], cam[1][1], pts)
+    ptsq = list(range(rig.n_points))
+    pp, cp = encoder_points(rig.robot, np.array([joints[("planned", i)] for i in ptsq]), s_q)
+    pa, ca = encoder_points(rig.robot, np.array([joints[("actual", i)] for i in ptsq]), s_q)
+    out["encoders"] = (pp, pa, cp, ca, ptsq)
+    return out
+
+
+# =========================================================================== chunks
+@dataclass(frozen=True)
+class ChunkTask:
+    """One unit of work: ``n_trials`` trials of one level drawn from ``seed``."""
+
+    rig: Rig
+    n_trials: int
+    seed: np.random.SeedSequence
+    level: str = "measurement"
+    baseline_sensor: str = "camera"
+    backend: str = "batch"
+    key: tuple = ()
+
+
+def simulate_chunk(task: ChunkTask) -> dict:
+    """Run one chunk of trials: a pure function of the task (so any scheduler gives the same numbers).
+
+    Returns
+    -------
+    dict
+        ``key``; ``e`` (M, E, 6): ``[t_hat - t_true (mm), log(R_true R_hat^T) (rad)]``
+        per trial and estimator (:data:`ESTIMATORS` order); ``nees`` (M, E);
+        ``ok`` (M, E) bool; ``seconds`` (E,) estimator time; ``simulate_s``.
+    """
+    rig = task.rig
+    M, E = task.n_trials, len(ESTIMATORS)
+    e = np.full((M, E, 6), np.nan)
+    nv = np.full((M, E), np.nan)
+    okm = np.zeros((M, E), bool)
+    secs = np.zeros(E)
+    t0 = time.perf_counter()
+    sim_s = 0.0
+    if task.level == "measurement":
+        rng = np.random.default_rng(task.seed)
+        draws = draw_measurements(rig, M, rng)
+        sim_s = time.perf_counter() - t0
+        if task.backend == "batch":
+            res = estimate_all_batch(draws, task.baseline_sensor)
+            for j, name in enumerate(ESTIMATORS):
+                T, cov, ok, s = res[name]
+                e_t, e_r, xi = crlb.pose_errors(rig.T_planned_actual, T)
+                e[:, j, :3], e[:, j, 3:] = e_t, e_r
+                nv[:, j] = crlb.nees(xi, cov)
+                okm[:, j] = ok & np.all(np.isfinite(e[:, j]), axis=1)
+                secs[j] = s
+        else:
+            for m in range(M):
+                _fill_library(task, _draw_pairs(draws, m), m, e, nv, okm, secs, ok_draw=bool(draws.ok[m]))
+    elif task.level == "image":
+        seeds = task.seed.generate_state(M, dtype=np.uint32)
+        for m in range(M):
+            ts = time.perf_counter()
+            pairs = _image_trial_pairs(rig, int(seeds[m]))
+            sim_s += time.perf_counter() - ts
+            _fill_library(task, pairs, m, e, nv, okm, secs)
+    else:
+        raise ValueError(f"level must be one of {LEVELS}, got {task.level!r}")
+    e[~okm] = np.nan
+    nv[~okm] = np.nan
+    return {"key": task.key, "e": e, "nees": nv, "ok": okm, "seconds": secs, "simulate_s": sim_s,
+            "wall_s": time.perf_counter() - t0}
+
+
+def _fill_library(task, pairs, m, e, nv, okm, secs, ok_draw=True):
+    res = estimate_all_library(pairs, task.baseline_sensor)
+    for j, name in enumerate(ESTIMATORS):
+        T, cov, s = res[name]
+        secs[j] += s
+        if T is None or not ok_draw:
+            continue
+        e_t, e_r, xi = crlb.pose_errors(task.rig.T_planned_actual, T)
+        e[m, j, :3], e[m, j, 3:] = e_t[0], e_r[0]
+        nv[m, j] = crlb.nees(xi, cov[None])[0]
+        okm[m, j] = bool(np.all(np.isfinite(e[m, j])))
+
+
+# =========================================================================== statistics
+def _bound_key(name: str, baseline_sensor: str) -> str:
+    data = ESTIMATOR_INFO[name]["data"]
+    data = baseline_sensor if data == "baseline" else data
+    return SENSOR_BOUNDS[data]
+
+
+def _se(eff: float, s: np.ndarray) -> float:
+    """Monte-Carlo standard error of ``eff = bound / mean(s)``."""
+    if len(s) < 2 or not s.mean() > 0:
+        return float("nan")
+    return float(eff * s.std(ddof=1) / (s.mean() * math.sqrt(len(s))))
+
+
+def summarise_level(rig: Rig, e: np.ndarray, nees_values: np.ndarray, ok: np.ndarray, bounds: dict,
+                    baseline_sensor: str = "camera", seconds: np.ndarray | None = None) -> dict:
+    """Statistics of one level: RMSE, bias, CRLB, efficiency, NEES for every estimator.
+
+    Parameters
+    ----------
+    rig : Rig
+    e : (M, E, 6) float
+        Errors (translation mm, rotation rad) of :func:`simulate_chunk`.
+    nees_values : (M, E) float
+    ok : (M, E) bool
+    bounds : dict
+        :func:`rig_bounds`.
+    baseline_sensor : str
+    seconds : (E,) float, optional
+
+    Returns
+    -------
+    dict
+        ``crlb`` (per bound: ``cov_xi``, ``var_t_mm2``, ``var_r_rad2``, ``rmse_t_mm``,
+        ``rmse_r_rad``) and ``estimators`` (per estimator: ``n_ok``, ``n_failed``,
+        ``bound``, ``bias_*``, ``mse_*``, ``rmse_t_mm``, ``rmse_r_rad``,
+        ``crlb_rmse_*``, ``efficiency_t``, ``efficiency_r`` (traces) with
+        Monte-Carlo standard errors ``*_se``, ``efficiency_axes`` (6), ``nees``
+        (:func:`pipeline.crlb.nees_consistency`)), ``checks``.
+    """
+    out_b = {}
+    var = {}
+    for key, C in bounds.items():
+        ct, cr = crlb.error_bounds(C, rig.T_planned_actual)
+        v = np.concatenate([np.diag(ct), np.diag(cr)])
+        var[key] = v
+        out_b[key] = {"cov_xi": np.asarray(C).tolist(), "var_t_mm2": v[:3].tolist(), "var_r_rad2": v[3:].tolist(),
+                      "rmse_t_mm": float(np.sqrt(v[:3].sum())), "rmse_r_rad": float(np.sqrt(v[3:].sum()))}
+    ests = {}
+    for j, name in enumerate(ESTIMATORS):
+        good = ok[:, j]
+        x = e[good, j]
+        n = int(good.sum())
+        bkey = _bound_key(name, baseline_sensor)
+        v = var[bkey]
+        d = {"label": ESTIMATOR_INFO[name]["label"], "bound": bkey, "n_ok": n, "n_failed": int(len(good) - n)}
+        if n >= 1:
+            mse = np.mean(x**2, axis=0)
+            st, sr = np.sum(x[:, :3] ** 2, axis=1), np.sum(x[:, 3:] ** 2, axis=1)
+            mt, mr = float(st.mean()), float(sr.mean())
+            eff_t = float(v[:3].sum() / mt) if mt > 0 else float("nan")
+            eff_r = float(v[3:].sum() / mr) if mr > 0 else float("nan")
+            d.update({
+                "bias_t_mm": np.mean(x[:, :3], axis=0).tolist(), "bias_r_rad": np.mean(x[:, 3:], axis=0).tolist(),
+                "mse_t_mm2": mse[:3].tolist(), "mse_r_rad2": mse[3:].tolist(),
+                "rmse_t_mm": math.sqrt(mt), "rmse_r_rad": math.sqrt(mr),
+                "crlb_rmse_t_mm": float(np.sqrt(v[:3].sum())), "crlb_rmse_r_rad": float(np.sqrt(v[3:].sum())),
+                "efficiency_t": eff_t, "efficiency_r": eff_r,
+                "efficiency_t_se": _se(eff_t, st),
+                "efficiency_r_se": _se(eff_r, sr),
+                "efficiency_axes": crlb.efficiency(v, mse).tolist(),
+                "nees": crlb.nees_consistency(nees_values[good, j]),
+            })
+        else:
+            d.update({"rmse_t_mm": float("nan"), "rmse_r_rad": float("nan"), "efficiency_t": float("nan"),
+                      "efficiency_r": float("nan"), "nees": crlb.nees_consistency(np.array([]))})
+        if seconds is not None:
+            d["seconds"] = float(seconds[j])
+        ests[name] = d
+    f, c, en = ests["fused"], ests["camera"], ests["encoders"]
+    checks = {
+        "fused_below_single_t": bool(f["rmse_t_mm"] < min(c["rmse_t_mm"], en["rmse_t_mm"])),
+        "fused_below_single_r": bool(f["rmse_r_rad"] < min(c["rmse_r_rad"], en["rmse_r_rad"])),
+        "fused_over_best_single_t": f["rmse_t_mm"] / min(c["rmse_t_mm"], en["rmse_t_mm"]),
+        "fused_over_best_single_r": f["rmse_r_rad"] / min(c["rmse_r_rad"], en["rmse_r_rad"]),
+    }
+    return {"crlb": out_b, "estimators": ests, "checks": checks}
+
+
+# =========================================================================== running sweeps
+@dataclass
+class SweepResults:
+    """What :func:`run_sweeps` produced.
+
+    Attributes
+    ----------
+    data : dict
+        JSON-able results (``setup``, ``sweeps``, optional ``reference``,
+        ``timing``): what :mod:`pipeline.report` writes.
+    raw : dict
+        ``(sweep index, level index)`` -> ``{"e", "nees", "ok"}`` arrays of every
+        trial (and ``("reference", s, l)`` for the image level's measurement reference).
+    """
+
+    data: dict
+    raw: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return self.data
+
+
+def _client_for(scheduler):
+    """``(client, close)`` for a scheduler spec; ``(None, None)`` in-process."""
+    if scheduler is None or scheduler in ("sync", "inprocess", "none", "synchronous"):
+        return None, None
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as exc:  # pragma: no cover - dask is a dependency
+        raise ValueError(f"scheduler {scheduler!r} needs dask.distributed: {exc}") from None
+    if isinstance(scheduler, Client):
+        return scheduler, None
+    if scheduler == "local":
+        import logging
+
+        import dask
+
+        # distributed's default MALLOC_TRIM_THRESHOLD_ (64 KiB) hands every large temporary back to
+        # the OS and page-faults it in again: workers ran at half speed. Keep freed memory instead.
+        environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}),
+                   "MALLOC_TRIM_THRESHOLD_": 1 << 30, "MALLOC_MMAP_THRESHOLD_": 1 << 28}
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+            cluster = LocalCluster(n_workers=os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=logging.ERROR)
+        client = Client(cluster)
+
+        def close():
+            client.close()
+            cluster.close()
+
+        return client, close
+    if isinstance(scheduler, str) and scheduler.startswith(("tcp://", "tls://", "inproc://", "ws://", "wss://")):
+        client = Client(scheduler)
+        return client, client.close
+    raise ValueError(f"scheduler must be 'local', 'tcp://HOST:PORT' or None (in-process), got {scheduler!r}")
+
+
+def _execute(tasks: list, scheduler, on_done: Callable[[dict, ChunkTask], None]) -> list:
+    """Run every task; results in task order."""
+    client, close = _client_for(scheduler)
+    results: list = [None] * len(tasks)
+    try:
+        if client is None:
+            for k, tk in enumerate(tasks):
+                results[k] = simulate_chunk(tk)
+                on_done(results[k], tk)
+        else:
+            from distributed import as_completed
+
+            futs = client.map(simulate_chunk, tasks, pure=False)
+            index = {f.key: k for k, f in enumerate(futs)}
+            for fut in as_completed(futs):
+                k = index[fut.key]
+                results[k] = fut.result()
+                on_done(results[k], tasks[k])
+    finally:
+        if close is not None:
+            close()
+    return results
+
+
+def _progress_bar(total: int, enabled: bool, desc: str):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="trial", file=sys.stderr, leave=False)
+
+
+def run_sweeps(
+    rig: Rig,
+    sweeps: Sequence[Sweep],
+    *,
+    trials: int = 10_000,
+    level: str = "measurement",
+    seed: int = 0,
+    scheduler=None,
+    chunk_size: int | None = None,
+    baseline_sensor: str = "camera",
+    backend: str = "batch",
+    reference_trials: int | None = None,
+    progress: bool = False,
+) -> SweepResults:
+    """Run Monte-Carlo sweeps and summarise every level.
+
+    Parameters
+    ----------
+    rig : Rig
+        The base rig (:func:`preset_rig` or :func:`rig_from_dataset`).
+    sweeps : sequence of Sweep
+        Each varies one figure of ``rig``, the others held.
+    trials : int
+        Trials a level.
+    level : {"measurement", "image"}
+    seed : int
+    scheduler : None, "local", "tcp://HOST:PORT" or a distributed.Client
+        None runs in this process; the numbers do not depend on it.
+    chunk_size : int, optional
+        Trials a chunk (default :data:`DEFAULT_CHUNK_SIZE`, or
+        :data:`DEFAULT_IMAGE_CHUNK_SIZE` at the image level); part of the seeding.
+    baseline_sensor : {"camera", "encoders", "both", "per_point"}
+        The data of the unweighted baselines (``paper``, ``closed_form``).
+    backend : {"batch", "library"}
+        Measurement level: the vectorised estimators or the library ones trial by trial.
+    reference_trials : int, optional
+        Image level: also run the measurement level at every level with this
+        many trials (default 2,000; 0 for none), so the report can show what
+        extraction adds.
+    progress : bool
+        A progress bar (tqdm) on stderr.
+
+    Returns
+    -------
+    SweepResults
+    """
+    if level not in LEVELS:
+        raise ValueError(f"level must be one of {LEVELS}, got {level!r}")
+    if baseline_sensor not in SENSOR_BOUNDS:
+        raise ValueError(f"baseline_sensor must be one of {tuple(SENSOR_BOUNDS)}, got {baseline_sensor!r}")
+    if backend not in ("batch", "library"):
+        raise ValueError(f"backend must be 'batch' or 'library', got {backend!r}")
+    trials = int(trials)
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    for sw in sweeps:
+        if level == "measurement" and sw.param == "image_noise_std":
+            raise ValueError("image_noise_std is swept at the image level only (--level image)")
+        if level == "image" and sw.param == "area_std_rel":
+            raise ValueError("area_std_rel is a measurement-level figure; at the image level the area noise "
+                             "comes from the images (sweep image_noise_std)")
+    cs = int(chunk_size or (DEFAULT_CHUNK_SIZE if level == "measurement" else DEFAULT_IMAGE_CHUNK_SIZE))
+    if cs < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    if reference_trials is None:
+        reference_trials = 2000 if level == "image" else 0
+    t_start = time.perf_counter()
+
+    # ---- levels (rigs and bounds) and tasks
+    root = np.random.SeedSequence(seed)
+    sweep_seqs = root.spawn(len(sweeps) + 1)  # the last: the image level's measurement reference
+    ref_roots = sweep_seqs[-1].spawn(len(sweeps))
+    plans = []  # (tag, s, l, rig, n, level, seed sequence)
+    for s, sw in enumerate(sweeps):
+        lvl_seqs = sweep_seqs[s].spawn(len(sw.values))
+        ref_seqs = ref_roots[s].spawn(len(sw.values))
+        for l, v in enumerate(sw.values):
+            r = rig_at(rig, sw.param, v)
+            plans.append(("main", s, l, r, trials, level, lvl_seqs[l]))
+            if level == "image" and reference_trials > 0:
+                plans.append(("reference", s, l, r, int(reference_trials), "measurement", ref_seqs[l]))
+    tasks = []
+    for tag, s, l, r, n, lev, sq in plans:
+        size = cs if lev == level else DEFAULT_CHUNK_SIZE
+        n_chunks = -(-n // size)
+        for c, cseq in enumerate(sq.spawn(n_chunks)):
+            m = min(size, n - c * size)
+            tasks.append(ChunkTask(rig=r, n_trials=m, seed=cseq, level=lev, baseline_sensor=baseline_sensor,
+                                   backend=backend if lev == "measurement" else "library", key=(tag, s, l, c)))
+    bar = _progress_bar(sum(t.n_trials for t in tasks), progress, f"{level} trials")
+
+    def on_done(res, task):
+        if bar is not None:
+            bar.update(task.n_trials)
+
+    try:
+        results = _execute(tasks, scheduler, on_done)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    # ---- gather per level (chunk order)
+    by_level: dict = {}
+    for tk, res in zip(tasks, results):
+        by_level.setdefault(tk.key[:3], []).append(res)
+    sweeps_json, ref_json, raw = [], [], {}
+    tot_est = np.zeros(len(ESTIMATORS))
+    tot_sim = 0.0
+    n_main = 0
+    for tag in ("main", "reference"):
+        for s, sw in enumerate(sweeps):
+            levels = []
+            for l, v in enumerate(sw.values):
+                parts = by_level.get((tag, s, l))
+                if not parts:
+                    continue
+                r = next(p[3] for p in plans if p[0] == tag and p[1] == s and p[2] == l)
+                e = np.concatenate([p["e"] for p in parts])
+                nv = np.concatenate([p["nees"] for p in parts])
+                ok = np.concatenate([p["ok"] for p in parts])
+                secs = np.sum([p["seconds"] for p in parts], axis=0)
+                sim = float(sum(p["simulate_s"] for p in parts))
+                if tag == "main":
+                    tot_est += secs
+                    tot_sim += sim
+                    n_main += len(e)
+                summ = summarise_level(r, e, nv, ok, rig_bounds(r), baseline_sensor, secs)
+                summ.update({"index": l, "value": v, "n_trials": int(len(e)), "rig": _level_rig_json(r),
+                             "simulate_s": sim})
+                levels.append(summ)
+                raw[(tag, s, l) if tag == "reference" else (s, l)] = {"e": e, "nees": nv, "ok": ok}
+            entry = {"param": sw.param, "unit": sw.unit, "description": sw.description, "values": list(sw.values),
+                     "level": level if tag == "main" else "measurement", "levels": levels}
+            if levels:
+                (sweeps_json if tag == "main" else ref_json).append(entry)
+    wall = time.perf_counter() - t_start
+    data = {
+        "format": "basecal-accuracy",
+        "version": 1,
+        "setup": {
+            "rig": rig.to_json(),
+            "level": level,
+            "trials": trials,
+            "seed": int(seed),
+            "chunk_size": cs,
+            "scheduler": _scheduler_name(scheduler),
+            "backend": backend if level == "measurement" else "library",
+            "baseline_sensor": baseline_sensor,
+            "estimators": {k: {**ESTIMATOR_INFO[k], "bound": _bound_key(k, baseline_sensor)} for k in ESTIMATORS},
+            "reference_trials": int(reference_trials) if level == "image" else 0,
+        },
+        "sweeps": sweeps_json,
+        "timing": {
+            "wall_s": wall,
+            "trials": n_main,
+            "simulate_s": tot_sim,
+            "estimators_s": {k: float(tot_est[j]) for j, k in enumerate(ESTIMATORS)},
+            "per_trial_s": (tot_sim + float(tot_est.sum())) / max(n_main, 1),
+        },
+    }
+    if ref_json:
+        data["reference"] = ref_json
+    return SweepResults(data=data, raw=raw)
+
+
+def _scheduler_name(scheduler) -> str:
+    if scheduler is None or isinstance(scheduler, str):
+        return scheduler or "in-process"
+    return f"client:{getattr(scheduler, 'scheduler_info', lambda: {})().get('address', '?')}"
+
+
+def _level_rig_json(r: Rig) -> dict:
+    return {"n_points": r.n_points, "pixel_std": r.pixel_std, "joint_std": r.joint_std,
+            "area_std_rel": r.area_std_rel, "image_noise_std": r.image_noise_std,
+            "displacement_angle_rad": float(np.linalg.norm(log_se3(r.T_planned_actual)[3:])),
+            "displacement_mm": float(np.linalg.norm(r.T_planned_actual[:3, 3]))}

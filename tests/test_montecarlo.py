@@ -1,0 +1,275 @@
+"""Monte-Carlo sweeps: vectorised estimators vs the library, efficiency vs the CRLB, seeding, Dask."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cameras.transforms import apply_T, invert_T, log_se3
+from pipeline.estimators import estimate_closed_form
+from pipeline.kinematics import fk_points
+from pipeline.points import camera_points, encoder_points
+from synth import montecarlo as mc
+
+DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
+from synth.scene import DEFAULT_T_PLANNED_ACTUAL
+
+#: Trials a level in the efficiency test (the benchmark runs 10,000).
+TRIALS = 2500
+#: Batched and library estimates of the same draw agree to this many sigma. The library's
+#: Levenberg-Marquardt stops where its frozen-weight step stops lowering the full cost, a
+#: little short of the IRLS fixed point the batch solves to (up to ~0.05 sigma seen).
+AGREE_SIGMA = 0.1
+#: Monte-Carlo standard errors allowed below the efficiency target.
+MC_SIGMAS = 3.0
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return mc.preset_rig("default")
+
+
+@pytest.fixture(scope="module")
+def pixel_sweep(rig):
+    """The 'Done when' sweep, 0.1 to 3 px, measurement level, in-process."""
+    return mc.run_sweeps(rig, [mc.parse_sweep("pixel_std=0.1:3:8")], trials=TRIALS, seed=2026)
+
+
+# --------------------------------------------------------------------------- specs and rigs
+def test_parse_sweep_forms():
+    s = mc.parse_sweep("pixel_std=0.1:3:8")
+    assert s.param == "pixel_std" and len(s.values) == 8
+    np.testing.assert_allclose(s.values, np.geomspace(0.1, 3, 8))
+    assert mc.parse_sweep("joint_std=1e-4,1e-3").values == (1e-4, 1e-3)
+    np.testing.assert_allclose(mc.parse_sweep("displacement=0.5:2:4:lin").values, [0.5, 1.0, 1.5, 2.0])
+    assert mc.parse_points("6,12,18,50").values == (6, 12, 18, 50)
+    assert mc.parse_sweep("area_noise=0.01").param == "area_std_rel"
+    for bad in ("pixel_std", "pixel_std=0:3:8", "nope=1,2", "pixel_std=1:2", "pixel_std=a,b", "joint_std=-1,2"):
+        with pytest.raises(ValueError):
+            mc.parse_sweep(bad)
+
+
+def test_rig_levels_keep_the_geometry_consistent(rig):
+    for r in (rig, mc.rig_at(rig, "n_points", 8), mc.rig_at(rig, "displacement", 1.5)):
+        np.testing.assert_allclose(fk_points(r.robot, r.q_planned), r.grid, atol=1e-5)
+        np.testing.assert_allclose(fk_points(r.robot, r.q_actual), apply_T(invert_T(r.T_planned_actual), r.grid),
+                                   atol=1e-5)
+    big = mc.rig_at(rig, "displacement", 1.5)
+    np.testing.assert_allclose(log_se3(big.T_planned_actual), 1.5 * log_se3(DEFAULT_T_PLANNED_ACTUAL))
+    assert mc.rig_at(rig, "pixel_std", 2.0).pixel_std == 2.0
+    with pytest.raises(ValueError):
+        mc.preset_rig("nope")
+
+
+def test_rig_from_the_demo_dataset():
+    from pipeline.dataset import load_truth
+
+    r = mc.rig_from_dataset(str(DEMO))
+    assert r.n_points == 18 and r.pixel_std == pytest.approx(0.3) and r.joint_std == pytest.approx(2e-4)
+    d = log_se3(r.T_planned_actual @ invert_T(load_truth(str(DEMO))["T_planned_actual"]))
+    assert np.all(np.abs(d[:3]) < 1.0) and np.all(np.abs(d[3:]) < 2e-3)  # the encoders' estimate
+    res = mc.run_sweeps(r, [mc.parse_sweep("pixel_std=0.3")], trials=200, seed=1)
+    assert res.data["sweeps"][0]["levels"][0]["estimators"]["fused"]["n_ok"] == 200
+
+
+# --------------------------------------------------------------------------- vectorised == library
+@pytest.mark.parametrize("shape", ["sphere", "disc"])
+def test_batched_points_equal_the_pipeline(shape, rig):
+    import dataclasses
+
+    r = dataclasses.replace(rig, shape=shape)
+    tb = mc.true_blobs(r)
+    rng = np.random.default_rng(4)
+    uv = tb["uv"].reshape(-1, 2) + rng.normal(0, 0.5, (36, 2))
+    A = tb["area"].reshape(-1) * (1 + 0.01 * rng.normal(size=36))
+    p1, C1 = mc.camera_points_batch(r, uv, A, 0.5, 0.005 * A)
+    p2, C2 = camera_points(r.camera_model(), uv, A, pixel_std=0.5, area_std_px2=0.005 * A)
+    np.testing.assert_allclose(p1, p2, atol=1e-9)
+    np.testing.assert_allclose(C1, C2, rtol=1e-5, atol=1e-10)
+    Q = tb["q"].reshape(-1, 6) + rng.normal(0, 1e-3, (36, 6))
+    p1, C1 = mc.encoder_points_batch(r.robot, Q, 2e-4)
+    p2, C2 = encoder_points(r.robot, Q, 2e-4)
+    np.testing.assert_allclose(p1, p2, atol=1e-9)
+    np.testing.assert_allclose(C1, C2, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("pixel_std", [0.1, 3.0])
+def test_batched_estimators_equal_the_library(rig, pixel_std):
+    r = mc.rig_at(rig, "pixel_std", pixel_std)
+    draws = mc.draw_measurements(r, 6, np.random.default_rng(11))
+    batch = mc.estimate_all_batch(draws)
+    for m in range(len(draws)):
+        lib = mc.estimate_all_library(mc._draw_pairs(draws, m))
+        for name in mc.ESTIMATORS:
+            T, cov, _ = lib[name]
+            dev = np.abs(log_se3(batch[name][0][m] @ invert_T(T))) / np.sqrt(np.diag(cov))
+            assert np.all(dev < AGREE_SIGMA), (name, m, dev)
+            np.testing.assert_allclose(batch[name][1][m], cov, rtol=0.02 if name == "fused" else 1e-3,
+                                       atol=1e-3 * np.abs(cov).max())
+
+
+def test_closed_form_equals_scipy_align_vectors_and_the_library(rig):
+    draws = mc.draw_measurements(rig, 5, np.random.default_rng(2))
+    pp, pa = draws.cam_pp, draws.cam_pa
+    T, _, ok = mc.closed_form_batch(pp, pa)
+    assert ok.all()
+    for m in range(5):
+        a, b = pp[m] - pp[m].mean(0), pa[m] - pa[m].mean(0)
+        R_scipy = Rotation.align_vectors(a, b)[0].as_matrix()  # the peer implementation
+        np.testing.assert_allclose(T[m, :3, :3], R_scipy, atol=1e-10)
+        np.testing.assert_allclose(T[m], estimate_closed_form(pp[m], pa[m]).T_planned_actual, atol=1e-10)
+
+
+def test_fused_batch_is_the_kalman_filters_estimate(rig):
+    """The filter folds early measurements with weights at an intermediate rotation; its final
+    estimate matches the batch solve closely on almost every draw."""
+    r = mc.rig_at(rig, "pixel_std", 0.3)
+    draws = mc.draw_measurements(r, 20, np.random.default_rng(5))
+    T = mc.estimate_all_batch(draws)["fused"][0]
+    devs = []
+    for m in range(20):
+        Tk, cov, _ = mc.estimate_all_library(mc._draw_pairs(draws, m))["fused"]
+        devs.append(np.max(np.abs(log_se3(T[m] @ invert_T(Tk))) / np.sqrt(np.diag(cov))))
+    assert np.median(devs) < 0.02 and max(devs) < 1.0, devs
+
+
+def test_library_backend_gives_the_batch_numbers(rig):
+    sw = [mc.Sweep("pixel_std", (0.5,))]
+    a = mc.run_sweeps(rig, sw, trials=12, seed=3, backend="library").raw[(0, 0)]
+    b = mc.run_sweeps(rig, sw, trials=12, seed=3).raw[(0, 0)]
+    assert a["ok"].all() and b["ok"].all()
+    sd = np.sqrt(np.mean(b["e"] ** 2, axis=0))
+    assert np.all(np.abs(a["e"] - b["e"]) < AGREE_SIGMA * sd)
+
+
+# --------------------------------------------------------------------------- accuracy vs the bound
+def test_efficient_estimators_reach_the_bound(pixel_sweep):
+    levels = pixel_sweep.data["sweeps"][0]["levels"]
+    assert [lv["value"] for lv in levels][0] == pytest.approx(0.1) and levels[-1]["value"] == pytest.approx(3.0)
+    for lv in levels:
+        for name in ("weighted", "fused"):
+            e = lv["estimators"][name]
+            assert e["n_ok"] == TRIALS
+            for w in ("t", "r"):
+                assert e[f"efficiency_{w}"] >= 0.9 - MC_SIGMAS * e[f"efficiency_{w}_se"], (lv["value"], name, w, e)
+                assert e[f"efficiency_{w}"] <= 1.0 + MC_SIGMAS * e[f"efficiency_{w}_se"], (lv["value"], name, w, e)
+
+
+def test_unweighted_closed_form_falls_short_under_anisotropic_noise(pixel_sweep):
+    levels = pixel_sweep.data["sweeps"][0]["levels"]
+    for lv in levels[:4]:  # up to ~0.4 px the camera's depth noise dwarfs its lateral noise
+        cf, w = lv["estimators"]["closed_form"], lv["estimators"]["camera"]
+        assert cf["efficiency_t"] < 0.5 and cf["efficiency_r"] < 0.5
+        assert cf["efficiency_t"] < w["efficiency_t"] - 10 * w["efficiency_t_se"]
+        # the paper's Gauss-Newton converges to the same unweighted least squares
+        assert lv["estimators"]["paper"]["rmse_t_mm"] == pytest.approx(cf["rmse_t_mm"], rel=1e-6)
+    assert levels[0]["estimators"]["closed_form"]["efficiency_t"] < 0.1
+
+
+def test_fusion_beats_both_sensors(pixel_sweep):
+    for l, lv in enumerate(pixel_sweep.data["sweeps"][0]["levels"]):
+        b = lv["crlb"]
+        assert b["fused"]["rmse_t_mm"] < min(b["camera"]["rmse_t_mm"], b["encoders"]["rmse_t_mm"])
+        raw = pixel_sweep.raw[(0, l)]
+        j = {n: mc.ESTIMATORS.index(n) for n in ("fused", "camera", "encoders")}
+        for sl in (slice(0, 3), slice(3, 6)):
+            sq = {n: np.sum(raw["e"][:, k, sl] ** 2, axis=1) for n, k in j.items()}
+            for other in ("camera", "encoders"):
+                d = sq["fused"] - sq[other]  # paired: the same draws
+                assert d.mean() < MC_SIGMAS * d.std(ddof=1) / np.sqrt(len(d)), (lv["value"], other)
+        if lv["value"] < 0.5:  # where the camera adds a lot, strictly better on these draws
+            assert lv["checks"]["fused_below_single_t"] and lv["checks"]["fused_below_single_r"]
+
+
+def test_reported_covariances_are_honest(pixel_sweep):
+    from pipeline.crlb import nees_band
+
+    levels = pixel_sweep.data["sweeps"][0]["levels"]
+    for name in ("weighted", "fused"):
+        means = []
+        for lv in levels:
+            n = lv["estimators"][name]["nees"]
+            lo, hi = nees_band(n["n"], probability=0.999)  # 16 checks: a Bonferroni-wide band each
+            assert lo <= n["mean"] <= hi, (name, lv["value"], n)
+            means.append(n["mean"])
+        lo, hi = nees_band(TRIALS * len(levels))  # and the pooled 95 % band
+        assert lo <= np.mean(means) <= hi, (name, means)
+    assert levels[0]["estimators"]["closed_form"]["nees"]["mean"] > 7.0  # the unweighted one is not
+
+
+# --------------------------------------------------------------------------- seeding and scale-out
+def _same(a, b):
+    assert a.raw.keys() == b.raw.keys()
+    for k in a.raw:
+        for f in ("e", "nees", "ok"):
+            assert np.array_equal(a.raw[k][f], b.raw[k][f], equal_nan=True), (k, f)
+    strip = lambda d: {k: v for k, v in d.items() if k not in ("timing",)}  # noqa: E731
+    sa, sb = strip(a.data), strip(b.data)
+    sa["setup"] = {**sa["setup"], "scheduler": None}
+    sb["setup"] = {**sb["setup"], "scheduler": None}
+    for s in sa["sweeps"] + sb["sweeps"]:
+        for lv in s["levels"]:
+            lv.pop("simulate_s", None)
+            for e in lv["estimators"].values():
+                e.pop("seconds", None)
+    assert sa == sb
+
+
+SMALL = [mc.parse_sweep("pixel_std=0.2,2"), mc.parse_points("6,18")]
+
+
+def test_same_seed_same_numbers_different_seed_different(rig):
+    a = mc.run_sweeps(rig, SMALL, trials=300, seed=9, chunk_size=100)
+    b = mc.run_sweeps(rig, SMALL, trials=300, seed=9, chunk_size=100)
+    _same(a, b)
+    c = mc.run_sweeps(rig, SMALL, trials=300, seed=10, chunk_size=100)
+    assert not np.array_equal(a.raw[(0, 0)]["e"], c.raw[(0, 0)]["e"])
+
+
+def test_local_scheduler_gives_the_in_process_numbers(rig):
+    """``scheduler='local'``: a dask.distributed LocalCluster on all cores."""
+    pytest.importorskip("distributed")
+    a = mc.run_sweeps(rig, SMALL, trials=300, seed=4, chunk_size=100)
+    b = mc.run_sweeps(rig, SMALL, trials=300, seed=4, chunk_size=100, scheduler="local")
+    _same(a, b)
+    assert b.data["setup"]["scheduler"] == "local"
+
+
+def test_tcp_scheduler_on_a_local_cluster(rig):
+    """A running dask.distributed LocalCluster reached by its tcp:// address."""
+    distributed = pytest.importorskip("distributed")
+    import logging
+
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  silence_logs=logging.ERROR) as cluster:
+        addr = cluster.scheduler_address
+        assert addr.startswith("tcp://")
+        b = mc.run_sweeps(rig, SMALL[:1], trials=200, seed=6, chunk_size=50, scheduler=addr)
+        with distributed.Client(addr) as client:
+            c = mc.run_sweeps(rig, SMALL[:1], trials=200, seed=6, chunk_size=50, scheduler=client)
+    a = mc.run_sweeps(rig, SMALL[:1], trials=200, seed=6, chunk_size=50)
+    _same(a, b)
+    _same(a, c)
+
+
+def test_bad_options(rig):
+    with pytest.raises(ValueError):
+        mc.run_sweeps(rig, SMALL, trials=10, scheduler="bogus")
+    with pytest.raises(ValueError):
+        mc.run_sweeps(rig, SMALL, trials=10, level="nope")
+    with pytest.raises(ValueError):
+        mc.run_sweeps(rig, [mc.parse_sweep("image_noise_std=0.01")], trials=10)
+
+
+@pytest.mark.render
+@pytest.mark.slow
+def test_image_level_renders_and_extracts(rig):
+    res = mc.run_sweeps(rig, [mc.Sweep("pixel_std", (0.3,))], trials=1, level="image", seed=0, reference_trials=0)
+    lv = res.data["sweeps"][0]["levels"][0]
+    for name in mc.ESTIMATORS:
+        assert lv["estimators"][name]["n_ok"] == 1, name
+    fused = lv["estimators"]["fused"]["rmse_t_mm"]
+    assert fused < 5 * lv["crlb"]["fused"]["rmse_t_mm"]  # one trial: loosely at the bound
+    assert res.data["timing"]["per_trial_s"] > 0
+    print(f"image level: {res.data['timing']['per_trial_s']:.2f} s a trial")
