@@ -46,48 +46,117 @@ Method (and why)
 6. **Level.**  The plateau ``P`` is the median of the target's interior
    beyond the edge band (step 7; at first, of its pixels above 0.75 of the
    95th percentile), which is free of edge pixels and so unbiased under
-   noise.  The level is ``level_fraction * P`` (one half): the half level of
-   a blurred step lies on the step for any symmetric PSF, and is a fixed
-   fraction of a shaded (sphere-like) profile.
-7. **Sub-pixel area ("coverage" moment).**  Each pixel gets a weight: 1 in
-   the interior of the half-level region, 0 far outside, and ``D / P`` (not
-   clipped, so zero-mean noise stays zero-mean) in a band of ``2.5 sigma_e +
-   0.5`` px either side of the region's boundary, ``sigma_e`` being the edge
-   blur measured from the 25 %/75 % pixel counts.  For an anti-aliased edge
-   the band pixels' values *are* their partial coverage, and for a blurred
-   edge the band holds the whole blurred flux, so the weight sum is the area
-   without a pixel count's quantisation and without the curvature bias of a
-   half-level polygon (whose chords lose about 1 px² and whose level sits
-   ``sigma²/2R`` inside a blurred disc, another ``pi sigma²``).  Noise enters
-   only through the band.  Measured (noiseless, random sub-pixel centres):
-   worst 0.1 % on anti-aliased discs of radius >= 10 px (0.35 % at 3 px),
-   0.07 % on Gaussian-blurred ones (``sigma <= R / 8``); with noise, on
-   gradient and vignetted backgrounds, unbiased within 0.01 %.
-8. **Centroid.**  The centroid of the half-level region, from the polygon
-   moments of its marching-squares contour (``skimage.measure.find_contours``
-   at the level, interpolated, holes subtracted).  In the tests this is
-   unbiased everywhere, has a pixel-phase error of 0.009 px rms (0.026 px
-   at worst, R = 10 px) on sharp noiseless edges, and is 2x less sensitive to background texture than the
-   coverage moments and 4x less than background-subtracted intensity moments
-   (which weight every texture pixel in the window), while within a factor
-   of two of the best under white noise.  ``centroid_method='coverage'`` and
-   ``'intensity'`` give the other two.
-9. **Ellipse.**  From the second central moments of the coverage weights
-   (less the 1/12 px² variance of a pixel), which for a uniform ellipse are
-   ``a²/4`` and ``b²/4``: robust to contour noise and consistent with the
-   area.  ``centre_uv`` is the centroid; ``angle_rad`` the direction of the
-   major axis from +u towards +v (clockwise on screen, as OpenCV's
-   angles), in ``(-pi/2, pi/2]``.
-10. **Roundness.**  ``circularity = 4 pi A / P²`` of the outer half-level
-    polygon: 1 for a disc, 0.94 for a 1.5:1 ellipse, 0.84 for 2:1, 0.80 for
-    a square (corners cut by the interpolation).  Default limit 0.85.
+   noise.  The level is ``level_fraction * P`` (one half).  The half-level
+   region gives the rivals' comparison (step 4), the roundness (step 11) and
+   the first guess of the edge (step 8).
+7. **Level area** (``area_method='level'``, the coverage moment).  Each pixel
+   gets a weight: 1 in the interior of the half-level region, 0 far outside,
+   and ``D / P`` (not clipped, so zero-mean noise stays zero-mean) in a band
+   of ``2.5 sigma_e + 0.5`` px either side of the region's boundary,
+   ``sigma_e`` being the edge blur measured from the 25 %/75 % pixel counts.
+   For an anti-aliased edge of a *flat* target the band pixels' values are
+   their partial coverage, and for a blurred one the band holds the whole
+   blurred flux, so the weight sum is the area (0.1 % on discs of radius >=
+   10 px).  But the flux is divided by the plateau: where the brightness falls
+   towards the rim (a shaded sphere), the area is biased low, -16 % with the
+   rim at 30 % of the centre, -3 % for basecal's own renders (rim ~70 %), and
+   the fraction depends on the shading.
+8. **Edge area** (``area_method='edge'``, the default): the true silhouette,
+   whatever the shading.  For any shading the silhouette is where the
+   intensity steps down to the background; that step, blurred by the PSF and
+   the pixel, is what is fitted.
 
-A shaded sphere's area is a fixed-level area: with the rim at 30 % of the
-centre it is about 0.84 of the silhouette, within 1 % of that from radius 8
-to 32 px, so an area law ``z = z0 sqrt(A0 / A)`` calibrated with this
-extractor holds; with edge blur that is constant in pixels, the fraction
-varies a little with size.  Blurred discs with ``R < 4 sigma`` have no
-plateau and their area is biased high by a few per cent.
+   a. *Rays.*  From the coverage centroid ``M = 2 pi R`` radial rays (64 to
+      180) sample the background-subtracted window bilinearly every 0.25 px
+      (``cv2.remap``); each profile is smoothed by 0.5 px and differentiated,
+      and the outermost strong maximum of ``-dI/dr`` (above 0.3 of the ray's
+      largest and 4 times the derivative's noise; parabola through the peak)
+      is the edge point.  Rays that disagree with their neighbours are
+      dropped; ``cv2.fitEllipseDirect`` of the points is the first ellipse,
+      the gradient peaks' width a first PSF.  (``area_method='gradient'``
+      stops here: the area of the edge curve, ``1/2 sum r^2 dtheta``, plus
+      the ``pi s^2`` by which a blurred curved edge's gradient maximum lies
+      inside it.  Unbiased on flat discs, but the gradient maximum of a shaded
+      rim lies inside the silhouette too: -3 % at R = 12 px, rim 30 %.)
+   b. *Limb model.*  The pixels from ``3 s + 1.5`` px outside to
+      ``min(max(4 s + 3, 5), 0.7 R)`` px inside that ellipse (``s``: the blur
+      across the edge, PSF and pixel) are modelled as a background (a constant
+      and a gradient) plus ``sum_j c_j(theta) B_j(d)``: ``d`` the distance
+      inside the ellipse, and ``B_j`` the pixel average of the Gaussian-blurred
+      (PSF ``sigma``) basis ``j``: a step (the rim's own brightness), a
+      square-root ramp ``sqrt(d (1 - d / 2R))`` and a linear ramp ``d``.
+      A step plus the square-root ramp is *exactly* a Lambertian sphere's
+      ``ambient + k cos(theta) = a + b sqrt(1 - (r / R)^2)`` for any rim
+      brightness (0 % included), and the linear ramp takes up other shading
+      (a gamma-encoded renderer output, specular wings, a tilted light).  The
+      pixel is the exact box, a trapezoid along the normal, so the blurred
+      bases are second differences of tabulated antiderivatives
+      (``E[(u + Z)_+^(p+2)]``); a blurred curved edge lies ``(sigma^2 + 1/12)
+      / 2R`` inside its 1-D profile, which the model includes.  Fitted by
+      Levenberg-Marquardt: the ellipse (5), ``sigma`` (as its variance, which
+      reaches a sharp edge in one step) and, by linear least squares at every
+      step, the shading and background coefficients.
+   c. *Model choice.*  Three nested models: *flat* (the step, its height
+      varying to the second harmonic around the rim), *shaded* (plus the two
+      ramps, constant around the rim) and *asymmetric* (the ramps to the first
+      harmonic, for a light off the axis; one Levenberg-Marquardt step from
+      the shaded fit).  The shaded model is taken where its terms are
+      significant (F test of the residuals: weight 0 below F = 3, 1 above 6)
+      and change the area significantly (|t| of the area change against the
+      variances: 0 below 1.5, 1 above 3) -- or where F > 10-20, the flat limb
+      being plainly wrong; the asymmetric terms in proportion to their own F.
+      Where the flat fit's edge is wider than the rays' (blur at low contrast,
+      or a shaded rim), the pixels are chosen again for it.
+      A flat target keeps the flat fit's precision (and its unbiasedness for
+      any symmetric PSF); a shaded one gets its silhouette.
+   d. *Fallback.*  Fewer than half the rays with an edge, fewer than 60 pixels
+      near it, or a fit that leaves the rays' ellipse (centre by more than R/4,
+      area by more than -30 % / +40 %): the level area (``quality.area_method``
+      says which was used).
+
+   Measured (``benchmarks/bench_blob_accuracy.py``; 8-bit, contrast 100
+   sigma, R = 8 to 30 px; bias +- spread of area / silhouette): flat discs,
+   sharp or with a PSF of sigma 0.5 to 2 px, |bias| <= 0.1 %, spread <= 0.25
+   % (level: the same); Lambertian spheres with the rim at 0, 30, 70 % of the
+   centre, |bias| <= 0.33 % at R = 8 px, <= 0.1 % from 12 px (level: -29,
+   -16, -4.4 to -1.6 %); the same with a 1 px PSF, <= 0.54 % (spread <= 1 %;
+   2.8 % for a 0 % rim at R = 8 px), <= 0.15 % from 12 px; gamma-encoded
+   shading -0.2 % (rim 30 %), -1.1 % to -0.3 % (rim 0 %); a light 25 deg off
+   the axis +0.5 % at 8 px, <= 0.4 % beyond; a specular highlight -3.2 % at
+   8 px, -0.7 % at 12, <= 0.05 % beyond; a textured sphere <= 0.11 %.  At
+   contrast 20 sigma the spread grows (flat discs <= 0.6 %, rims 70 and 30 %
+   <= 1.1 %, a 0 % rim 2.6 % at 8 px, 0.9 % at 12), most where a dark rim is
+   also blurred and small (R <= 12 px with a 1 px PSF: the step barely shows;
+   1.5 to 15 %).  ``quality.area_std_px2`` is the fit's formal standard
+   deviation of the area.  basecal's renders (pyrender, R = 12.7 px): -0.32 %
+   +- 0.18 % (level -2.69 %).  Those renders shade a partly covered pixel
+   once, at its centre (4x MSAA), which makes the edge pixels of a shaded
+   sphere darker than their coverage: the remaining -0.3 % is that (a
+   synthetic 4x-MSAA image of a 70 %-rim sphere, R = 12.7 px, gives -0.38 %).  One
+   of basecal's 640 x 480 renders takes about 7 ms (2.7 ms with the level
+   area), an R = 30 px target 13.5 ms (5.6 ms), on a shared 2-core machine.
+9. **Centroid.**  By default (``centroid_method='edge'``) the centre of the
+   edge ellipse: the silhouette's centre, which the depth model inverts.  The
+   half-level contour's centroid (``'contour'``: polygon moments of the
+   marching-squares contour at the level, holes subtracted) follows the
+   shading: 0.75 to 2.9 px off for a sphere lit 25 deg off the axis (edge:
+   0.04 px), 0.041 against 0.024 px rms on basecal's renders; on sharp flat
+   discs and shaded spheres the edge centre is 2 to 4x more precise, on
+   textured or gradient backgrounds 3x; only for blurred targets at contrast
+   20 sigma is the contour centroid up to 20 % less noisy.  Where
+   the edge cannot be measured, the contour centroid.  ``'coverage'`` and
+   ``'intensity'`` give the coverage-weight and the background-subtracted
+   intensity moments.
+10. **Ellipse.**  With the edge area, the edge ellipse (centre, semi-axes,
+    angle); with the level area, from the second central moments of the
+    coverage weights (less the 1/12 px² variance of a pixel), which for a
+    uniform ellipse are ``a²/4`` and ``b²/4``.  ``centre_uv`` is the
+    centroid; ``angle_rad`` the direction of the major axis from +u towards
+    +v (clockwise on screen, as OpenCV's angles), in ``(-pi/2, pi/2]``.
+11. **Roundness.**  ``circularity = 4 pi A / P²`` of the outer half-level
+    polygon: 1 for a disc, 0.94 for a 1.5:1 ellipse, 0.84 for 2:1, 0.80 for
+    a square (corners cut by the interpolation).  Default limit 0.85.  (The
+    edge model is an ellipse: a sphere's or a facing disc's silhouette.)
 
 Saturation
 ----------
@@ -96,9 +165,10 @@ saturation level: the dtype maximum (255, 65535), 1.0 for a float image
 within [0, 1] (other float images: never), or ``saturation_level`` (e.g. 4095
 for 12-bit data in 16-bit files).  Where the plateau is clipped the level is
 taken from the clipped value, lower than the true half level, and edge
-pixels read as more covered than they are: the area is biased *high* (+4 %
-for a sharp disc of radius 12 px whose true plateau is twice the clipped
-one), while the centroid of a symmetric blob stays unbiased.  So a blob with
+pixels read as more covered than they are: the level area is biased *high*
+(+4 % for a sharp disc of radius 12 px whose true plateau is twice the
+clipped one).  The edge fit leaves clipped pixels out, and its area stays
+within 0.5 % there; the centroid of a symmetric blob stays unbiased.  A blob with
 more than ``saturated_fraction_max`` (10 %) of its half-level region
 saturated is rejected (``reason='saturated'``) by default; with
 ``reject_saturated=False`` it is returned with ``quality.saturated=True`` so
@@ -177,11 +247,17 @@ class BlobParams:
     level_fraction : float
         Fraction of the plateau at which the silhouette is taken (0.5: half
         level).
-    centroid_method : {'contour', 'coverage', 'intensity'}
-        Centroid estimator: polygon moments of the half-level contour
-        (default: the least sensitive to background texture), coverage-weight
-        moments (best on sharp edges under white noise), or background-
+    centroid_method : {'edge', 'contour', 'coverage', 'intensity'}
+        Centroid estimator: the centre of the edge ellipse (default: the
+        silhouette's centre, whatever the shading; the contour centroid where
+        the edge cannot be measured), polygon moments of the half-level
+        contour (follows the shading), coverage-weight moments, or background-
         subtracted intensity moments (for comparison).
+    area_method : {'edge', 'gradient', 'level'}
+        Area (and ellipse) estimator: the limb-model fit of the edge (default:
+        the true silhouette for any shading, blur up to 2 px), the radial
+        max-gradient rays alone, or the half-level coverage moment (exact for
+        flat targets, biased low where the rim is darker than the centre).
     ambiguity_ratio : float
         A rival blob whose area at the target's half level is at least this
         fraction of the target's makes the image ``'ambiguous'``; a smaller
@@ -211,7 +287,8 @@ class BlobParams:
     detect_sigma: float = 5.0
     min_contrast: float = 8.0
     level_fraction: float = 0.5
-    centroid_method: str = "contour"
+    centroid_method: str = "edge"
+    area_method: str = "edge"
     ambiguity_ratio: float = 0.5
     min_circularity: float = 0.85
     reject_saturated: bool = True
@@ -225,10 +302,12 @@ class BlobParams:
             raise ValueError(f"colour_mode must be 'luminance', 'max' or 'mean', not {self.colour_mode!r}")
         if self.channel_order not in ("rgb", "bgr"):
             raise ValueError(f"channel_order must be 'rgb' or 'bgr', not {self.channel_order!r}")
-        if self.centroid_method not in ("coverage", "contour", "intensity"):
+        if self.centroid_method not in ("coverage", "contour", "intensity", "edge"):
             raise ValueError(
-                f"centroid_method must be 'coverage', 'contour' or 'intensity', not {self.centroid_method!r}"
+                f"centroid_method must be 'edge', 'coverage', 'contour' or 'intensity', not {self.centroid_method!r}"
             )
+        if self.area_method not in ("edge", "gradient", "level"):
+            raise ValueError(f"area_method must be 'edge', 'gradient' or 'level', not {self.area_method!r}")
         if not 0.0 < self.level_fraction < 1.0:
             raise ValueError(f"level_fraction must lie in (0, 1), got {self.level_fraction}")
         if not 0.0 < self.ambiguity_ratio <= 1.0:
@@ -294,6 +373,18 @@ class BlobQuality:
         Half-level area of the largest rival over the target's (0: none).
     edge_width_px : float
         Measured 25 %-75 % edge width (about 1.35 sigma of a Gaussian blur).
+    area_method : str
+        The estimator that gave ``area_px2``: 'edge', 'gradient' or 'level'
+        (the level area where the edge could not be measured).
+    edge_blur_px : float
+        The PSF sigma (px, the pixel excluded) the edge fit found; NaN where
+        the edge was not measured.
+    limb_shading : float
+        Weight (0..1) of the shaded-limb model in the edge fit: 0 for a flat
+        target, 1 for a clearly shaded sphere; NaN where not measured.
+    area_std_px2 : float
+        Formal standard deviation of the edge fit's area (noise only), px²;
+        NaN for the other estimators.
     """
 
     contrast: float
@@ -307,6 +398,10 @@ class BlobQuality:
     n_candidates: int
     second_best_ratio: float
     edge_width_px: float
+    area_method: str = "level"
+    edge_blur_px: float = math.nan
+    limb_shading: float = math.nan
+    area_std_px2: float = math.nan
 
 
 @dataclass(frozen=True, eq=False)
@@ -319,18 +414,19 @@ class Blob:
         Sub-pixel centroid ``(u, v)``, px, OpenCV convention (centre of the
         top-left pixel at ``(0, 0)``).
     area_px2 : float
-        Projected area at the half level, px², with partial-pixel coverage
-        (the coverage moment, see the module notes).
+        Projected area of the silhouette, px²: of the edge ellipse by default,
+        or the half-level coverage moment (see the module notes and
+        ``quality.area_method``).
     ellipse : BlobEllipse
-        Moment ellipse of the silhouette (``pi a b`` equals the area for an
-        elliptical blob).
+        The silhouette ellipse (the edge ellipse, or the coverage moments'
+        one; ``pi a b`` equals the area for an elliptical blob).
+    quality : BlobQuality
+        Quality record.
 
     Notes
     -----
     Frozen; compared by identity (the fields hold arrays).  The arrays are
     read-only.
-    quality : BlobQuality
-        Quality record.
     """
 
     centroid_uv: np.ndarray
@@ -587,6 +683,487 @@ class _Cand:
 
 
 # --------------------------------------------------------------------------
+# edge-based silhouette: radial max-gradient rays and the limb-model fit
+# --------------------------------------------------------------------------
+#
+# The limb model (see the module notes) describes each pixel near the edge as
+#     background + sum_j c_j(theta) * sigma^p_j F_j((d' + t) / sigma), averaged over the pixel,
+# d' the inside-positive distance to the ellipse (less the curvature shift of a blurred
+# curved edge), t the offset within the pixel along the normal, and
+#     F_j(u) = E[(u + Z)_+^p_j], Z ~ N(0, 1), p = 0 (a step), 1/2 (a square-root ramp), 1 (a ramp):
+# the unit-blurred basis.  A pixel's box seen along the normal is a trapezoid, box(w) * box(n),
+# so its average of F_j is a second difference of the second antiderivative
+#     G2_j(u) = E[(u + Z)_+^(p+2)] / ((p + 1)(p + 2)),   G1_j = G2_j' = E[(u + Z)_+^(p+1)] / (p + 1),
+# which are tabulated (fine nodes on [-9, 40], coarse ones on [40, 400], series beyond).
+
+_TAB_U0, _TAB_DU, _TAB_UM = -9.0, 0.004, 40.0  # fine nodes on [-9, 40]
+_TAB_DU2, _TAB_U1 = 0.05, 400.0  # coarse nodes on [40, 400] (the functions are smooth there)
+_TAB_NM = int(round((_TAB_UM - _TAB_U0) / _TAB_DU))  # index of the node at u = 40
+_TAB = None
+_P_EXP = (0.0, 0.5, 1.0)
+_TRAP_SIGN = np.array([1.0, -1.0, -1.0, 1.0])
+_VAR_PIX = 1.0 / 12.0  # variance of a pixel's box along any direction
+_VAR_BILINEAR = 1.0 / 6.0  # mean variance bilinear interpolation adds (the 'gradient' rays)
+_SIG_MIN = 0.02  # least PSF sigma of the model, px
+_MAX_ORDER = 2  # highest angular harmonic of the shading
+
+# Nested limb models, as (basis j, angular harmonic order) terms; the background (a constant
+# and a gradient) is always in.  Flat: a step whose height varies around the rim.  Shaded:
+# plus a square-root and a linear ramp inside it (a Lambertian sphere is exactly a step plus
+# the sphere's cos(theta)).  Asymmetric: the ramps vary around the rim (light off the axis).
+_TERMS_FLAT = ((0, 2),)
+_TERMS_SHADED = ((0, 2), (1, 0), (2, 0))
+_TERMS_ASYM = ((0, 2), (1, 1), (2, 1))
+_SHADING_F = (3.0, 6.0)  # the shaded model's weight rises from 0 to 1 with the F of its terms...
+_SHADING_T = (1.5, 3.0)  # ... times that with |t| of its area change ...
+_SHADING_F_SURE = (10.0, 20.0)  # ... unless F is so large that the flat model is plainly wrong
+_SHADING_F_ASYM = (3.0, 6.0)  # F of the asymmetric terms
+_D_IN = (4.0, 3.0, 5.0, 0.7)  # the fit reaches min(max(4 s + 3, 5), 0.7 R) px inside the edge
+_MIN_LIMB_PX = 60  # fewer pixels near the edge: no limb fit
+
+
+def _limb_asymptotic(u: np.ndarray) -> np.ndarray:
+    """G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 for u >= 10 (series, 1e-9 relative): shape u.shape + (6,)."""
+    u2 = u * u
+    r = np.sqrt(u)
+    iu2 = 1.0 / u2
+    g1_half = (2.0 / 3.0) * u * r * (1.0 + 3.0 / 8.0 * iu2 + 9.0 / 128.0 * iu2 * iu2)
+    g2_half = (4.0 / 15.0) * u2 * r * (1.0 + 15.0 / 8.0 * iu2 - 15.0 / 128.0 * iu2 * iu2)
+    half = 0.5 * (u2 + 1.0)
+    return np.stack([half, g2_half, (u2 * u + 3.0 * u) / 6.0, u, g1_half, half], axis=-1)
+
+
+def _limb_table() -> dict:
+    """Tables (n, 6) float64 of G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 on the u nodes and
+    their steps to the next node, and the same of (G2_0, G1_0) alone, keyed by their
+    width (built once, a few ms, 2.5 MB)."""
+    global _TAB
+    if _TAB is None:
+        from scipy.special import gamma, ndtr, pbdv
+
+        u = np.concatenate([_TAB_U0 + _TAB_DU * np.arange(_TAB_NM),
+                            _TAB_UM + _TAB_DU2 * np.arange(int(round((_TAB_U1 - _TAB_UM) / _TAB_DU2)) + 1)])
+        phi = np.exp(-0.5 * u * u) / math.sqrt(2.0 * math.pi)
+        Phi = ndtr(u)
+        tab = _limb_asymptotic(np.maximum(u, 10.0))
+        # p = 0 and 1: closed forms in Phi and phi
+        tab[:, 0] = 0.5 * ((u * u + 1.0) * Phi + u * phi)
+        tab[:, 3] = u * Phi + phi
+        tab[:, 2] = ((u**3 + 3.0 * u) * Phi + (u * u + 2.0) * phi) / 6.0
+        tab[:, 5] = tab[:, 0]
+        # p = 1/2: E[(u + Z)_+^nu] = Gamma(nu + 1) exp(-u^2 / 4) D_{-nu-1}(-u) / sqrt(2 pi)
+        near = u <= 10.0
+        un = u[near]
+        for col, nu, norm in ((1, 2.5, 3.75), (4, 1.5, 1.5)):
+            tab[near, col] = (gamma(nu + 1.0) * np.exp(-un * un / 4.0) * pbdv(-nu - 1.0, -un)[0]
+                              / (math.sqrt(2.0 * math.pi) * norm))
+        step = np.vstack([tab[1:] - tab[:-1], np.zeros((1, 6))])
+        _TAB = {6: (np.ascontiguousarray(tab), np.ascontiguousarray(step)),
+                # the step alone (G2_0, G1_0), for the flat model
+                2: (np.ascontiguousarray(tab[:, [0, 3]]), np.ascontiguousarray(step[:, [0, 3]]))}
+    return _TAB
+
+
+def _limb_lookup(u: np.ndarray, width: int = 6) -> np.ndarray:
+    """G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 (width 6) or G2_0, G1_0 (width 2) at ``u``
+    (any shape): shape u.shape + (width,)."""
+    tab, step = _limb_table()[width]
+    x = (u - _TAB_U0) * (1.0 / _TAB_DU)
+    hi = x > _TAB_NM
+    if hi.any():  # the coarse nodes
+        x = np.where(hi, _TAB_NM + (u - _TAB_UM) * (1.0 / _TAB_DU2), x)
+    np.clip(x, 0.0, tab.shape[0] - 2.0, out=x)
+    i = x.astype(np.intp)
+    x -= i
+    out = tab.take(i, axis=0)  # (much faster than fancy indexing)
+    out += x[..., None] * step.take(i, axis=0)
+    lim = _TAB_U1 - 2.0 * _TAB_DU2
+    if u.max() > lim:
+        far = _limb_asymptotic(np.maximum(u, lim))
+        out = np.where((u > lim)[..., None], far if width == 6 else far[..., [0, 3]], out)
+    return out
+
+
+def _harmonics(theta: np.ndarray, order: int) -> np.ndarray:
+    cols = [np.ones_like(theta)]
+    for k in range(1, order + 1):
+        cols += [np.cos(k * theta), np.sin(k * theta)]
+    return np.stack(cols)
+
+
+def _conic(cx, cy, a, b, ang) -> np.ndarray:
+    """Ellipse as q = (cx, cy, m11, m12, m22): the points p with (p - c)^T M (p - c) = 1."""
+    c, s = math.cos(ang), math.sin(ang)
+    ia, ib = 1.0 / (a * a), 1.0 / (b * b)
+    return np.array([cx, cy, c * c * ia + s * s * ib, c * s * (ia - ib), s * s * ia + c * c * ib])
+
+
+def _conic_axes(q) -> tuple[float, float, float]:
+    """(major, minor, angle) of the conic q; angle in (-pi/2, pi/2]."""
+    m11, m12, m22 = q[2], q[3], q[4]
+    tr = m11 + m22
+    disc = math.sqrt(max(0.0, 0.25 * (m11 - m22) ** 2 + m12 * m12))
+    lo, hi = 0.5 * tr - disc, 0.5 * tr + disc
+    ang = 0.5 * math.atan2(-2.0 * m12, m22 - m11)  # the small eigenvalue's direction: the major axis
+    if ang <= -math.pi / 2:
+        ang += math.pi
+    return 1.0 / math.sqrt(max(lo, 1e-300)), 1.0 / math.sqrt(max(hi, 1e-300)), ang
+
+
+def _conic_area(q) -> float:
+    return math.pi / math.sqrt(max(q[2] * q[4] - q[3] * q[3], 1e-300))
+
+
+def _conic_dist(X, Y, q, jac: bool = False):
+    """Inside-positive distance to the ellipse q, to first order (exact for a circle),
+    and with ``jac`` its derivatives with respect to q, shape (5, N)."""
+    x = X - q[0]
+    y = Y - q[1]
+    gx = q[2] * x + q[3] * y
+    gy = q[3] * x + q[4] * y
+    rho = np.sqrt(np.maximum(x * gx + y * gy, 1e-12))
+    gn = np.sqrt(gx * gx + gy * gy) + 1e-12
+    d = (1.0 - rho) * rho / gn
+    if not jac:
+        return d
+    # from d rho^2 / dq and d |g|^2 / dq
+    f1 = (1.0 - 2.0 * rho) / (2.0 * rho * gn)
+    f2 = d / (gn * gn)
+    dd = np.empty((5, x.size))
+    dd[0] = -2.0 * f1 * gx + f2 * (gx * q[2] + gy * q[3])
+    dd[1] = -2.0 * f1 * gy + f2 * (gx * q[3] + gy * q[4])
+    dd[2] = x * (f1 * x - f2 * gx)
+    dd[3] = 2.0 * f1 * x * y - f2 * (gx * y + gy * x)
+    dd[4] = y * (f1 * y - f2 * gy)
+    return d, dd
+
+
+def _ray_edges(dw, cx, cy, a, b, ang, sigma0, noise):
+    """Outermost strong maximum of -dI/dr on M radial rays from (cx, cy).
+
+    ``a, b, ang``: an ellipse that predicts the edge radius roughly (within -40 %
+    / +35 %).  The background-subtracted window is sampled bilinearly every
+    0.25 px, smoothed by 0.5 px along the ray and differentiated; on each ray the
+    outermost local maximum of -dI/dr above 0.3 of the ray's largest (and above
+    4 times the derivative's noise) is the edge, refined by a parabola.  Returns (theta, r, ok, sigma,
+    s2): the ray angles, edge radii, usable rays, the PSF sigma from the median
+    width of the gradient peaks, and that median squared width (px^2).
+    """
+    step = 0.25
+    rm = math.sqrt(a * b)
+    m = int(min(180, max(64, round(2.0 * math.pi * rm))))
+    th = (np.arange(m) + 0.5) * (2.0 * math.pi / m)
+    ct, st = np.cos(th), np.sin(th)
+    rexp = 1.0 / np.sqrt((np.cos(th - ang) / a) ** 2 + (np.sin(th - ang) / b) ** 2)
+    rlo = np.maximum(0.5, 0.6 * rexp - 1.0)
+    ns = int(math.ceil(float((1.35 * rexp + 3.0 * sigma0 + 3.0 - rlo).max()) / step)) + 1
+    r = rlo[:, None] + step * np.arange(ns, dtype=np.float64)[None, :]
+    mx = (cx + r * ct[:, None]).astype(np.float32)
+    my = (cy + r * st[:, None]).astype(np.float32)
+    p = cv2.remap(dw, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    p = cv2.GaussianBlur(p, (9, 1), 2.0, borderType=cv2.BORDER_REPLICATE)  # 0.5 px along the ray
+    gr = np.zeros_like(p)
+    gr[:, 1:-1] = (p[:, :-2] - p[:, 2:]) * (0.5 / step)
+    # the derivative's noise, from the samples well outside the expected edge and
+    # inside the window (beyond it the border is replicated)
+    hh, ww = dw.shape
+    out = ((r > (1.15 * rexp + 3.0 * sigma0 + 1.5)[:, None]) & (mx >= 1) & (mx <= ww - 2)
+           & (my >= 1) & (my <= hh - 2))
+    out[:, [0, -1]] = False
+    tail = gr[out]
+    if tail.size >= 50:
+        gnoise = _MAD_TO_SIGMA * float(np.median(np.abs(tail - np.median(tail))))
+    else:
+        gnoise = noise
+    thr = np.maximum(0.3 * gr.max(axis=1), 4.0 * max(gnoise, 0.1 * noise))
+    mid = gr[:, 1:-1]
+    pk = (mid >= gr[:, :-2]) & (mid > gr[:, 2:]) & (mid >= thr[:, None])
+    has = pk.any(axis=1)
+    k = np.clip(ns - 2 - np.argmax(pk[:, ::-1], axis=1), 1, ns - 2)
+    rows = np.arange(m)
+    gm, g0, gp = gr[rows, k - 1], gr[rows, k], gr[rows, k + 1]
+    den = gm - 2.0 * g0 + gp
+    neg = den < 0
+    off = np.where(neg, 0.5 * (gm - gp) / np.where(neg, den, -1.0), 0.0)
+    re = r[rows, k] + step * np.clip(off, -1.0, 1.0)
+    ok = has & neg
+    # width of the gradient peak (a Gaussian's g / g'' = -s^2): PSF, pixel (1/12),
+    # bilinear interpolation (1/6 on average) and the 0.5 px smoothing
+    s2 = np.where(neg, -g0 / np.where(neg, den, -1.0), np.nan) * (step * step)
+    s2m = float(np.median(s2[ok])) if ok.any() else sigma0**2 + _VAR_PIX + _VAR_BILINEAR + 0.25
+    sig = math.sqrt(max(0.0, s2m - 0.25 - _VAR_BILINEAR - _VAR_PIX))
+    # drop rays that disagree with their neighbours
+    if ok.sum() >= 8:
+        rr = np.where(ok, re, np.median(re[ok]))
+        idx = (np.arange(m)[:, None] + np.arange(-3, 4)[None, :]) % m
+        dev = np.abs(rr - np.median(rr[idx], axis=1))
+        ok &= dev <= max(0.5, 4.0 * _MAD_TO_SIGMA * float(np.median(dev[ok])))
+    return th, re, ok, sig, s2m
+
+
+class _LimbData:
+    """The pixels a limb fit uses, and what does not change during the fit."""
+
+    def __init__(self, X, Y, z, q0):
+        self.X, self.Y, self.z = X, Y, z
+        th = np.arctan2(Y - q0[1], X - q0[0])
+        self.H = _harmonics(th, _MAX_ORDER)
+        # a pixel's box seen along the (radial) normal: box(w) * box(n), w, n = |cos|, |sin|,
+        # a trapezoid (n kept at 0.15 px or more, so that its second difference below stays
+        # well conditioned; the variance is kept)
+        ac, as_ = np.abs(np.cos(th)), np.abs(np.sin(th))
+        n = np.maximum(np.minimum(ac, as_), 0.15)
+        w = np.sqrt(1.0 - n * n)
+        self.e = np.stack([0.5 * (w + n), 0.5 * (w - n), -0.5 * (w - n), -0.5 * (w + n)])  # (4, N)
+        self.inv_area = 1.0 / (w * n)
+
+
+def _limb_eval(data: _LimbData, q, sig, terms):
+    """The limb model at (q, sigma): basis rows Bt (L, N), their derivatives with respect
+    to the edge distance (Dd) and to sigma (Ds), the distance's derivatives with respect
+    to q (5, N), and the mean radius."""
+    d, dd = _conic_dist(data.X, data.Y, q, jac=True)
+    rm = (q[2] * q[4] - q[3] * q[3]) ** -0.25
+    dp = d - (sig * sig + _VAR_PIX) / (2.0 * rm)  # the 2-D blur of a curved edge moves it inwards
+    u = (dp[None, :] + data.e) * (1.0 / sig)  # (4, N)
+    nb = 1 + max(j for j, _ in terms)  # bases used: their columns of the tables
+    t = _limb_lookup(u, 6 if nb > 1 else 2)  # (4, N, 6 or 2)
+    g1 = t.shape[-1] // 2  # where the G1 columns start
+    # the pixel's trapezoid: second differences of G2 (the value) and G1 (its u-derivative)
+    S = np.einsum("k,knc->nc", _TRAP_SIGN, t)
+    SU = np.einsum("k,kn,knc->nc", _TRAP_SIGN, u, t[..., g1:])
+    ia = data.inv_area
+    n_rows = sum(2 * o + 1 for _, o in terms) + 3
+    Bt = np.empty((n_rows, d.size))
+    Dd = np.zeros((n_rows, d.size))
+    Ds = np.zeros((n_rows, d.size))
+    row = 0
+    for j, order in terms:
+        pj = _P_EXP[j]
+        k = 2 * order + 1
+        h = data.H[:k]
+        c = (sig ** (pj + 1.0)) * ia
+        v = (c * sig) * S[:, j]
+        vd = c * S[:, g1 + j]
+        vs = c * ((pj + 2.0) * S[:, j] - SU[:, j])
+        if j == 1:  # sqrt(d) (1 - d / 2R)^(1/2): exactly a sphere's cos(theta) near and away from the rim
+            fac = np.sqrt(np.clip(1.0 - np.maximum(d, 0.0) / (2.0 * rm), 1e-6, 1.0))
+            vd = vd * fac - np.where(d > 0, 0.25 / (rm * fac), 0.0) * v
+            v = v * fac
+            vs = vs * fac
+        np.multiply(h, v, out=Bt[row : row + k])
+        np.multiply(h, vd, out=Dd[row : row + k])
+        np.multiply(h, vs, out=Ds[row : row + k])
+        row += k
+    Bt[row:] = data.H[:3]  # the background: a constant and a gradient
+    return Bt, Dd, Ds, dd, rm
+
+
+def _solve_spd(A, b):
+    try:
+        return np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15) -> dict:
+    """Levenberg-Marquardt fit of the limb model: the conic q, the PSF sigma (as its
+    variance, nearly linear in the model, so that a sharp edge reaches the bound at
+    once) and the linear shading and background coefficients (solved at every step).
+
+    Returns a dict: q, sigma, cost (sum of squared residuals), dof, var_area (formal
+    variance of the ellipse's area), coef.
+    """
+    z = data.z
+    q = np.asarray(q0, dtype=np.float64).copy()
+    sig = max(_SIG_MIN, float(sig0))
+    Bt, Dd, Ds, dd, rm = _limb_eval(data, q, sig, terms)
+    coef = _solve_spd(Bt @ Bt.T, Bt @ z)
+    res = z - coef @ Bt
+    cost = float(res @ res)
+    lam = 1e-3
+    Jt = None
+    for _ in range(n_iter):
+        dm = coef @ Dd  # d model / d distance
+        Jt = np.vstack([dd * dm, ((coef @ Ds - dm * (sig / rm)) * (0.5 / sig))[None, :], Bt])
+        A = Jt @ Jt.T
+        gvec = Jt @ res
+        dg = np.diag(A) + 1e-12 * (np.trace(A) + 1.0)
+        moved = None
+        for _try in range(6):
+            Al = A + lam * np.diag(dg)
+            stp = _solve_spd(Al, gvec)
+            v = sig * sig
+            if v + stp[5] < _SIG_MIN**2:  # on the bound: a step with sigma held there
+                keep = np.r_[0:5, 6 : Al.shape[0]]
+                stp = np.zeros_like(stp)
+                stp[keep] = _solve_spd(Al[np.ix_(keep, keep)], gvec[keep])
+                stp[5] = _SIG_MIN**2 - v
+            qn = q + stp[:5]
+            sn = math.sqrt(min(36.0, max(_SIG_MIN**2, v + float(stp[5]))))
+            if not (qn[2] > 0 and qn[4] > 0 and qn[2] * qn[4] > qn[3] ** 2):
+                lam *= 10.0
+                continue
+            Btn, Ddn, Dsn, ddn, rmn = _limb_eval(data, qn, sn, terms)
+            cn = _solve_spd(Btn @ Btn.T, Btn @ z)
+            rn = z - cn @ Btn
+            costn = float(rn @ rn)
+            if costn <= cost:
+                # the largest move of the edge (px): of the centre, or of a radius
+                moved = max(abs(stp[0]), abs(stp[1]), 0.5 * max(abs(stp[2]), abs(stp[3]), abs(stp[4])) * rm**3)
+                q, sig, coef, cost, res = qn, sn, cn, costn, rn
+                Bt, Dd, Ds, dd, rm = Btn, Ddn, Dsn, ddn, rmn
+                lam = max(lam * 0.1, 1e-7)
+                break
+            lam *= 10.0
+        if moved is None or moved < 5e-4:
+            break
+    dof = max(1, z.size - (Jt.shape[0] if Jt is not None else 6))
+    var_area = math.inf
+    if Jt is not None:
+        try:
+            cov = np.linalg.inv(Jt @ Jt.T) * (cost / dof)
+            area = _conic_area(q)
+            det = q[2] * q[4] - q[3] ** 2
+            gq = -0.5 * area / det * np.array([q[4], -2.0 * q[3], q[2]])
+            var_area = float(gq @ cov[2:5, 2:5] @ gq)
+        except np.linalg.LinAlgError:
+            pass
+    return {"q": q, "sigma": sig, "cost": cost, "dof": dof, "var_area": var_area, "coef": coef}
+
+
+def _ramp(x: float, lohi: tuple[float, float]) -> float:
+    return min(1.0, max(0.0, (x - lohi[0]) / (lohi[1] - lohi[0])))
+
+
+def _fstat(fa: dict, fb: dict) -> float:
+    """F statistic of the terms fit b adds to the nested fit a."""
+    dp = max(1, fa["dof"] - fb["dof"])
+    return ((fa["cost"] - fb["cost"]) / dp) / max(fb["cost"] / fb["dof"], 1e-300)
+
+
+def _conic_along_rays(q, cx, cy, th) -> np.ndarray:
+    """Distance from (cx, cy), inside the conic q, to it along the directions th."""
+    xr, yr = np.cos(th), np.sin(th)
+    ox, oy = cx - q[0], cy - q[1]
+    aa = q[2] * xr * xr + 2.0 * q[3] * xr * yr + q[4] * yr * yr
+    bb = 2.0 * (q[2] * ox * xr + q[3] * (ox * yr + oy * xr) + q[4] * oy * yr)
+    cc = q[2] * ox * ox + 2.0 * q[3] * ox * oy + q[4] * oy * oy - 1.0
+    return (-bb + np.sqrt(np.maximum(bb * bb - 4.0 * aa * cc, 0.0))) / (2.0 * aa)
+
+
+def _edge_silhouette(dw, valid, cx, cy, major, minor, ang, sigma0, noise, method):
+    """The true silhouette from its edge (see the module notes).
+
+    ``dw``: the background-subtracted window; ``valid``: its pixels the fit may use;
+    ``(cx, cy), major, minor, ang``: a first ellipse (coverage moments); ``sigma0``: a
+    first edge blur, px; ``noise``: the local noise; ``method``: 'edge' (the limb fit)
+    or 'gradient' (the rays alone).
+
+    Returns None when the edge cannot be measured, else a dict: area (px^2), centre
+    (window coordinates), axes (major, minor, angle), sigma (PSF, px), shading (the
+    weight of the shaded-limb model, 0..1), method, and for 'edge' the three fits.
+    """
+    if not (major > 1.0 and minor > 0.5):
+        return None
+    th, re, ok, sig_r, s2m = _ray_edges(dw, cx, cy, major, minor, ang, sigma0, noise)
+    n_ok = int(ok.sum())
+    if n_ok < max(12, th.size // 2):
+        return None
+    px = cx + re[ok] * np.cos(th[ok])
+    py = cy + re[ok] * np.sin(th[ok])
+    try:
+        (ecx, ecy), (ew, eh), angd = cv2.fitEllipseDirect(np.column_stack([px, py]).astype(np.float32))
+    except cv2.error:
+        return None
+    ea, eb = 0.5 * ew, 0.5 * eh
+    if not (np.isfinite([ecx, ecy, ea, eb]).all() and ea > 1.0 and eb > 1.0):
+        return None
+    rm0 = math.sqrt(major * minor)
+    if math.hypot(ecx - cx, ecy - cy) > 0.5 * rm0 or not 0.5 < math.sqrt(ea * eb) / rm0 < 2.0:
+        return None
+    q_init = _conic(ecx, ecy, ea, eb, math.radians(angd))
+
+    if method == "gradient":
+        # the curve's area, 1/2 sum r^2 dtheta (rays without an edge: from the ellipse), plus the
+        # pi s^2 by which a blurred curved edge's gradient maximum lies inside (s^2: the blur
+        # variance across the edge, PSF, pixel and interpolation)
+        rr = np.where(ok, re, _conic_along_rays(q_init, cx, cy, th))
+        dth = 2.0 * math.pi / th.size
+        a_c = 0.5 * float((rr * rr).sum()) * dth
+        area = a_c + math.pi * max(0.0, s2m - 0.25)
+        # the curve's centroid: (1/3) int r^3 (cos, sin) dtheta / A
+        gx = cx + float((rr**3 * np.cos(th)).sum()) * dth / (3.0 * a_c)
+        gy = cy + float((rr**3 * np.sin(th)).sum()) * dth / (3.0 * a_c)
+        aj, an, angr = _conic_axes(q_init)
+        s = math.sqrt(area / (math.pi * aj * an))
+        return {"area": area, "centre": (gx, gy), "axes": (aj * s, an * s, angr), "sigma": sig_r,
+                "shading": math.nan, "area_std": math.nan, "method": "gradient"}
+
+    # ---- the limb fit, on the pixels from d_out outside to d_in inside the ellipse
+    h, w = dw.shape
+
+    def limb_pixels(q, sig):
+        a, b, _ = _conic_axes(q)
+        sig_tot = math.sqrt(sig * sig + _VAR_PIX)
+        d_out = 3.0 * sig_tot + 1.5
+        d_in = min(max(_D_IN[0] * sig_tot + _D_IN[1], _D_IN[2]), _D_IN[3] * math.sqrt(a * b))
+        ext = a + d_out + 1.0
+        bx0, by0 = max(0, int(q[0] - ext)), max(0, int(q[1] - ext))
+        bx1, by1 = min(w, int(q[0] + ext) + 2), min(h, int(q[1] + ext) + 2)
+        Yg, Xg = np.mgrid[by0:by1, bx0:bx1].astype(np.float64)
+        d0 = _conic_dist(Xg, Yg, q)
+        sel = (d0 >= -d_out) & (d0 <= d_in) & valid[by0:by1, bx0:bx1]
+        if int(sel.sum()) < _MIN_LIMB_PX:
+            return None
+        return _LimbData(Xg[sel], Yg[sel], dw[by0:by1, bx0:bx1][sel].astype(np.float64), q)
+
+    rme = math.sqrt(ea * eb)
+    data = limb_pixels(q_init, sig_r)
+    if data is None:
+        return None
+    try:
+        f0 = _limb_fit(data, q_init, min(4.0, sig_r), _TERMS_FLAT)
+        if f0["sigma"] > 1.25 * sig_r + 0.15:
+            # a wider edge than the rays saw (blur at low contrast, or a shaded rim, which
+            # the flat model takes for blur): the band again, for it
+            data = limb_pixels(f0["q"], f0["sigma"])
+            if data is None:
+                return None
+            f0 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_FLAT)
+        f1 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_SHADED)
+        f01 = _fstat(f0, f1)
+        # the asymmetric terms (where the shading matters at all): one Levenberg-Marquardt
+        # step from the symmetric fit
+        f2 = _limb_fit(data, f1["q"], f1["sigma"], _TERMS_ASYM, n_iter=1) if f01 > _SHADING_F[0] else None
+    except (np.linalg.LinAlgError, FloatingPointError, ValueError):
+        return None
+    # the asymmetric shading in proportion to its significance (F test)
+    q1, s1, v1, w2 = f1["q"], f1["sigma"], f1["var_area"], 0.0
+    if f2 is not None:
+        w2 = _ramp(_fstat(f1, f2), _SHADING_F_ASYM)
+        q1 = q1 + w2 * (f2["q"] - q1)
+        s1 = s1 + w2 * (f2["sigma"] - s1)
+        v1 = v1 + w2 * (f2["var_area"] - v1)
+    # the shaded limb where its terms are significant (F) and change the area
+    # significantly (t), or where the flat limb is plainly wrong (F very large)
+    q0 = f0["q"]
+    t = abs(_conic_area(q1) - _conic_area(q0)) / math.sqrt(max(v1 - f0["var_area"], 0.05 * v1, 1e-12))
+    wgt = _ramp(f01, _SHADING_F) * max(_ramp(t, _SHADING_T), _ramp(f01, _SHADING_F_SURE))
+    q = q0 + wgt * (q1 - q0)
+    sig = f0["sigma"] + wgt * (s1 - f0["sigma"])
+    var = f0["var_area"] + wgt * (v1 - f0["var_area"])
+    if not (np.isfinite(q).all() and q[2] * q[4] - q[3] ** 2 > 0):
+        return None
+    area = _conic_area(q)
+    if math.hypot(q[0] - ecx, q[1] - ecy) > 0.25 * rme + 1.0 or not 0.7 < area / (math.pi * ea * eb) < 1.4:
+        return None
+    return {"area": area, "centre": (float(q[0]), float(q[1])), "axes": _conic_axes(q), "sigma": sig,
+            "shading": wgt, "area_std": math.sqrt(var) if var >= 0 else math.nan, "method": "edge",
+            "t": t, "w2": w2, "fits": (f0, f1, f2)}
+
+
+# --------------------------------------------------------------------------
 # main entry
 # --------------------------------------------------------------------------
 
@@ -795,7 +1372,32 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
     else:
         poly_area, circ, poly_c = float(n_above), 0.0, (cx, cy)
 
-    if params.centroid_method == "contour":
+    # ---- saturated pixels (the edge fit leaves them out)
+    sw = a[y0:y1, x0:x1]
+    if sw.ndim == 3:
+        sat_px = (sw[:, :, : min(3, sw.shape[2])] >= sat_level).any(axis=2)
+    else:
+        sat_px = sw >= sat_level
+
+    # ---- edge-based silhouette
+    level_area = area
+    edge = None
+    if params.area_method != "level" or params.centroid_method == "edge":
+        others = (lw > 0) & (lw != best.label)
+        valid = ~sat_px
+        if others.any():
+            valid &= cv2.dilate(others.view(np.uint8), ker, iterations=2) == 0
+        major0, minor0, ang0 = _ellipse_from_central(mu20, mu11, mu02)
+        edge = _edge_silhouette(dw, valid, cx, cy, major0, minor0, ang0, max(0.3, edge_w / 1.349), noise,
+                                "gradient" if params.area_method == "gradient" else "edge")
+    area_used = "level"
+    if edge is not None and params.area_method != "level":
+        area = edge["area"]
+        area_used = edge["method"]
+
+    if params.centroid_method == "edge" and edge is not None:
+        cx, cy = edge["centre"]
+    elif params.centroid_method in ("contour", "edge"):
         cx, cy = float(poly_c[0]), float(poly_c[1])
     elif params.centroid_method == "intensity":
         zone = region | (dout <= kf + 1.0)
@@ -805,7 +1407,10 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
             cx = float((iw * xx).sum()) / s
             cy = float((iw * yy).sum()) / s
 
-    major, minor, ang = _ellipse_from_central(mu20, mu11, mu02)
+    if edge is not None and params.area_method != "level":
+        major, minor, ang = edge["axes"]
+    else:
+        major, minor, ang = _ellipse_from_central(mu20, mu11, mu02)
     cuv = np.array([cx + x0, cy + y0], dtype=np.float64)
     cuv.setflags(write=False)
     ell_c = cuv.copy()
@@ -814,11 +1419,6 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
     axes.setflags(write=False)
 
     # ---- saturation
-    sw = a[y0:y1, x0:x1]
-    if sw.ndim == 3:
-        sat_px = (sw[:, :, : min(3, sw.shape[2])] >= sat_level).any(axis=2)
-    else:
-        sat_px = sw >= sat_level
     sat_frac = float((sat_px & region).sum()) / max(n_above, 1)
     saturated = sat_frac > params.saturated_fraction_max
 
@@ -832,7 +1432,7 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
         c.half_area = float(((labels.window(c.x, c.y, c.x + c.w, c.y + c.h) == c.label) & (d[sl] > lev_glob)).sum())
         if rival_best is None or c.half_area > rival_best.half_area:
             rival_best = c
-    ratio = (rival_best.half_area / area) if (rival_best is not None and area > 0) else 0.0
+    ratio = (rival_best.half_area / level_area) if (rival_best is not None and level_area > 0) else 0.0
     amb = params.ambiguity_ratio
     ambiguous = rival_best is not None and ratio >= amb
     if ambiguous and expected_area is not None and expected_area > 0:
@@ -853,6 +1453,10 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
         n_candidates=int(n_candidates),
         second_best_ratio=float(ratio),
         edge_width_px=float(edge_w),
+        area_method=area_used,
+        edge_blur_px=float(edge["sigma"]) if edge is not None else math.nan,
+        limb_shading=float(edge["shading"]) if edge is not None else math.nan,
+        area_std_px2=float(edge["area_std"]) if edge is not None and area_used == "edge" else math.nan,
     )
     blob = Blob(centroid_uv=cuv, area_px2=float(area), ellipse=BlobEllipse(ell_c, axes, float(ang)), quality=quality)
 

@@ -1,8 +1,10 @@
 """Tests of pipeline.blobs on images synthesised here (and on real camera images when present).
 
-Every synthetic target has a known centre and area: discs are rendered by
-supersampling (8 x 8 samples a pixel, block-averaged), so a pixel holds its
-exact partial coverage; blur, shading, backgrounds and noise are added on top.
+Every synthetic target has a known centre and area: discs and shaded spheres
+are rendered by supersampling (8 x 8 samples a pixel, block-averaged), so a
+pixel holds its exact partial coverage; blur, shading, backgrounds and noise
+are added on top.  A sphere's silhouette is its outline whatever the shading,
+so its area is pi R^2 for every look.
 Pixel coordinates follow OpenCV: the centre of the top-left pixel is (0, 0),
 so pixel (u, v) covers [u - 0.5, u + 0.5] x [v - 0.5, v + 0.5].
 
@@ -44,6 +46,14 @@ EQUIV_CENTROID_TOL_PX = 0.01  # 8-bit grey vs 16-bit / colour / float versions
 EQUIV_AREA_TOL_REL = 0.002
 SHADED_CENTROID_TOL_PX = 0.05
 SHADED_SCALE_TOL_REL = 0.02  # area ratio of two shaded spheres vs (R2 / R1)^2
+# edge-based area of a shaded sphere vs its silhouette, contrast 100 sigma, 8-bit:
+SHADED_AREA_BIAS_TOL_REL = 0.005  # |mean relative error| over a few draws
+SHADED_AREA_TOL_REL = 0.012  # any draw
+SHADED_OFF_AXIS_CENTROID_TOL_PX = 0.08  # light 25 deg off the axis (the contour centroid is ~1 px off)
+SATURATED_AREA_TOL_REL = 0.01  # edge area of a clipped disc (clipped pixels left out)
+RENDER_AREA_BIAS_TOL_REL = 0.006  # basecal's renders (pyrender, 4x MSAA): |mean| ...
+RENDER_AREA_TOL_REL = 0.01  # ... and any frame
+RENDER_CENTROID_RMS_PX = 0.035
 ELLIPSE_AXIS_TOL_PX = 0.05
 ELLIPSE_ANGLE_TOL_RAD = 0.005
 REFLECTION_RATIO_TOL = 0.02  # second_best_ratio vs the true area ratio
@@ -105,6 +115,26 @@ def render_shaded_sphere(shape, cx, cy, radius, rim=0.3):
     x0, x1, y0, y1, X, Y = _window(shape, cx, cy, radius)
     r2 = (X * X + Y * Y) / radius**2
     val = np.where(r2 <= 1.0, rim + (1.0 - rim) * np.sqrt(np.clip(1.0 - r2, 0.0, 1.0)), 0.0)
+    img[y0:y1, x0:x1] = _block_mean(val, x0, x1, y0, y1)
+    return img
+
+
+def render_sphere(shape, cx, cy, radius, ambient=0.3, light_tilt=0.0, light_azimuth=0.0, gamma=1.0, psf=0.0):
+    """An orthographic Lambertian sphere: ``ambient + (1 - ambient) max(0, n . l)``, the
+    light ``light_tilt`` rad off the optical axis towards ``light_azimuth`` (from +u to
+    +v), optionally gamma-encoded (``value ** (1 / gamma)``, as a renderer writes it),
+    and a Gaussian PSF of ``psf`` px applied before the pixels integrate.  Its silhouette
+    is the disc of ``radius``: area pi radius^2 whatever the look."""
+    img = np.zeros(shape)
+    x0, x1, y0, y1, X, Y = _window(shape, cx, cy, radius + 4.0 * psf)
+    r2 = (X * X + Y * Y) / radius**2
+    nz = np.sqrt(np.clip(1.0 - r2, 0.0, 1.0))
+    lx = math.sin(light_tilt) * math.cos(light_azimuth)
+    ly = math.sin(light_tilt) * math.sin(light_azimuth)
+    ndl = np.maximum(0.0, X / radius * lx + Y / radius * ly + nz * math.cos(light_tilt))
+    val = np.where(r2 <= 1.0, (ambient + (1.0 - ambient) * ndl) ** (1.0 / gamma), 0.0)
+    if psf > 0:
+        val = cv2.GaussianBlur(val, (0, 0), psf * SUPERSAMPLE, borderType=cv2.BORDER_CONSTANT)
     img[y0:y1, x0:x1] = _block_mean(val, x0, x1, y0, y1)
     return img
 
@@ -298,9 +328,101 @@ def test_shaded_sphere_centroid_and_area_scaling(rng):
         areas[radius] = float(np.mean(vals))
     ratio = areas[24.0] / areas[12.0]
     frac = areas[12.0] / (math.pi * 144.0)
-    print(f"\nshaded sphere: area / silhouette {frac:.3f} at R=12; A(24)/A(12) = {ratio:.4f} (ideal 4)")
+    print(f"\nshaded sphere: area / silhouette {frac:.4f} at R=12; A(24)/A(12) = {ratio:.4f} (ideal 4)")
     assert abs(ratio / 4.0 - 1.0) < SHADED_SCALE_TOL_REL
-    assert 0.7 < frac < 1.0  # a fixed-level area inside the silhouette
+    assert abs(frac - 1.0) < SHADED_AREA_BIAS_TOL_REL  # the silhouette (edge-based default)
+    # the half-level area, still selectable, is a fixed-level area inside the silhouette
+    level = BlobParams(area_method="level", centroid_method="contour")
+    img = scene(render_shaded_sphere(shape, cx, cy, 24.0), background(shape, "flat", rng), rng, noise=1.0)
+    blob = extract_blob(img, params=level)
+    assert blob.quality.area_method == "level"
+    assert 0.7 < blob.area_px2 / (math.pi * 24.0**2) < 0.95
+
+
+SHADED_LOOKS = {
+    "rim 0 %": {"ambient": 0.0},
+    "rim 30 %": {"ambient": 0.3},
+    "rim 70 %": {"ambient": 0.7},
+    "rim 30 %, gamma 2.2": {"ambient": 0.3, "gamma": 2.2},
+    "rim 30 %, light 25 deg off": {"ambient": 0.3, "light_tilt": math.radians(25.0), "light_azimuth": 0.7},
+    "rim 70 %, psf 1 px": {"ambient": 0.7, "psf": 1.0},
+}
+
+
+@pytest.mark.parametrize("look", list(SHADED_LOOKS))
+def test_shaded_sphere_area_is_the_silhouette(rng, look):
+    errs, lev, cen = [], [], []
+    level = BlobParams(area_method="level", centroid_method="contour")
+    for radius in (12.0, 20.0):
+        shape = (int(3 * radius + 40),) * 2
+        for _ in range(4):
+            cx, cy = random_centre(rng, shape, spread=1.0)
+            target = render_sphere(shape, cx, cy, radius, **SHADED_LOOKS[look])
+            img = scene(target, background(shape, "flat", rng), rng, noise=1.5)  # contrast 100 sigma
+            blob = extract_blob(img)
+            assert blob.quality.area_method == "edge"
+            errs.append(blob.area_px2 / (math.pi * radius**2) - 1.0)
+            cen.append(np.hypot(*(blob.centroid_uv - (cx, cy))))
+            lev.append(extract_blob(img, params=level).area_px2 / (math.pi * radius**2) - 1.0)
+    errs = np.array(errs)
+    print(f"\nshaded sphere {look}: edge area bias {100 * errs.mean():+.3f} %, max |err| "
+          f"{100 * np.abs(errs).max():.3f} %, centroid max {max(cen):.4f} px; level area {100 * np.mean(lev):+.2f} %")
+    assert abs(errs.mean()) < SHADED_AREA_BIAS_TOL_REL
+    assert np.abs(errs).max() < SHADED_AREA_TOL_REL
+    assert max(cen) < SHADED_OFF_AXIS_CENTROID_TOL_PX
+    assert np.mean(lev) < -0.01  # what the fixed level gives for a dark(er) rim
+
+
+def test_centroid_of_a_sphere_lit_off_axis(rng):
+    radius = 14.0
+    shape = (100, 100)
+    look = SHADED_LOOKS["rim 30 %, light 25 deg off"]
+    d_edge, d_contour = [], []
+    for _ in range(4):
+        cx, cy = random_centre(rng, shape, spread=1.0)
+        img = scene(render_sphere(shape, cx, cy, radius, **look), background(shape, "flat", rng), rng, noise=1.5)
+        blob = extract_blob(img)
+        assert np.allclose(blob.ellipse.centre_uv, blob.centroid_uv)
+        d_edge.append(np.hypot(*(blob.centroid_uv - (cx, cy))))
+        contour = extract_blob(img, params=BlobParams(centroid_method="contour"))
+        d_contour.append(np.hypot(*(contour.centroid_uv - (cx, cy))))
+    print(f"\nsphere lit 25 deg off axis: edge centroid max {max(d_edge):.4f} px, "
+          f"half-level contour centroid min {min(d_contour):.3f} px")
+    assert max(d_edge) < SHADED_OFF_AXIS_CENTROID_TOL_PX
+    assert min(d_contour) > 0.5  # the half-level contour follows the light
+
+
+def test_area_methods_are_selectable(rng):
+    shape = (90, 90)
+    cx, cy = 45.3, 44.6
+    img = scene(render_sphere(shape, cx, cy, 14.0, ambient=0.3), background(shape, "flat", rng), rng, noise=1.5)
+    true = math.pi * 14.0**2
+    out = {m: extract_blob(img, params=BlobParams(area_method=m)) for m in ("edge", "gradient", "level")}
+    for m, blob in out.items():
+        assert blob.quality.area_method == m
+    assert abs(out["edge"].area_px2 / true - 1.0) < SHADED_AREA_TOL_REL
+    assert 0.0 < out["edge"].quality.limb_shading <= 1.0  # the shaded limb model was used
+    assert math.isfinite(out["edge"].quality.edge_blur_px)
+    # the rays' gradient maximum lies inside a shaded rim, the half level further inside
+    assert out["level"].area_px2 < out["gradient"].area_px2 < out["edge"].area_px2
+    # a flat disc: the flat limb model, and all three agree
+    img = scene(render_ellipse(shape, cx, cy, 14.0), background(shape, "flat", rng), rng, noise=1.5)
+    out = {m: extract_blob(img, params=BlobParams(area_method=m)) for m in ("edge", "gradient", "level")}
+    assert out["edge"].quality.limb_shading < 0.5
+    for blob in out.values():
+        assert abs(blob.area_px2 / true - 1.0) < AREA_TOL_REL
+    with pytest.raises(ValueError):
+        BlobParams(area_method="median")
+
+
+def test_edge_area_falls_back_to_the_level_area(rng):
+    # too few pixels near the edge for the limb fit: the level area, and it says so
+    shape = (64, 64)
+    img = scene(render_ellipse(shape, 32.3, 31.8, 1.6), background(shape, "flat", rng), rng, noise=1.0)
+    blob = extract_blob(img, min_area_px2=1.0)
+    level = extract_blob(img, min_area_px2=1.0, params=BlobParams(area_method="level", centroid_method="contour"))
+    assert blob.quality.area_method == "level"
+    assert blob.area_px2 == level.area_px2 and np.allclose(blob.centroid_uv, level.centroid_uv)
 
 
 def test_ellipse_fit_recovers_axes_and_angle(rng):
@@ -400,6 +522,10 @@ def test_saturated_blob(rng):
     blob = extract_blob(img, params=BlobParams(reject_saturated=False))
     assert blob.quality.saturated and blob.quality.saturated_fraction > 0.5
     assert np.hypot(*(blob.centroid_uv - (cx, cy))) < SATURATED_CENTROID_TOL_PX
+    # the edge fit leaves the clipped pixels out: the area stays (the level area is biased high)
+    assert abs(blob.area_px2 / (math.pi * 144.0) - 1.0) < SATURATED_AREA_TOL_REL
+    level = extract_blob(img, params=BlobParams(reject_saturated=False, area_method="level"))
+    assert level.area_px2 / (math.pi * 144.0) - 1.0 > 0.02
     # 16-bit: saturation is at 65535; the same scene scaled is fine below it
     img16 = scene(render_ellipse(shape, cx, cy, 12.0), background(shape, "flat", rng), rng,
                   contrast=400.0 * 100, noise=100.0, dtype=np.uint16)
@@ -442,6 +568,8 @@ def test_blob_rejected_is_a_value_error():
         BlobRejected("no_such_reason", "x")
     with pytest.raises(ValueError):
         BlobParams(centroid_method="median")
+    with pytest.raises(ValueError):
+        BlobParams(area_method="contour")
 
 
 # ---------------------------------------------------------------- batch, speed
@@ -558,3 +686,32 @@ def test_real_all_dots_agree_with_opencv(name):
     assert len(d_mom) >= 0.9 * (len(d_mom) + n_rejected) and len(d_sbd) >= 0.9 * len(d_mom)
     assert np.sqrt(np.mean(d_sbd**2)) < REAL_CENTROID_RMS_PX and d_sbd.max() < REAL_CENTROID_TOL_PX
     assert np.sqrt(np.mean(d_mom**2)) < REAL_CENTROID_RMS_PX and d_mom.max() < REAL_CENTROID_TOL_PX
+
+
+# ---------------------------------------------------------------- basecal's own renders
+
+
+@pytest.mark.render
+def test_basecal_renders_area_and_centroid():
+    """pyrender images (4x MSAA, light at the camera, rim ~70 %) against the exact silhouette."""
+    from synth.generate import GeneratorConfig, generate
+
+    ds = generate(GeneratorConfig(n_points=6, seed=1))
+    frames = ds.truth["frames"]
+    res = {}
+    for name, params in (("edge", BlobParams()), ("level", BlobParams(area_method="level", centroid_method="contour"))):
+        e, c = [], []
+        for img, fr in zip(ds.images.values(), frames):
+            blob = extract_blob(img, params=params)
+            e.append(blob.area_px2 / fr["mask_area_px2"] - 1.0)
+            c.append(blob.centroid_uv - np.array(fr["mask_centroid_uv"]))
+        res[name] = (np.array(e), np.sqrt(np.mean(np.sum(np.square(c), axis=1))))
+    e, crms = res["edge"]
+    el, crms_l = res["level"]
+    print(f"\nrenders ({len(e)}): edge area bias {100 * e.mean():+.3f} % (max |err| {100 * np.abs(e).max():.3f} %), "
+          f"centroid rms {crms:.4f} px; level area bias {100 * el.mean():+.3f} %, contour centroid rms {crms_l:.4f} px")
+    assert len(e) == 12
+    assert abs(e.mean()) < RENDER_AREA_BIAS_TOL_REL
+    assert np.abs(e).max() < RENDER_AREA_TOL_REL
+    assert crms < RENDER_CENTROID_RMS_PX and crms < crms_l
+    assert el.mean() < -0.02  # the half-level area these renders had
