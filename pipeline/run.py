@@ -216,6 +216,43 @@ def _frame_label(f) -> dict:
     return {"frame": int(f.index), "session": f.session, "point": int(f.point), "image": f.image}
 
 
+#: Images from which blob extraction is spread over worker processes.
+PARALLEL_MIN_IMAGES = 24
+
+_WORK: tuple | None = None  # (dataset, params) inherited by forked workers
+
+
+def _measure_one(i: int):
+    from pipeline.blobs import BlobRejected, extract_blob
+
+    ds, frames, params = _WORK
+    try:
+        return extract_blob(read_image(ds, frames[i]), params=params)
+    except (BlobRejected, DatasetError) as exc:
+        return exc
+
+
+def _measure_images(ds, frames: list, params) -> list:
+    """Blob (or the exception that refused it) for each frame, in order.
+
+    Extraction is CPU-bound Python and numpy (threads contend for the GIL), so
+    larger datasets are spread over forked worker processes, which inherit the
+    loaded dataset; results come back in frame order whatever the scheduling.
+    """
+    global _WORK
+    import multiprocessing as mp
+
+    _WORK = (ds, frames, params)
+    try:
+        n_cpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        if len(frames) >= PARALLEL_MIN_IMAGES and n_cpu > 1 and "fork" in mp.get_all_start_methods():
+            with mp.get_context("fork").Pool(min(n_cpu, 8)) as pool:
+                return pool.map(_measure_one, range(len(frames)), chunksize=max(1, len(frames) // (4 * n_cpu)))
+        return [_measure_one(i) for i in range(len(frames))]
+    finally:
+        _WORK = None
+
+
 def run_pipeline(
     path: str | os.PathLike,
     *,
@@ -254,7 +291,7 @@ def run_pipeline(
     RunError
         Too few usable pairs, degenerate geometry, or bad options.
     """
-    from pipeline.blobs import BlobParams, BlobRejected, extract_blob
+    from pipeline.blobs import BlobParams, BlobRejected
     from pipeline.estimators import DegenerateGeometryError, estimate_paper_gauss_newton, estimate_weighted
     from pipeline.fusion import KalmanFusion, Measurement
     from pipeline.kinematics import DHRobot
@@ -286,17 +323,15 @@ def run_pipeline(
     blobs: dict[int, object] = {}
     params = BlobParams(channel_order="bgr")
     if want_camera:
-        for f in ds.frames:
-            if f.image is None:
-                continue
-            try:
-                img = read_image(ds, f)
-                blobs[f.index] = extract_blob(img, params=params)
-            except BlobRejected as exc:
+        with_image = [f for f in ds.frames if f.image is not None]
+        for f, out in zip(with_image, _measure_images(ds, with_image, params)):
+            if isinstance(out, BlobRejected):
                 rejected.append({**_frame_label(f), "sensor": "camera",
-                                 "reason": f"{f.image}: frames[{f.index}]: image rejected ({exc.reason}): {exc.message}"})
-            except DatasetError as exc:
-                rejected.append({**_frame_label(f), "sensor": "camera", "reason": str(exc)})
+                                 "reason": f"{f.image}: frames[{f.index}]: image rejected ({out.reason}): {out.message}"})
+            elif isinstance(out, DatasetError):
+                rejected.append({**_frame_label(f), "sensor": "camera", "reason": str(out)})
+            else:
+                blobs[f.index] = out
     t_blobs = time.perf_counter()
 
     noise = ds.noise or {}
