@@ -100,9 +100,9 @@ def _cmd_run(args) -> int:
 
     sensors = tuple(s.strip() for s in args.sensors.split(",") if s.strip())
     dataset = Path(args.dataset)
-    out = Path(args.out) if args.out else Path("out") / (dataset.resolve().name or "run")
-    if out.resolve() == dataset.resolve() or dataset.resolve() in out.resolve().parents:
-        raise CLIError(f"--out {out} lies inside the input dataset; the input folder is never written to")
+    root = _dataset_root(dataset)
+    out = Path(args.out) if args.out else Path("out") / (root.name or "run")
+    _refuse_inside(out, root)
     try:
         with warnings.catch_warnings():  # dropped frames are reported in the summary, not as Python warnings
             warnings.simplefilter("ignore", DatasetWarning)
@@ -118,7 +118,21 @@ def _cmd_run(args) -> int:
 def _cmd_demo(args) -> int:
     from pipeline.demo import run_demo
 
+    _refuse_inside(Path(args.out), DEMO_DATASET)
     return run_demo(DEMO_DATASET, out=Path(args.out))
+
+
+def _dataset_root(path: Path) -> Path:
+    """The dataset folder, whether given as the folder or as its dataset.json."""
+    p = path.resolve()
+    return p.parent if p.is_file() or p.name == "dataset.json" else p
+
+
+def _refuse_inside(out: Path, root: Path) -> None:
+    """The input folder is never written to: refuse an output inside it."""
+    o, r = out.resolve(), root.resolve()
+    if o == r or r in o.parents:
+        raise CLIError(f"--out {out} lies inside the input dataset {root}; the input folder is never written to")
 
 
 def build_parser() -> argparse.ArgumentParser:

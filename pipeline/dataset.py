@@ -189,6 +189,12 @@ class BadFrameError(DatasetError):
     """
 
 
+#: A transform whose rotation is orthonormal to this but not to
+#: ``cameras.transforms.RIGIDITY_TOL`` (a matrix written with 3 or 4 decimals)
+#: is re-orthonormalised with a warning rather than refused.
+ROUNDED_RIGIDITY_TOL = 2e-3
+
+
 class DatasetWarning(UserWarning):
     """Something in a dataset that loads but deserves attention (unpaired points, dropped frames)."""
 
@@ -516,13 +522,15 @@ def _index_str(idx) -> str:
 class _Checker:
     """Raises :class:`DatasetError` about one file; optionally about one frame."""
 
-    def __init__(self, file: str, frame: int | None = None, context: str | None = None) -> None:
+    def __init__(self, file: str, frame: int | None = None, context: str | None = None,
+                 notes: list | None = None) -> None:
         self.file = file
         self.frame = frame
         self.context = context
+        self.notes: list[str] = [] if notes is None else notes  # non-fatal findings, shared with for_frame
 
     def for_frame(self, index: int, context: str | None) -> "_Checker":
-        return _Checker(self.file, index, context)
+        return _Checker(self.file, index, context, self.notes)
 
     def error(self, field: str | None, reason: str, cls: type = DatasetError, file: str | None = None) -> DatasetError:
         return cls(file or self.file, reason, frame=self.frame, field=field, context=self.context)
@@ -603,11 +611,26 @@ class _Checker:
         return a
 
     def rigid(self, v: Any, path: str) -> np.ndarray:
+        """A rigid 4x4 transform. One written with few decimals (its rotation
+        orthonormal only to :data:`ROUNDED_RIGIDITY_TOL`) is accepted, replaced by
+        the nearest rotation (SVD), and noted; anything further off is refused."""
         T = self.matrix(v, path, (4, 4))
         try:
             return check_rigid(T, name=path.rsplit(".", 1)[-1])
-        except ValueError as e:
-            raise self.error(path, str(e)) from None
+        except ValueError as strict:
+            try:
+                check_rigid(T, name=path.rsplit(".", 1)[-1], tol=ROUNDED_RIGIDITY_TOL)
+            except ValueError:
+                raise self.error(path, str(strict)) from None
+        U, _, Vt = np.linalg.svd(T[:3, :3])
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        err = float(np.abs(T[:3, :3].T @ T[:3, :3] - np.eye(3)).max())
+        self.notes.append(f"{self.file}: field '{path}': rotation orthonormal only to {err:.2g} (rounded?); "
+                          "replaced by the nearest rotation")
+        out = np.eye(4)
+        out[:3, :3] = R
+        out[:3, 3] = T[:3, 3]
+        return out
 
     def relpath(self, v: Any, path: str) -> str:
         """A path that stays inside the dataset folder (lexically); returns it normalised."""
@@ -794,7 +817,8 @@ def _build_dataset(
     """Validate a parsed manifest; return the Dataset and its warnings."""
     if on_bad_frame not in ("raise", "drop"):
         raise ValueError(f"on_bad_frame must be 'raise' or 'drop', got {on_bad_frame!r}")
-    c = _Checker(file)
+    notes: list[str] = []
+    c = _Checker(file, notes=notes)
     if not isinstance(m, dict):
         raise c.error(None, f"the manifest must be a JSON object, got {_typename(m)}")
 
@@ -933,7 +957,6 @@ def _build_dataset(
     seen: dict[tuple[str, int], int] = {}
     frames: list[Frame] = []
     rejected: list[tuple[int, str]] = []
-    notes: list[str] = []
     for i, fr in enumerate(frames_raw):
         fp = f"frames[{i}]"
         raw_session = fr.get("session") if isinstance(fr, dict) else None

@@ -56,6 +56,9 @@ MAX_ITER = 30
 #: refused once in 10,000).
 NIS_GATE = 21.108
 
+#: Passes of :func:`kalman_fuse`'s final consistency re-check.
+MAX_RECHECK = 4
+
 #: Updates after the state first becomes observable during which every solve
 #: also starts from the projected linear solution.
 SETTLE_UPDATES = 6
@@ -333,7 +336,7 @@ class KalmanFusion:
             Sinn = H @ self.covariance() @ H.T + S
             nis = float(innovation @ np.linalg.solve(Sinn, innovation))
         settled = self._observable and len(self.steps) >= self._settled_after
-        if settled and nis is not None and self.gate is not None and nis > self.gate:
+        if settled and self.gate is not None and nis is not None and nis > self.gate:
             # an innovation this unlikely is an outlier (a reflection taken for the
             # target, a bumped joint): keep it out of the state and say so
             step = FilterStep(measurement=m, T_planned_actual=self.T.copy(), covariance=self.covariance(),
@@ -375,6 +378,15 @@ class KalmanFusion:
         self.steps.append(step)
         return step
 
+    def refuse(self, m: Measurement) -> FilterStep:
+        """Record a measurement as an outlier without fusing it (a gated step)."""
+        innovation = np.asarray(m.p_planned, float) - (self.T[:3, :3] @ np.asarray(m.p_actual, float) + self.T[:3, 3])
+        step = FilterStep(measurement=m, T_planned_actual=self.T.copy(),
+                          covariance=self.covariance() if self._observable else None, innovation_mm=innovation,
+                          nis=None, iterations=0, observable=self._observable, gated=True)
+        self.steps.append(step)
+        return step
+
     def result(self) -> FusionResult:
         """The final estimate; raises ``ValueError`` if the state is not observable yet."""
         if not self._observable:
@@ -385,7 +397,16 @@ class KalmanFusion:
         return FusionResult(T_planned_actual=self.T.copy(), covariance=self.covariance(), steps=list(self.steps))
 
 
-def kalman_fuse(measurements, *, T0: np.ndarray | None = None, gate: float | None = None) -> FusionResult:
+def measurement_mahalanobis2(m: Measurement, T: np.ndarray) -> float:
+    """Squared Mahalanobis distance of a measurement's residual at ``T`` (chi-square, 3 dof)."""
+    R = T[:3, :3]
+    r = np.asarray(m.p_planned, float) - (R @ np.asarray(m.p_actual, float) + T[:3, 3])
+    S = np.asarray(m.cov_planned, float) + R @ np.asarray(m.cov_actual, float) @ R.T
+    return float(r @ np.linalg.solve(S, r))
+
+
+def kalman_fuse(measurements, *, T0: np.ndarray | None = None, gate: float | None = None,
+                recheck: bool = True) -> FusionResult:
     """Fuse measurements in the order given.
 
     Parameters
@@ -396,17 +417,40 @@ def kalman_fuse(measurements, *, T0: np.ndarray | None = None, gate: float | Non
         Where the first solve starts (default identity); carries no information.
     gate : float, optional
         NIS outlier gate (default :data:`NIS_GATE`; ``np.inf``: none).
+    recheck : bool
+        After the pass, test every measurement against the final estimate: an
+        outlier that slipped in early (before the gate could judge it) or a good
+        measurement gated because of it is found there, and the filter runs
+        again with exactly the measurements that fail left out (at most
+        :data:`MAX_RECHECK` passes).
 
     Returns
     -------
     FusionResult
+        Its ``steps`` are those of the last pass (left-out measurements appear
+        as gated steps).
 
     Raises
     ------
     ValueError
         Not observable at the end (fewer than 3 non-collinear points), or a NaN measurement.
     """
-    kf = KalmanFusion(T0=T0, gate=gate)
-    for m in measurements:
-        kf.update(m)
-    return kf.result()
+    ms = list(measurements)
+    excluded: set[int] = set()
+    res = None
+    for _ in range(MAX_RECHECK):
+        kf = KalmanFusion(T0=T0, gate=gate)
+        for k, m in enumerate(ms):
+            if k in excluded:
+                kf.refuse(m)
+            else:
+                kf.update(m)
+        res = kf.result()
+        if not recheck or kf.gate is None:
+            return res
+        gated = {k for k, st in enumerate(res.steps) if st.gated}
+        failing = {k for k, m in enumerate(ms) if measurement_mahalanobis2(m, res.T_planned_actual) > kf.gate}
+        if failing == gated:
+            return res
+        excluded = failing
+    return res

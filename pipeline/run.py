@@ -56,6 +56,9 @@ DEFAULT_JOINT_STD = 1.0e-3
 #: points that are nominally collinear).
 COLLINEAR_NOISE_P = 1.0e-3
 
+#: Filter-vs-batch difference (sigma) above which a run warns.
+BATCH_DISAGREEMENT_SIGMA = 3.0
+
 RESULT_FORMAT = "basecal-result"
 RESULT_VERSION = 1
 
@@ -293,7 +296,7 @@ def run_pipeline(
     """
     from pipeline.blobs import BlobParams, BlobRejected
     from pipeline.estimators import DegenerateGeometryError, estimate_paper_gauss_newton, estimate_weighted
-    from pipeline.fusion import KalmanFusion, Measurement
+    from pipeline.fusion import Measurement, kalman_fuse
     from pipeline.kinematics import DHRobot
 
     t0 = time.perf_counter()
@@ -359,7 +362,12 @@ def run_pipeline(
 
             robot = URDFRobot.from_dataset(ds)  # DatasetError naming the URDF file and field
         else:
-            robot = DHRobot.from_manifest(ds.robot.raw)
+            # from the validated rows (the loader keeps unknown keys and reads a null offset as 0)
+            from pipeline.kinematics import DHRow
+
+            robot = DHRobot(name=ds.robot.name or "robot",
+                            rows=tuple(DHRow(*map(float, row)) for row in ds.robot.dh_table),
+                            T_base_link0=ds.robot.T_base_link0, T_flange_tool=ds.robot.T_flange_tool)
         with_joints = [f for f in ds.frames if f.joints is not None]
         if with_joints:
             Q = np.array([f.joints for f in with_joints])
@@ -404,10 +412,20 @@ def run_pipeline(
         s_A = default_area_std(A, [x.noise_std for x in q], [x.plateau for x in q], [x.edge_width_px for x in q])
         try:
             p, C = camera_points(model, uv, A, pixel_std=s_px, area_std_px2=s_A, depth=depth)
-        except ValueError as exc:
-            raise RunError(f"camera points: {exc}") from None
-        for k, i in enumerate(idx):
-            cam[i] = (p[k], C[k])
+            for k, i in enumerate(idx):
+                cam[i] = (p[k], C[k])
+        except ValueError:
+            # find the blobs that fail and refuse those alone; the rest (and the encoders) go on
+            by_index = {f.index: f for f in ds.frames}
+            for k, i in enumerate(idx):
+                try:
+                    pk, Ck = camera_points(model, uv[k : k + 1], A[k : k + 1], pixel_std=s_px,
+                                           area_std_px2=s_A[k : k + 1], depth=depth)
+                    cam[i] = (pk[0], Ck[0])
+                except ValueError as exc:
+                    f = by_index[i]
+                    rejected.append({**_frame_label(f), "sensor": "camera",
+                                     "reason": f"{f.image}: frames[{f.index}]: no 3-D point from the blob: {exc}"})
     t_points = time.perf_counter()
 
     # --- pairs ------------------------------------------------------------------------
@@ -450,7 +468,7 @@ def run_pipeline(
 
     online: list[dict] = []
     if "fused" in sensors:
-        kf = KalmanFusion()
+        ms: list = []
         seen: set[int] = set()
         for f in ds.frames:  # arrival order
             seen.add(f.index)
@@ -461,9 +479,8 @@ def run_pipeline(
             plan, act = (f, other) if f.session == "planned" else (other, f)
             for sensor, source in (("camera", cam), ("encoders", enc)):
                 if plan.index in source and act.index in source:
-                    m = Measurement(source[plan.index][0], source[act.index][0], source[plan.index][1],
-                                    source[act.index][1], sensor, f.point, frame=f.index)
-                    online.append(kf.update(m).to_json())
+                    ms.append(Measurement(source[plan.index][0], source[act.index][0], source[plan.index][1],
+                                          source[act.index][1], sensor, f.point, frame=f.index))
         try:
             gp, ga, gcp, gca = _per_point([pairs_of(cam), pairs_of(enc)])
             if len(gp) < 3:
@@ -471,18 +488,27 @@ def run_pipeline(
             why = _noise_degeneracy(gp, gcp, "p_planned") or _noise_degeneracy(ga, gca, "p_actual")
             if why:
                 raise DegenerateGeometryError(why)
-            fres = kf.result()
+            fres = kalman_fuse(ms)
+            online = [st.to_json() for st in fres.steps]
+            gated = [st.measurement for st in fres.steps if st.gated]
+            kept = [st.measurement for st in fres.steps if not st.gated]
             entry = _pose_json(fres.T_planned_actual, fres.covariance)
-            entry.update({"source": "fused", "method": "kalman", "n_updates": fres.n_updates})
-            # the batch weighted estimate on all the data, for comparison
-            parts = [pairs_of(cam), pairs_of(enc)]
-            pp = np.vstack([p[1] for p in parts]); pa = np.vstack([p[2] for p in parts])  # noqa: E702
-            cp = np.vstack([p[3] for p in parts]); ca = np.vstack([p[4] for p in parts])  # noqa: E702
+            entry.update({"source": "fused", "method": "kalman", "n_updates": fres.n_updates,
+                          "gated": [{"sensor": m.sensor, "point": int(m.point), "frame": int(m.frame)} for m in gated]})
+            for m in gated:
+                warnings.append(f"fused: the {m.sensor} measurement of point {m.point} is an outlier against the "
+                                "others (innovation beyond the filter's gate) and was left out")
+            # the batch weighted estimate on the same data, for comparison
+            pp = np.array([m.p_planned for m in kept]); pa = np.array([m.p_actual for m in kept])  # noqa: E702
+            cp = np.array([m.cov_planned for m in kept]); ca = np.array([m.cov_actual for m in kept])  # noqa: E702
             # the same objective as the filter: plain weighted least squares, no robust loss
             batch = estimate_weighted(pp, pa, cp, ca, T0=fres.T_planned_actual, loss="linear", outlier_threshold=None)
-            entry["batch"] = _estimate_json(batch, [p for part in parts for p in part[0]], "batch weighted, both sensors")
+            entry["batch"] = _estimate_json(batch, [m.point for m in kept], "batch weighted, both sensors")
             d = log_se3(fres.T_planned_actual @ invert_T(batch.T_planned_actual))
             entry["batch_difference_sigma"] = (np.abs(d) / np.sqrt(np.diag(fres.covariance))).tolist()
+            if max(entry["batch_difference_sigma"]) > BATCH_DISAGREEMENT_SIGMA:
+                warnings.append(f"fused: the filter's estimate is {max(entry['batch_difference_sigma']):.1f} sigma from "
+                                "the batch estimate on the same data; inspect the online steps")
             results["fused"] = entry
         except ValueError as exc:
             errors["fused"] = f"fused: {exc}"
@@ -522,6 +548,9 @@ def write_result(result: RunResult, out_dir: str | os.PathLike) -> Path:
     text = json.dumps(result.to_json(), indent=1)
     fd, tmp = tempfile.mkstemp(prefix=".result-", suffix=".json", dir=out)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # mkstemp makes 0600; a result is an ordinary file
         with os.fdopen(fd, "w") as fh:
             fh.write(text + "\n")
         os.replace(tmp, out / "result.json")

@@ -273,7 +273,7 @@ class Vignetting(Effect):
         cx, cy = ctx.K[0, 2], ctx.K[1, 2]
         v, u = np.mgrid[0:h, 0:w]
         r2 = (u - cx) ** 2 + (v - cy) ** 2
-        r2max = max((cx**2 + cy**2), ((w - 1 - cx) ** 2 + (h - 1 - cy) ** 2))
+        r2max = max((u0 - cx) ** 2 + (v0 - cy) ** 2 for u0 in (0.0, w - 1.0) for v0 in (0.0, h - 1.0))
         return radiance * (1.0 - self.strength * r2 / r2max)
 
 

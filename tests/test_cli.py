@@ -323,3 +323,16 @@ def test_generate_refuses_existing_folder(ds):
     p = basecal("generate", ds)
     assert_clean_failure(p, "exists", "--overwrite")
     assert tree_hash(ds) == before
+
+
+def test_run_given_the_manifest_path_still_refuses_out_inside(ds):
+    p = basecal("run", ds / "dataset.json", "--out", ds / "res")
+    assert_clean_failure(p, "inside the input dataset")
+    assert not (ds / "res").exists()
+
+
+def test_demo_out_inside_the_embedded_dataset_refused():
+    demo = Path(__file__).resolve().parent.parent / "datasets" / "demo"
+    p = basecal("demo", "--out", demo / "x")
+    assert_clean_failure(p, "inside the input dataset")
+    assert not (demo / "x").exists()

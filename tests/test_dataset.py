@@ -733,3 +733,22 @@ def test_load_truth_refuses_bad_truth(tmp_path):
     with pytest.raises(DatasetError) as info:
         load_truth(tmp_path)
     assert_names(info.value, "truth.json", None, "T_planned_actual")
+
+
+def test_rotation_written_with_few_decimals_is_accepted_and_noted(tmp_path):
+    """Other tools write transforms with 3-4 decimals: accepted, re-orthonormalised, noted."""
+    from cameras.transforms import euler_zyx_to_R, is_rigid
+
+    R = euler_zyx_to_R([0.3, 0.02, -0.015]) @ np.diag([1.0, -1.0, -1.0])
+    T = np.eye(4)
+    T[:3, :3] = np.round(R, 4)
+    T[:3, 3] = [270.0, 0.0, 900.0]
+    assert not is_rigid(T)  # not to the strict tolerance
+    m = make_manifest()
+    m["camera"]["T_base_camera"] = T.tolist()
+    folder = write_raw(tmp_path / "ds", m, make_images(m))
+    with pytest.warns(Warning):
+        ds = load_dataset(folder)
+    assert is_rigid(ds.camera.T_base_camera)
+    assert np.abs(ds.camera.T_base_camera[:3, :3] - R).max() < 1e-4
+    assert any("camera.T_base_camera" in w and "nearest rotation" in w for w in ds.warnings)

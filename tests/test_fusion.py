@@ -162,3 +162,20 @@ def test_gross_outlier_is_gated():
     assert not any(s.gated for s in ungated.steps)
     d2 = log_se3(ungated.T_planned_actual @ invert_T(clean.T_planned_actual))
     assert np.abs(d2[:3]).max() > np.abs(d[:3]).max()
+
+
+def test_early_outlier_found_by_the_final_recheck():
+    """An outlier among the first measurements (before the gate can judge it) is found at the end."""
+    rng = np.random.default_rng(8)
+    ms = _measurements(DEFAULT_T_PLANNED_ACTUAL, rng)
+    clean = kalman_fuse(ms)
+    bad = list(ms)
+    m = bad[2]
+    bad[2] = Measurement(m.p_planned + [0.0, 25.0, 0.0], m.p_actual, m.cov_planned, m.cov_actual, m.sensor, m.point)
+    res = kalman_fuse(bad)
+    gated = [k for k, s in enumerate(res.steps) if s.gated]
+    assert gated == [2]
+    d = log_se3(res.T_planned_actual @ invert_T(clean.T_planned_actual))
+    assert np.all(np.abs(d) / np.sqrt(np.diag(res.covariance)) < 1.0)
+    single_pass = kalman_fuse(bad, recheck=False)
+    assert not single_pass.steps[2].gated

@@ -453,3 +453,35 @@ def test_fused_beats_each_sensor_on_the_demo(ds, truth):
     assert err["fused"][1] < min(err["camera"][1], err["encoders"][1]), err
     # and agrees with the batch weighted estimate on all the data
     assert max(r.sensors["fused"]["batch_difference_sigma"]) < 0.1
+
+
+def test_wrong_image_early_is_left_out_of_the_fusion(ds, truth):
+    """A target image of the wrong place (40 px off) early in the run is an outlier the filter leaves out."""
+    i, f = _frame(ds, "planned", 3)
+    img = _read(ds, f["image"])
+    _write(ds, f["image"], np.roll(img, 40, axis=1))
+    r = run_pipeline(ds)
+    assert [(g["sensor"], g["point"]) for g in r.sensors["fused"]["gated"]] == [("camera", 3)]
+    assert any("outlier" in w for w in r.warnings)
+    dt, dr = _errors(r.sensors["fused"]["T_planned_actual"], truth)
+    assert dt < FUSED_MAX_TRANSLATION_ERROR_MM and dr < FUSED_MAX_ROTATION_ERROR_DEG
+    assert max(r.sensors["fused"]["batch_difference_sigma"]) < 0.1
+
+
+def test_dh_rows_with_extra_keys_and_null_offset(ds, truth):
+    m = _manifest(ds)
+    for k, row in enumerate(m["robot"]["dh"]):
+        row["joint"] = f"j{k + 1}"
+    m["robot"]["dh"][0]["offset"] = None
+    _save_manifest(ds, m)
+    r = run_pipeline(ds)
+    dt, dr = _errors(r.sensors["encoders"]["T_planned_actual"], truth)
+    assert dt < FUSED_MAX_TRANSLATION_ERROR_MM
+
+
+def test_result_json_is_world_readable(ds, tmp_path):
+    import stat
+
+    path = write_result(run_pipeline(ds, sensors=("encoders",)), tmp_path / "o")
+    mode = stat.S_IMODE(path.stat().st_mode)
+    assert mode & stat.S_IRGRP and mode & stat.S_IROTH
