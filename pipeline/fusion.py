@@ -68,7 +68,7 @@ SETTLE_UPDATES = 6
 #: The weights depend on R through ``R Sigma_actual R^T``, and a camera's
 #: depth variance is ~100x its lateral one, so weights frozen at a rotation
 #: that is still uncertain would pull the estimate away from the batch one.
-FREEZE_ROT_STD = 1.0e-3
+FREEZE_ROT_STD = 1.0e-4
 
 
 def so3_left_jacobian(w: np.ndarray) -> np.ndarray:
@@ -244,14 +244,26 @@ class KalmanFusion:
 
     # -- the accumulated cost -------------------------------------------------
     def _add(self, m: Measurement, R: np.ndarray) -> None:
-        Phi = _phi(np.asarray(m.p_actual, float))
-        S = np.asarray(m.cov_planned, float) + R @ np.asarray(m.cov_actual, float) @ R.T
+        self._add_many([m], R)
+
+    def _add_many(self, ms: list, R: np.ndarray) -> None:
+        """Add measurements weighted at rotation ``R`` (vectorised).
+
+        With ``c = [p_actual, 1]``, ``Phi = kron(c^T, I_3)``, so
+        ``Phi^T W Phi = kron(c c^T, W)`` and ``Phi^T W z = kron(c, W z)``.
+        """
+        if not ms:
+            return
+        pa = np.array([m.p_actual for m in ms], float)
+        z = np.array([m.p_planned for m in ms], float)
+        S = np.array([m.cov_planned for m in ms], float) + R @ np.array([m.cov_actual for m in ms], float) @ R.T
         W = np.linalg.inv(S)
-        z = np.asarray(m.p_planned, float)
-        self.A += Phi.T @ W @ Phi
-        self.b += Phi.T @ W @ z
-        self.c += float(z @ W @ z)
-        self.n_added += 1
+        c = np.hstack([pa, np.ones((len(ms), 1))])
+        Wz = np.einsum("kab,kb->ka", W, z)
+        self.A += np.einsum("ki,kj,kab->iajb", c, c, W).reshape(12, 12)
+        self.b += np.einsum("ki,ka->ia", c, Wz).reshape(12)
+        self.c += float(np.einsum("ka,ka->", z, Wz))
+        self.n_added += len(ms)
 
     def cost(self, T: np.ndarray) -> float:
         """Sum of squared Mahalanobis residuals of all fused measurements at ``T``."""
@@ -352,9 +364,7 @@ class KalmanFusion:
         # solution (global convergence for any rotation, yaw near pi included).
         for _ in range(2):
             self.A, self.b, self.c, self.n_added = frozen[0].copy(), frozen[1].copy(), frozen[2], frozen[3]
-            R_w = self.T[:3, :3]
-            for p in self._pending:
-                self._add(p, R_w)
+            self._add_many(self._pending, self.T[:3, :3])
             it += self._estimate(global_start=not settled)
         if not self._observable and self._is_observable(self.T):
             self._observable = True
@@ -362,8 +372,7 @@ class KalmanFusion:
         if self._observable and np.sqrt(np.linalg.eigvalsh(self.covariance()[3:, 3:])[-1]) < FREEZE_ROT_STD:
             # the rotation is known well enough for the weights to stay: fold the held ones in
             self.A, self.b, self.c, self.n_added = frozen[0].copy(), frozen[1].copy(), frozen[2], frozen[3]
-            for p in self._pending:
-                self._add(p, self.T[:3, :3])
+            self._add_many(self._pending, self.T[:3, :3])
             self._pending = []
             self._frozen = (self.A.copy(), self.b.copy(), self.c, self.n_added)
         step = FilterStep(
