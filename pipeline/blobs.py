@@ -1366,11 +1366,10 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
         outer = moms[int(np.argmax(np.abs(moms[:, 0])))]
         tot = moms[:, :6].sum(axis=0) * math.copysign(1.0, outer[0])
         perim = float(outer[6])
-        poly_area = float(tot[0])
         circ = 4.0 * math.pi * abs(outer[0]) / (perim * perim) if perim > 0 else 0.0
         poly_c = (tot[1] / tot[0], tot[2] / tot[0]) if tot[0] > 0 else (cx, cy)
     else:
-        poly_area, circ, poly_c = float(n_above), 0.0, (cx, cy)
+        circ, poly_c = 0.0, (cx, cy)
 
     # ---- saturated pixels (the edge fit leaves them out)
     sw = a[y0:y1, x0:x1]

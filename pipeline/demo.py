@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cameras.transforms import invert_T, rotation_angle, vec6_from_T
+from cameras.transforms import rotation_angle, vec6_from_T
 from pipeline.dataset import load_truth
 from pipeline.run import run_pipeline, write_result
 

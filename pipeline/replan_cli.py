@@ -666,18 +666,9 @@ def main(argv: list[str] | None = None) -> int:
     Failures print one line, ``basecal: error: ...``, on stderr and return 2
     (as :func:`pipeline.cli.main` does).
     """
-    p = argparse.ArgumentParser(prog="basecal")
-    sub = p.add_subparsers(dest="command", required=True)
-    add_replan_parser(sub)
-    args = p.parse_args(["replan"] + list(sys.argv[1:] if argv is None else argv))
-    try:
-        return int(args.func(args) or 0)
-    except Exception as exc:  # one line for the user; BASECAL_DEBUG=1 shows the traceback
-        if os.environ.get("BASECAL_DEBUG"):
-            raise
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"basecal: error: {msg}", file=sys.stderr)
-        return 2
+    from pipeline.cli import main as basecal_main
+
+    return basecal_main(["replan", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -25,7 +25,7 @@ command line's ``--effect NAME:key=value,...``.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np

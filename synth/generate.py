@@ -26,14 +26,13 @@ in a fixed order, so the same configuration gives the same bytes.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from cameras.transforms import apply_T, invert_T, make_T
+from cameras.transforms import invert_T, make_T
 from synth import scene
 from synth.effects import Effect, FrameContext, TrueCamera
 

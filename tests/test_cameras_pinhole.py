@@ -17,7 +17,7 @@ from cameras.pinhole import (
     unproject,
     unproject_paper,
 )
-from cameras.transforms import apply_T, euler_zyx_to_R, invert_T, make_T
+from cameras.transforms import apply_T, euler_zyx_to_R, make_T
 
 PX_TOL = 1e-9  # px, pure floating point
 MM_TOL = 1e-9  # mm

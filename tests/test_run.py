@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cameras.transforms import invert_T, log_se3, rotation_angle
+from cameras.transforms import rotation_angle
 from pipeline.blobs import BlobParams
 from pipeline.dataset import DatasetError, DatasetWarning, load_truth
 from pipeline.run import RunError, run_pipeline, write_result
