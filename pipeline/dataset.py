@@ -398,6 +398,10 @@ class Dataset(_ArrayEq):
         The raw parsed ``dataset.json``.
     rejected_frames : tuple of (int, str)
         ``(index, reason)`` of the frames dropped by ``on_bad_frame='drop'``.
+    rejected_joints : tuple of (int, str)
+        ``(index, reason)`` of the frames kept by ``on_bad_frame='drop'``
+        without their joints (non-finite joints, a usable image): the frame
+        still serves the camera.
     """
 
     root: Path
@@ -411,6 +415,7 @@ class Dataset(_ArrayEq):
     warnings: tuple[str, ...] = ()
     manifest: dict = dc_field(default_factory=dict)
     rejected_frames: tuple[tuple[int, str], ...] = ()
+    rejected_joints: tuple[tuple[int, str], ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", Path(self.root))
@@ -419,6 +424,7 @@ class Dataset(_ArrayEq):
         object.__setattr__(self, "frames", tuple(self.frames))
         object.__setattr__(self, "warnings", tuple(self.warnings))
         object.__setattr__(self, "rejected_frames", tuple(self.rejected_frames))
+        object.__setattr__(self, "rejected_joints", tuple(self.rejected_joints))
 
     def frames_of(self, session: str) -> tuple[Frame, ...]:
         """The frames of one session, in manifest order.
@@ -957,6 +963,7 @@ def _build_dataset(
     seen: dict[tuple[str, int], int] = {}
     frames: list[Frame] = []
     rejected: list[tuple[int, str]] = []
+    rejected_joints: list[tuple[int, str]] = []
     for i, fr in enumerate(frames_raw):
         fp = f"frames[{i}]"
         raw_session = fr.get("session") if isinstance(fr, dict) else None
@@ -996,6 +1003,13 @@ def _build_dataset(
         # per-frame (droppable) problems
         try:
             bad = _find_nonfinite(fr, fp)
+            if (bad and on_bad_frame == "drop" and bad[0] == f"{fp}.joints" and image_norm is not None
+                    and _find_nonfinite({k: v for k, v in fr.items() if k != "joints"}, fp) is None):
+                # only the joints are bad: the frame keeps its image for the camera
+                e = fc.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""), BadFrameError)
+                rejected_joints.append((i, str(e)))
+                notes.append(f"{e} (joints dropped, image kept)")
+                joints_raw, bad = None, None
             if bad:
                 raise fc.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""), BadFrameError)
             if image_norm is not None and source.check_images:
@@ -1048,6 +1062,7 @@ def _build_dataset(
         warnings=tuple(notes),
         manifest=m,
         rejected_frames=tuple(rejected),
+        rejected_joints=tuple(rejected_joints),
     )
     return ds, notes
 

@@ -26,7 +26,7 @@ def format_summary(result) -> str:
     lines = [f"dataset {result.name}: {len(result.frames_used)} frames used ({n_cam} images, {n_enc} joint readings), "
              f"{len(result.frames_rejected)} rejected"]
     for r in result.frames_rejected:
-        what = "the camera's part" if r.get("sensor") == "camera" else "the whole frame"
+        what = {"camera": "the image", "encoders": "the joints"}.get(r.get("sensor"), "the whole frame")
         lines.append(f"  rejected {what} of frame {r['frame']} ({r.get('session')}, point {r.get('point')}): {r['reason']}")
     lines.append(f"{'sensor':<10} {'x mm':>9} {'y mm':>9} {'z mm':>9} {'phi deg':>9} {'theta deg':>9} {'psi deg':>9}  "
                  f"{'std xyz mm':>22}  iters")

@@ -81,9 +81,10 @@ class RunResult:
     (its image gave a target) and ``encoders`` (its joints were used).
     ``frames_rejected`` lists what was refused, with ``sensor``: ``"camera"``
     when only the image was unusable (missing, corrupt, wrong size, no single
-    clean target; the joints still count) or ``"all"`` when the loader dropped
-    the whole frame (NaN in its joints); and the reason, naming file, frame
-    and field.
+    clean target; the joints still count), ``"encoders"`` when only the joints
+    were (NaN; the image still counts), or ``"all"`` when the loader dropped
+    the whole frame (NaN elsewhere in it, or NaN joints in a frame without an
+    image); and the reason, naming file, frame and field.
     """
 
     dataset: str
@@ -317,6 +318,9 @@ def run_pipeline(
         raw = raw if isinstance(raw, dict) else {}
         rejected.append({"frame": int(i), "session": raw.get("session"), "point": raw.get("point"),
                          "image": raw.get("image"), "sensor": "all", "reason": reason})
+    for i, reason in ds.rejected_joints:
+        f = next(fr for fr in ds.frames if fr.index == i)
+        rejected.append({**_frame_label(f), "sensor": "encoders", "reason": reason})
     t_load = time.perf_counter()
 
     want_camera = "camera" in sensors or "fused" in sensors

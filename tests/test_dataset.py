@@ -582,15 +582,29 @@ def test_on_bad_frame_drop_keeps_the_rest(tmp_path):
     (folder / "actual/002.png").write_bytes(b"")  # frame 5: empty image
     with pytest.warns(DatasetWarning):
         ds = load_dataset(folder, on_bad_frame="drop")
-    assert [f.index for f in ds.frames] == [0, 2, 3, 4]
-    assert [i for i, _ in ds.rejected_frames] == [1, 5]
-    assert "frames[1]" in ds.rejected_frames[0][1] and "joints" in ds.rejected_frames[0][1]
-    assert "NaN" in ds.rejected_frames[0][1]
-    assert "actual/002.png" in ds.rejected_frames[1][1] and "empty" in ds.rejected_frames[1][1]
-    assert [p.point for p, _ in ds.pairs()] == [0]  # points 1 (no planned) and 2 (no actual) unpaired
+    # frame 1 keeps its image for the camera but loses its NaN joints
+    assert [f.index for f in ds.frames] == [0, 1, 2, 3, 4]
+    assert ds.frames[1].joints is None and ds.frames[1].image is not None
+    assert [i for i, _ in ds.rejected_joints] == [1]
+    assert "frames[1]" in ds.rejected_joints[0][1] and "joints" in ds.rejected_joints[0][1]
+    assert "NaN" in ds.rejected_joints[0][1]
+    assert [i for i, _ in ds.rejected_frames] == [5]
+    assert "actual/002.png" in ds.rejected_frames[0][1] and "empty" in ds.rejected_frames[0][1]
+    assert [p.point for p, _ in ds.pairs()] == [0, 1]  # point 2 has no actual frame: unpaired
     assert any("unpaired" in w for w in ds.warnings)
     with pytest.raises(ValueError):
         load_dataset(folder, on_bad_frame="ignore")
+
+
+def test_nan_joints_without_an_image_drop_the_frame(tmp_path):
+    m = make_manifest()
+    m["frames"][1]["joints"][0] = float("nan")
+    m["frames"][1]["image"] = None
+    folder = write_raw(tmp_path / "drop", m, make_images(m))
+    with pytest.warns(DatasetWarning):
+        ds = load_dataset(folder, on_bad_frame="drop")
+    assert [i for i, _ in ds.rejected_frames] == [1] and not ds.rejected_joints
+    assert 1 not in [f.index for f in ds.frames]
 
 
 def test_drop_does_not_excuse_structural_errors(tmp_path):

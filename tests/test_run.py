@@ -132,9 +132,11 @@ def _rejected(result, index: int) -> dict:
     used = {f["frame"]: f for f in result.frames_used}
     if hits[0]["sensor"] == "all":
         assert index not in used
-    else:  # only the image was refused: the joints still count
-        assert hits[0]["sensor"] == "camera"
+    elif hits[0]["sensor"] == "camera":  # only the image was refused: the joints still count
         assert not used[index]["camera"] and used[index]["encoders"]
+    else:  # only the joints were refused: the image still counts
+        assert hits[0]["sensor"] == "encoders"
+        assert used[index]["camera"] and not used[index]["encoders"]
     return hits[0]
 
 
@@ -301,7 +303,8 @@ def test_nan_joints_rejected(ds, truth):
     for i in (i1, i2):
         reason = _rejected(r, i)["reason"]
         assert f"frames[{i}]" in reason and "joints" in reason and "NaN" in reason, reason
-    _assert_rest_ok(r, truth, camera_pairs=N_POINTS - 2, encoder_pairs=N_POINTS - 2)
+    # the frames keep their images: only the encoders lose them
+    _assert_rest_ok(r, truth, camera_pairs=N_POINTS, encoder_pairs=N_POINTS - 2)
     dt, dr = _errors(r.sensors["encoders"]["T_planned_actual"], truth)
     assert dt < FUSED_MAX_TRANSLATION_ERROR_MM and dr < FUSED_MAX_ROTATION_ERROR_DEG
 
