@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=18)
     ap.add_argument("--first-seed", type=int, default=100)
     args = ap.parse_args()
-    from pipeline.dataset import load_truth
+    from pipeline.io.dataset import load_truth
     from pipeline.run import run_pipeline
     from synth.generate import GeneratorConfig, generate_to_folder
 

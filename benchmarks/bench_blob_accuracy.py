@@ -108,7 +108,7 @@ def background(shape, kind, rng):
 
 
 def measure(img, method):
-    from pipeline.blobs import BlobParams, BlobRejected, extract_blob
+    from pipeline.vision.blobs import BlobParams, BlobRejected, extract_blob
 
     params = BlobParams(area_method=method, centroid_method="contour" if method == "level" else "edge",
                         min_circularity=0.0)
@@ -189,7 +189,7 @@ def render_rows():
 
 def timing_rows(render_imgs, repeat):
     """CPU time of one 640 x 480 image per method and radius (and on the renders)."""
-    from pipeline.blobs import BlobParams, extract_blob
+    from pipeline.vision.blobs import BlobParams, extract_blob
 
     rng = np.random.default_rng(7)
     shape = (480, 640)

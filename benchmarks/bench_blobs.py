@@ -22,8 +22,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
-    from pipeline.blobs import BlobParams, extract_blob
-    from pipeline.dataset import load_dataset, read_image
+    from pipeline.vision.blobs import BlobParams, extract_blob
+    from pipeline.io.dataset import load_dataset, read_image
 
     ds = load_dataset(DEMO)
     images = [read_image(ds, f) for f in ds.frames if f.image]

@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from synth import montecarlo as mc
+    from synth.accuracy import montecarlo as mc
 
     rig = mc.preset_rig("default")
     sweep = mc.parse_sweep(f"pixel_std=0.1:3:{args.levels}")

@@ -34,7 +34,7 @@ def main() -> None:
         generate_to_folder(ds, GeneratorConfig(n_points=args.points, seed=11))
         for k in range(args.repeat):
             t0 = time.perf_counter()
-            p = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(ds), "--out", str(Path(tmp) / "out")],
+            p = subprocess.run([sys.executable, "-m", "synth.app.cli", "run", str(ds), "--out", str(Path(tmp) / "out")],
                                capture_output=True, text=True, env={**os.environ})
             wall = time.perf_counter() - t0
             if p.returncode != 0:
@@ -42,11 +42,11 @@ def main() -> None:
             res = run_pipeline(ds)
             rows.append({"run": k, "frames": 2 * args.points, "cli_wall_s": wall, **{f"{s}_s": v for s, v in res.timing_s.items()}})
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import pipeline.cli"], check=True)
+        subprocess.run([sys.executable, "-c", "import synth.app.cli"], check=True)
         import_s = time.perf_counter() - t0
     cols = ["run", "frames", "cli_wall_s", "load_s", "blobs_s", "points_s", "estimation_s", "total_s"]
     report("run", rows, cols, {"target_s": 2.0, "cli_import_s": import_s})
-    print(f"python -c 'import pipeline.cli': {import_s:.3f} s")
+    print(f"python -c 'import synth.app.cli': {import_s:.3f} s")
 
 
 if __name__ == "__main__":

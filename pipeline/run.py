@@ -2,15 +2,15 @@
 
 Stages, in data-flow order (each one a module of its own):
 
-1. :mod:`pipeline.dataset`: load and validate; a frame with NaN joints or a
+1. :mod:`pipeline.io.dataset`: load and validate; a frame with NaN joints or a
    bad image is dropped with its reason, the rest go on;
-2. :mod:`pipeline.blobs`: the target in every image (rejections keep their reason);
-3. :mod:`pipeline.points`: 3-D points with covariances, camera (centroid +
+2. :mod:`pipeline.vision.blobs`: the target in every image (rejections keep their reason);
+3. :mod:`pipeline.vision.points`: 3-D points with covariances, camera (centroid +
    depth from area) and encoders (forward kinematics);
-4. :mod:`pipeline.estimators`: per sensor, the covariance-weighted robust
+4. :mod:`pipeline.estimation.estimators`: per sensor, the covariance-weighted robust
    maximum-likelihood estimate from a closed-form start (the default), and
    the paper's Gauss-Newton (eqs 4-6) as the reference;
-5. :mod:`pipeline.fusion`: the Kalman filter over both sensors' pairs in the
+5. :mod:`pipeline.estimation.fusion`: the Kalman filter over both sensors' pairs in the
    order the frames arrive, with the online estimate after every update.
 
 :func:`run_pipeline` returns a :class:`RunResult`; :func:`write_result`
@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from cameras.transforms import R_to_quat, invert_T, log_se3, skew, vec6_from_T
-from pipeline.dataset import DatasetError, load_dataset, read_image
-from pipeline.points import (
+from pipeline.io.dataset import DatasetError, load_dataset, read_image
+from pipeline.vision.points import (
     DEPTH_MODELS,
     CameraModel,
     camera_points,
@@ -227,7 +227,7 @@ _WORK: tuple | None = None  # (dataset, params) inherited by forked workers
 
 
 def _measure_one(i: int):
-    from pipeline.blobs import BlobRejected, extract_blob
+    from pipeline.vision.blobs import BlobRejected, extract_blob
 
     ds, frames, params = _WORK
     try:
@@ -290,15 +290,15 @@ def run_pipeline(
 
     Raises
     ------
-    pipeline.dataset.DatasetError
+    pipeline.io.dataset.DatasetError
         The folder is not a valid dataset.
     RunError
         Too few usable pairs, degenerate geometry, or bad options.
     """
-    from pipeline.blobs import BlobParams, BlobRejected
-    from pipeline.estimators import DegenerateGeometryError, estimate_paper_gauss_newton, estimate_weighted
-    from pipeline.fusion import Measurement, kalman_fuse
-    from pipeline.kinematics import DHRobot
+    from pipeline.vision.blobs import BlobParams, BlobRejected
+    from pipeline.estimation.estimators import DegenerateGeometryError, estimate_paper_gauss_newton, estimate_weighted
+    from pipeline.estimation.fusion import Measurement, kalman_fuse
+    from pipeline.robot.kinematics import DHRobot
 
     t0 = time.perf_counter()
     for s in sensors:
@@ -362,12 +362,12 @@ def run_pipeline(
     robot = None
     if want_encoders:
         if ds.robot.dh is None:  # URDF only (DH rows win when both are given)
-            from pipeline.urdf import URDFRobot
+            from pipeline.robot.urdf import URDFRobot
 
             robot = URDFRobot.from_dataset(ds)  # DatasetError naming the URDF file and field
         else:
             # from the validated rows (the loader keeps unknown keys and reads a null offset as 0)
-            from pipeline.kinematics import DHRow
+            from pipeline.robot.kinematics import DHRow
 
             robot = DHRobot(name=ds.robot.name or "robot",
                             rows=tuple(DHRow(*map(float, row)) for row in ds.robot.dh_table),

@@ -181,7 +181,7 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
     import cv2
 
     from cameras.silhouette import area_law_constant
-    from pipeline.kinematics import DHRobot, IKError, fk, ik, zebra_zero_like
+    from pipeline.robot.kinematics import DHRobot, IKError, fk, ik, zebra_zero_like
     from synth.render import TargetRenderer, coverage_centroid
 
     cfg.validate()
@@ -337,7 +337,7 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
 
 def generate_to_folder(out: str | Path, cfg: GeneratorConfig, *, overwrite: bool = False, progress: bool = False):
     """Generate and write a dataset folder atomically; returns ``(GeneratedDataset, seconds)``."""
-    from pipeline.dataset import write_dataset
+    from pipeline.io.dataset import write_dataset
 
     t0 = time.perf_counter()
     ds = generate(cfg, progress=progress)

@@ -2,7 +2,7 @@
 
 Everything is expressed in the conventions of ``docs/conventions.md``: mm,
 rad, ``T_a_b`` maps frame b into frame a. The defaults are chosen so that the
-Zebra-Zero-like arm (``pipeline.kinematics.zebra_zero_like``) reaches every
+Zebra-Zero-like arm (``pipeline.robot.kinematics.zebra_zero_like``) reaches every
 grid point from both the planned and the actual base with the target facing
 the camera, and the camera sees the target at every point from both bases.
 """

@@ -1,4 +1,4 @@
-"""Tests of pipeline.blobs on images synthesised here (and on real camera images when present).
+"""Tests of pipeline.vision.blobs on images synthesised here (and on real camera images when present).
 
 Every synthetic target has a known centre and area: discs and shaded spheres
 are rendered by supersampling (8 x 8 samples a pixel, block-averaged), so a
@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.blobs import (
+from pipeline.vision.blobs import (
     REJECT_REASONS,
     Blob,
     BlobParams,

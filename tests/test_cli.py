@@ -1,6 +1,6 @@
 """The ``basecal`` command line: ``run`` end to end, ``demo``, and ``generate``'s refusals.
 
-Each command runs as a subprocess (``python -m pipeline.cli``) on a copy of
+Each command runs as a subprocess (``python -m synth.app.cli``) on a copy of
 the embedded demo dataset in ``tmp_path``. Success: exit status 0 and a
 ``result.json`` in ``--out``. Failure: non-zero exit status, exactly one line
 on stderr starting with ``basecal: error:`` and no traceback.
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from cameras.transforms import invert_T, log_se3, rotation_angle, vec6_from_T
-from pipeline.dataset import load_truth
+from pipeline.io.dataset import load_truth
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO = REPO / "datasets" / "demo"
@@ -58,7 +58,7 @@ def basecal(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYOPENGL_PLATFORM="egl")
     env.pop("BASECAL_DEBUG", None)
     return subprocess.run(
-        [sys.executable, "-m", "pipeline.cli", *map(str, args)],
+        [sys.executable, "-m", "synth.app.cli", *map(str, args)],
         cwd=cwd or REPO, env=env, capture_output=True, text=True, timeout=CLI_TIMEOUT_S,
     )
 

@@ -6,10 +6,10 @@ from scipy.stats import chi2
 
 from cameras.silhouette import disc_ellipse, sphere_ellipse
 from cameras.transforms import apply_T, exp_se3, invert_T, log_se3, skew
-from pipeline import crlb
-from pipeline.estimators import estimate_weighted
-from pipeline.kinematics import ik, zebra_zero_like
-from pipeline.points import CameraModel, camera_points, encoder_points
+from synth.accuracy import crlb
+from pipeline.estimation.estimators import estimate_weighted
+from pipeline.robot.kinematics import ik, zebra_zero_like
+from pipeline.vision.points import CameraModel, camera_points, encoder_points
 from synth.scene import DEFAULT_K, DEFAULT_T_BASE_CAMERA, DEFAULT_T_PLANNED_ACTUAL, default_grid
 
 RADIUS = 12.0

@@ -1,4 +1,4 @@
-"""Tests of pipeline.dataset: loading, validation (one test per refusal), writing."""
+"""Tests of pipeline.io.dataset: loading, validation (one test per refusal), writing."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.dataset import (
+from pipeline.io.dataset import (
     BadFrameError,
     Dataset,
     DatasetError,

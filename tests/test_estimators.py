@@ -1,4 +1,4 @@
-"""Tests of pipeline.estimators: recovery, covariance consistency, the paper's
+"""Tests of pipeline.estimation.estimators: recovery, covariance consistency, the paper's
 Gauss-Newton iteration count, any-yaw robustness, anisotropic weighting,
 degenerate refusals, outliers and analytic Jacobians."""
 
@@ -25,7 +25,7 @@ from cameras.transforms import (
     rotation_angle,
     vec6_from_T,
 )
-from pipeline.estimators import (
+from pipeline.estimation.estimators import (
     OUTLIER_THRESHOLD,
     DegenerateGeometryError,
     EstimateResult,
@@ -584,7 +584,7 @@ def test_dispatcher():
 
 
 def test_threshold_literals_are_the_chi_square_quantiles():
-    from pipeline.estimators import DEFAULT_F_SCALE, OUTLIER_THRESHOLD
+    from pipeline.estimation.estimators import DEFAULT_F_SCALE, OUTLIER_THRESHOLD
 
     assert np.isclose(OUTLIER_THRESHOLD, np.sqrt(chi2.ppf(0.999, 3)), rtol=1e-12)
     assert np.isclose(DEFAULT_F_SCALE, np.sqrt(chi2.ppf(0.95, 3)), rtol=1e-12)

@@ -5,7 +5,7 @@ import pytest
 from scipy.optimize import least_squares
 
 from cameras.transforms import T_from_vec6, apply_T, invert_T, log_se3, vec6_from_T
-from pipeline.fusion import KalmanFusion, Measurement, kalman_fuse, so3_left_jacobian
+from pipeline.estimation.fusion import KalmanFusion, Measurement, kalman_fuse, so3_left_jacobian
 from synth.scene import DEFAULT_T_PLANNED_ACTUAL, default_grid
 
 #: The filter's final estimate may differ from the batch one by this many sigma.

@@ -9,7 +9,7 @@ import pytest
 from cameras.distortion import distort_pixels
 from cameras.silhouette import disc_ellipse, sphere_ellipse
 from cameras.transforms import apply_T, invert_T, make_T
-from pipeline.dataset import load_dataset, load_truth
+from pipeline.io.dataset import load_dataset, load_truth
 from synth import scene
 from synth.effects import EFFECTS, CameraTilt, JointOffsets, LensDistortion, effect_from_json, parse_effect
 from synth.generate import GeneratorConfig, generate, generate_to_folder

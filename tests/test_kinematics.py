@@ -1,4 +1,4 @@
-"""Tests of pipeline.kinematics: DH forward kinematics, Jacobians, IK, manifest I/O."""
+"""Tests of pipeline.robot.kinematics: DH forward kinematics, Jacobians, IK, manifest I/O."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cameras.transforms import euler_zyx_to_R, invert_T, log_so3, make_T
-from pipeline.kinematics import (
+from pipeline.robot.kinematics import (
     DHRobot,
     DHRow,
     IKError,

@@ -7,10 +7,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cameras.transforms import apply_T, invert_T, log_se3
-from pipeline.estimators import estimate_closed_form
-from pipeline.kinematics import fk_points
-from pipeline.points import camera_points, encoder_points
-from synth import montecarlo as mc
+from pipeline.estimation.estimators import estimate_closed_form
+from pipeline.robot.kinematics import fk_points
+from pipeline.vision.points import camera_points, encoder_points
+from synth.accuracy import montecarlo as mc
 
 DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
 from synth.scene import DEFAULT_T_PLANNED_ACTUAL
@@ -63,7 +63,7 @@ def test_rig_levels_keep_the_geometry_consistent(rig):
 
 
 def test_rig_from_the_demo_dataset():
-    from pipeline.dataset import load_truth
+    from pipeline.io.dataset import load_truth
 
     r = mc.rig_from_dataset(str(DEMO))
     assert r.n_points == 18 and r.pixel_std == pytest.approx(0.3) and r.joint_std == pytest.approx(2e-4)
@@ -183,7 +183,7 @@ def test_fusion_beats_both_sensors(pixel_sweep):
 
 
 def test_reported_covariances_are_honest(pixel_sweep):
-    from pipeline.crlb import nees_band
+    from synth.accuracy.crlb import nees_band
 
     levels = pixel_sweep.data["sweeps"][0]["levels"]
     for name in ("weighted", "fused"):

@@ -22,8 +22,8 @@ from cameras.transforms import (
     quat_multiply,
     rotation_angle,
 )
-from pipeline.kinematics import fk, ik, jacobian, zebra_zero_like
-from pipeline.replan import (
+from pipeline.robot.kinematics import fk, ik, jacobian, zebra_zero_like
+from pipeline.replanning.replan import (
     KO,
     KP,
     PathProblem,
@@ -48,8 +48,8 @@ from pipeline.replan import (
     velocity_space_step,
     virtual_grid,
 )
-from pipeline.replan_cli import ReplanError, add_replan_parser, grid_from_dataset, main
-from pipeline.trajectory import CircleTrajectory, default_circle
+from synth.app.replan_cmd import ReplanError, add_replan_parser, grid_from_dataset, main
+from pipeline.replanning.trajectory import CircleTrajectory, default_circle
 from synth.scene import default_grid
 
 DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
@@ -65,7 +65,7 @@ def robot():
 @pytest.fixture(scope="module")
 def demo_result(tmp_path_factory):
     """``basecal run`` on the embedded demo dataset: (result.json path, its content, the true transform)."""
-    from pipeline.dataset import load_truth
+    from pipeline.io.dataset import load_truth
     from pipeline.run import run_pipeline, write_result
 
     out = tmp_path_factory.mktemp("run")

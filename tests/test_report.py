@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import report
-from pipeline.report_cli import add_report_parser
-from synth import montecarlo as mc
+from synth.accuracy import report
+from synth.app.report_cmd import add_report_parser
+from synth.accuracy import montecarlo as mc
 
 DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
 

@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 from cameras.transforms import rotation_angle
-from pipeline.blobs import BlobParams
-from pipeline.dataset import DatasetError, DatasetWarning, load_truth
+from pipeline.vision.blobs import BlobParams
+from pipeline.io.dataset import DatasetError, DatasetWarning, load_truth
 from pipeline.run import RunError, run_pipeline, write_result
 
 REPO = Path(__file__).resolve().parent.parent
@@ -279,7 +279,7 @@ def test_saturated_blob(ds, truth):
     img[_blob_mask(img)] = np.iinfo(img.dtype).max
     _write(ds, f["image"], img)
     r = _run(ds)
-    if BlobParams().reject_saturated:  # the default of pipeline.blobs, used by run_pipeline
+    if BlobParams().reject_saturated:  # the default of pipeline.vision.blobs, used by run_pipeline
         reason = _rejected(r, i)["reason"]
         assert "saturated" in reason, reason
         _assert_rest_ok(r, truth, camera_pairs=N_POINTS - 1, encoder_pairs=N_POINTS)

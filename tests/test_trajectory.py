@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from cameras.transforms import T_from_vec6, exp_so3, make_T, quat_to_R
-from pipeline.kinematics import DHRobot, fk, jacobian, zebra_zero_like
-from pipeline.trajectory import (
+from pipeline.robot.kinematics import DHRobot, fk, jacobian, zebra_zero_like
+from pipeline.replanning.trajectory import (
     CIRCLE_OMEGA_RAD_S,
     CIRCLE_RADIUS_MM,
     DEFAULT_CIRCLE_CENTRE,

@@ -1,4 +1,4 @@
-"""URDF robots (pipeline.urdf): FK and Jacobians against the DH robot, prismatic joints,
+"""URDF robots (pipeline.robot.urdf): FK and Jacobians against the DH robot, prismatic joints,
 refusals, encoder points, and a whole run on a URDF copy of the demo dataset."""
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from cameras.transforms import log_so3
-from pipeline import kinematics as kin
-from pipeline.dataset import DatasetError, load_dataset
-from pipeline.points import encoder_points
-from pipeline.urdf import URDFError, URDFRobot, load_urdf_robot
+from pipeline.robot import kinematics as kin
+from pipeline.io.dataset import DatasetError, load_dataset
+from pipeline.vision.points import encoder_points
+from pipeline.robot.urdf import URDFError, URDFRobot, load_urdf_robot
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "datasets" / "demo"
@@ -365,6 +365,6 @@ def test_run_pipeline_on_urdf_demo_equals_dh(tmp_path):
 
 
 def test_dh_run_does_not_import_yourdfpy():
-    code = ("import sys, pipeline.run, pipeline.urdf, pipeline.points; "
+    code = ("import sys, pipeline.run, pipeline.robot.urdf, pipeline.vision.points; "
             "sys.exit(1 if 'yourdfpy' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code], cwd=REPO).returncode == 0

@@ -158,7 +158,7 @@ def camera_point_information(
     -------
     info_base : (N, 3, 3) float, mm^-2, base frame
         The inverse is the covariance of an efficient point estimate; it
-        equals :func:`pipeline.points.camera_points`' covariance at the
+        equals :func:`pipeline.vision.points.camera_points`' covariance at the
         noiseless blob.
     """
     if (area_std_rel is None) == (area_std_px2 is None):
@@ -195,7 +195,7 @@ def encoder_point_covariance(robot, Q: np.ndarray, joint_std: float | np.ndarray
 
     Parameters
     ----------
-    robot : pipeline.kinematics.DHRobot
+    robot : pipeline.robot.kinematics.DHRobot
     Q : (N, n) float, rad
         True joint angles.
     joint_std : float or (n,) float, rad
@@ -204,7 +204,7 @@ def encoder_point_covariance(robot, Q: np.ndarray, joint_std: float | np.ndarray
     -------
     cov_base : (N, 3, 3) float, mm², base frame
     """
-    from pipeline.kinematics import position_jacobian_batch
+    from pipeline.robot.kinematics import position_jacobian_batch
 
     Q = np.atleast_2d(np.asarray(Q, dtype=float))
     s = np.broadcast_to(np.asarray(joint_std, dtype=float), (Q.shape[1],))

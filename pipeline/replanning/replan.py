@@ -34,12 +34,12 @@ tool follow the planned trajectory in the world:
 Frames and units follow ``docs/conventions.md``: mm, rad, s; ``T_a_b`` maps
 frame b into frame a; twists ``[v, omega]``. Velocities called *hybrid* are
 ``[p_dot, omega]``, the tool-origin velocity and the angular velocity in one
-frame's coordinates (what :func:`pipeline.kinematics.jacobian` gives);
+frame's coordinates (what :func:`pipeline.robot.kinematics.jacobian` gives);
 *spatial* twists are ``[p_dot - omega x p, omega]``, the ones the adjoint
 ``Ad_T = [[R, skew(p) R], [0, R]]`` (eq 43) maps between frames.
 
 Everything is a pure function or a frozen result object; nothing here reads or
-writes files (see :mod:`pipeline.replan_cli`).
+writes files (see :mod:`synth.app.replan_cmd`).
 """
 
 from __future__ import annotations
@@ -60,8 +60,8 @@ from cameras.transforms import (
     quat_multiply,
     skew,
 )
-from pipeline.kinematics import DHRobot, fk_batch, reach_mm
-from pipeline.trajectory import (
+from pipeline.robot.kinematics import DHRobot, fk_batch, reach_mm
+from pipeline.replanning.trajectory import (
     DEFAULT_R_PLANNED_TOOL,
     SINGULAR_COND,
     Trajectory,
@@ -1267,7 +1267,7 @@ class Simulation:
         The error the controller sees: ``|T_c p_b1e - p_bd|`` (position mode:
         ``|p_b1d - p_b1e|``), mm.
     cond : (K,) float
-        Jacobian conditioning along the run (:func:`pipeline.trajectory.conditioning`).
+        Jacobian conditioning along the run (:func:`pipeline.replanning.trajectory.conditioning`).
     T_c : (K, 4, 4) float
         The base pose the controller used (``T_hat``, identity for ``"none"``,
         ``T_c(t)`` for ``"velocity-space"``).
@@ -1428,7 +1428,7 @@ def simulate(
         The real arm (default ``robot``): its forward kinematics gives the executed pose.
     precheck : bool
         Before integrating, follow the replanned path with IK every
-        ``precheck_dt`` s (:func:`pipeline.trajectory.check_reachable`) and
+        ``precheck_dt`` s (:func:`pipeline.replanning.trajectory.check_reachable`) and
         report unreachable poses and singularities with their time.
     singular_cond : float
         Conditioning below which the run stops as singular.

@@ -19,8 +19,8 @@ when present, else the estimate itself) and writes into ``--out``:
 
 An unreachable trajectory or one through a singularity fails with a one-line
 message naming the time and the reason (:class:`ReplanError`). The lead wires
-:func:`add_replan_parser` into :mod:`pipeline.cli`; ``python -m
-pipeline.replan_cli`` runs the command on its own. matplotlib is imported
+:func:`add_replan_parser` into :mod:`synth.app.cli`; ``python -m
+synth.app.replan_cmd`` runs the command on its own. matplotlib is imported
 inside the plotting functions only.
 """
 
@@ -65,9 +65,9 @@ class ReplanOutcome:
 
     Attributes
     ----------
-    simulation : pipeline.replan.Simulation
+    simulation : pipeline.replanning.replan.Simulation
     metrics : dict
-        :meth:`pipeline.replan.Simulation.metrics`.
+        :meth:`pipeline.replanning.replan.Simulation.metrics`.
     summary : dict
         The content of ``summary.json``.
     files : dict
@@ -139,7 +139,7 @@ def grid_from_dataset(dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
 
     Parameters
     ----------
-    dataset : path-like or pipeline.dataset.Dataset
+    dataset : path-like or pipeline.io.dataset.Dataset
 
     Returns
     -------
@@ -155,8 +155,8 @@ def grid_from_dataset(dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
         Fewer than 3 points with joints in both sessions.
     """
     from cameras.transforms import R_to_quat
-    from pipeline.dataset import Dataset, load_dataset
-    from pipeline.kinematics import DHRobot, fk_batch
+    from pipeline.io.dataset import Dataset, load_dataset
+    from pipeline.robot.kinematics import DHRobot, fk_batch
 
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False, on_bad_frame="drop")
     if ds.robot.dh is None:
@@ -208,9 +208,9 @@ def replan(
         The dataset: its robot, its grid (``grid="measured"``) and its
         ``truth.json`` (the true actual base). Default: the result's own
         ``dataset`` entry when that folder exists.
-    trajectory : str or pipeline.trajectory.Trajectory
-        ``"circle"`` (the paper's, :func:`pipeline.trajectory.default_circle`),
-        a CSV file (:func:`pipeline.trajectory.load_trajectory_csv`) or a
+    trajectory : str or pipeline.replanning.trajectory.Trajectory
+        ``"circle"`` (the paper's, :func:`pipeline.replanning.trajectory.default_circle`),
+        a CSV file (:func:`pipeline.replanning.trajectory.load_trajectory_csv`) or a
         trajectory object.
     mode : {"velocity-space", "pose", "position", "none"}
     sensor : str, optional
@@ -239,10 +239,10 @@ def replan(
         Bad inputs, or an unreachable / singular trajectory (with its time and reason).
     """
     from cameras.transforms import invert_T, log_se3, rotation_angle, vec6_from_T
-    from pipeline.dataset import DatasetError, load_dataset, load_truth
-    from pipeline.kinematics import DHRobot, zebra_zero_like
-    from pipeline.replan import TrajectoryError, simulate, velocity_space_calibration, virtual_grid
-    from pipeline.trajectory import Trajectory, default_circle, load_trajectory_csv
+    from pipeline.io.dataset import DatasetError, load_dataset, load_truth
+    from pipeline.robot.kinematics import DHRobot, zebra_zero_like
+    from pipeline.replanning.replan import TrajectoryError, simulate, velocity_space_calibration, virtual_grid
+    from pipeline.replanning.trajectory import Trajectory, default_circle, load_trajectory_csv
 
     t0 = time.perf_counter()
     if mode not in MODES_CLI:
@@ -446,7 +446,7 @@ def plot_path_world(sim, path: str | os.PathLike, title: str | None = None) -> P
 
     Parameters
     ----------
-    sim : pipeline.replan.Simulation
+    sim : pipeline.replanning.replan.Simulation
     path : path-like
         PNG file.
     title : str, optional
@@ -496,7 +496,7 @@ def plot_vc_error(sim, path: str | os.PathLike, title: str | None = None) -> Pat
 
     Parameters
     ----------
-    sim : pipeline.replan.Simulation
+    sim : pipeline.replanning.replan.Simulation
     path : path-like
     title : str, optional
 
@@ -631,7 +631,7 @@ def cmd_replan(args) -> int:
     Raises
     ------
     ReplanError
-        One-line reason (``pipeline.cli.main`` prints it as ``basecal: error: ...``).
+        One-line reason (``synth.app.cli.main`` prints it as ``basecal: error: ...``).
     """
     centre = _parse_vec3(args.centre, "--centre") if args.centre else None
     if args.trajectory != "circle" and centre is not None:
@@ -661,12 +661,12 @@ def cmd_replan(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m pipeline.replan_cli RESULT.json ...``: the command on its own.
+    """``python -m synth.app.replan_cmd RESULT.json ...``: the command on its own.
 
     Failures print one line, ``basecal: error: ...``, on stderr and return 2
-    (as :func:`pipeline.cli.main` does).
+    (as :func:`synth.app.cli.main` does).
     """
-    from pipeline.cli import main as basecal_main
+    from synth.app.cli import main as basecal_main
 
     return basecal_main(["replan", *(sys.argv[1:] if argv is None else argv)])
 

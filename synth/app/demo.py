@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from cameras.transforms import rotation_angle, vec6_from_T
-from pipeline.dataset import load_truth
+from pipeline.io.dataset import load_truth
 from pipeline.run import run_pipeline, write_result
 
 __all__ = ["run_demo", "format_summary", "accuracy_table"]
@@ -80,7 +80,7 @@ def run_demo(dataset: Path, out: Path) -> int:
     print()
     print(f"result written to {path}")
     # the main job ends with the replanned circle and its tracking error
-    from pipeline.replan_cli import format_replan_summary, replan, write_outputs
+    from synth.app.replan_cmd import format_replan_summary, replan, write_outputs
 
     outcome = replan(path, dataset=dataset)
     write_outputs(outcome, Path(out) / "replan")

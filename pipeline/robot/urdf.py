@@ -3,7 +3,7 @@
 The dataset format lets the robot be given as ``robot.urdf`` (a URDF file
 inside the dataset folder) and ``robot.tip`` (the link at the target centre)
 instead of DH rows. :class:`URDFRobot` is the counterpart of
-:class:`pipeline.kinematics.DHRobot` for such a robot, with the same
+:class:`pipeline.robot.kinematics.DHRobot` for such a robot, with the same
 conventions (see ``docs/conventions.md``):
 
 * **The chain.** The links and joints from the URDF's root link down to
@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from cameras.transforms import check_rigid
-from pipeline.kinematics import _frozen_array
+from pipeline.robot.kinematics import _frozen_array
 
 __all__ = [
     "URDFError",
@@ -215,7 +215,7 @@ class URDFRobot:
 
     @classmethod
     def from_dataset(cls, ds, *, urdf_unit_mm: float = URDF_UNIT_MM) -> "URDFRobot":
-        """The robot of a loaded :class:`pipeline.dataset.Dataset` whose robot is a URDF.
+        """The robot of a loaded :class:`pipeline.io.dataset.Dataset` whose robot is a URDF.
 
         ``robot.urdf`` is read relative to the dataset folder, ``robot.tip``,
         ``robot.T_base_link0`` and ``robot.T_flange_tool`` from the manifest;
@@ -223,12 +223,12 @@ class URDFRobot:
 
         Raises
         ------
-        pipeline.dataset.DatasetError
+        pipeline.io.dataset.DatasetError
             (a ValueError) naming the URDF file (relative to the folder), the
             field (``robot.urdf``, ``robot.tip`` or ``frames[i].joints``) and
             what is wrong; also when the robot has no ``urdf``.
         """
-        from pipeline.dataset import DatasetError
+        from pipeline.io.dataset import DatasetError
 
         spec = ds.robot
         if spec.urdf is None:
@@ -343,7 +343,7 @@ class URDFRobot:
         return self.jacobian(q)[:3]
 
 
-# module-level aliases, mirroring pipeline.kinematics' function style
+# module-level aliases, mirroring pipeline.robot.kinematics' function style
 def fk(robot: URDFRobot, q) -> np.ndarray:
     return robot.fk(q)
 

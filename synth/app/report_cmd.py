@@ -12,7 +12,7 @@ Examples::
     basecal report --level image --sweep pixel_std=0.1:1:3 --trials 200 --out out/img
     basecal report --scheduler tcp://10.0.0.5:8786 --trials 100000 --out out/big
 
-The simulation lives in :mod:`synth.montecarlo`, imported inside the handler
+The simulation lives in :mod:`synth.accuracy.montecarlo`, imported inside the handler
 (as ``basecal generate`` does) so that the import flow ``cameras <- pipeline
 <- synth`` holds for every library module.
 """
@@ -89,8 +89,8 @@ def cmd_report(args) -> int:
     ValueError
         A bad sweep spec, preset, dataset or option (one-line message).
     """
-    from pipeline.report import efficiency_table, summary_lines, write_report
-    from synth import montecarlo as mc
+    from synth.accuracy.report import efficiency_table, summary_lines, write_report
+    from synth.accuracy import montecarlo as mc
 
     out = Path(args.out)
     if args.dataset is not None:

@@ -40,7 +40,7 @@ from typing import Callable
 import numpy as np
 
 from cameras.transforms import R_to_quat, invert_T, quat_to_R
-from pipeline.kinematics import DHRobot, IKError, ik, ik_position, reach_mm, wrap_angles, zebra_zero_like
+from pipeline.robot.kinematics import DHRobot, IKError, ik, ik_position, reach_mm, wrap_angles, zebra_zero_like
 
 __all__ = [
     "CIRCLE_RADIUS_MM",
@@ -576,8 +576,8 @@ def _dh_cache(robot: DHRobot) -> tuple:
 def fk_jacobian(robot: DHRobot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Tool pose and geometric Jacobian of one configuration, fast.
 
-    The same quantities as :func:`pipeline.kinematics.fk` and
-    :func:`pipeline.kinematics.jacobian` (tested equal), computed with less
+    The same quantities as :func:`pipeline.robot.kinematics.fk` and
+    :func:`pipeline.robot.kinematics.jacobian` (tested equal), computed with less
     array overhead for the 1 ms simulation loops.
 
     Parameters

@@ -23,7 +23,7 @@ import numpy as np
 __all__ = ["main", "build_parser", "DEMO_DATASET"]
 
 #: The embedded default dataset.
-DEMO_DATASET = Path(__file__).resolve().parent.parent / "datasets" / "demo"
+DEMO_DATASET = Path(__file__).resolve().parents[2] / "datasets" / "demo"
 
 
 class CLIError(Exception):
@@ -94,8 +94,8 @@ def _cmd_generate(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from pipeline.dataset import DatasetError, DatasetWarning
-    from pipeline.demo import format_summary
+    from pipeline.io.dataset import DatasetError, DatasetWarning
+    from synth.app.demo import format_summary
     from pipeline.run import RunError, run_pipeline, write_result
 
     sensors = tuple(s.strip() for s in args.sensors.split(",") if s.strip())
@@ -116,7 +116,7 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from pipeline.demo import run_demo
+    from synth.app.demo import run_demo
 
     _refuse_inside(Path(args.out), DEMO_DATASET)
     return run_demo(DEMO_DATASET, out=Path(args.out))
@@ -173,8 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fit the area-law constant from the planned frames' encoder points")
     r.set_defaults(func=_cmd_run)
 
-    from pipeline.replan_cli import add_replan_parser
-    from pipeline.report_cli import add_report_parser
+    from synth.app.replan_cmd import add_replan_parser
+    from synth.app.report_cmd import add_report_parser
 
     add_replan_parser(sub)
     add_report_parser(sub)

@@ -1,7 +1,7 @@
 """The accuracy report: ``report.html``, ``results.csv``, ``results.json`` and PNG plots.
 
 Input is the JSON-able result of a Monte-Carlo sweep
-(:func:`synth.montecarlo.run_sweeps`, ``SweepResults.data``): its ``setup``,
+(:func:`synth.accuracy.montecarlo.run_sweeps`, ``SweepResults.data``): its ``setup``,
 ``sweeps`` (each with ``param``, ``unit``, ``values`` and per-level
 statistics of every estimator and the Cramér-Rao bounds), an optional
 ``reference`` (the measurement level behind an image-level run) and
@@ -530,7 +530,7 @@ def write_report(results: dict, out_dir: str | os.PathLike) -> dict:
     Parameters
     ----------
     results : dict
-        ``SweepResults.data`` of :func:`synth.montecarlo.run_sweeps`.
+        ``SweepResults.data`` of :func:`synth.accuracy.montecarlo.run_sweeps`.
     out_dir : path-like
         Created when missing; files in it are replaced.
 

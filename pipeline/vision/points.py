@@ -90,7 +90,7 @@ class CameraModel:
 
     @classmethod
     def from_dataset(cls, ds, *, A0: float | None = None, z0: float | None = None) -> "CameraModel":
-        """From a loaded :class:`pipeline.dataset.Dataset`; the area law from the
+        """From a loaded :class:`pipeline.io.dataset.Dataset`; the area law from the
         manifest, or derived from the radius and K (at z0 = 1000 mm) when absent."""
         law = ds.target.area_law
         if A0 is None:
@@ -234,7 +234,7 @@ def encoder_points(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> tuple
 
     Parameters
     ----------
-    robot : pipeline.kinematics.DHRobot or pipeline.urdf.URDFRobot
+    robot : pipeline.robot.kinematics.DHRobot or pipeline.robot.urdf.URDFRobot
         A URDF robot (or any object with ``fk_points(Q)`` and
         ``position_jacobian_batch(Q)`` methods) takes its joints in chain order.
     Q : (N, n) float, rad (mm for a URDF robot's prismatic joints)
@@ -245,7 +245,7 @@ def encoder_points(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> tuple
     p_base : (N, 3) float, mm
     cov_base : (N, 3, 3) float, mm²
     """
-    from pipeline.kinematics import DHRobot, fk_points, position_jacobian_batch
+    from pipeline.robot.kinematics import DHRobot, fk_points, position_jacobian_batch
 
     Q = np.atleast_2d(np.asarray(Q, dtype=float))
     s = np.broadcast_to(np.asarray(joint_std, dtype=float), (Q.shape[1],))

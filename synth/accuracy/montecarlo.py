@@ -10,13 +10,13 @@ measurement chain, each estimator on the same draws. Two levels of realism:
     area (``N(0, area_std_rel * A)`` px², the depth-from-area noise) around the
     exact silhouette of :mod:`cameras.silhouette`, and each encoder reading
     (``N(0, joint_std)`` rad) around the true joints. Points and covariances
-    follow as in :mod:`pipeline.points`; everything is vectorised over the
+    follow as in :mod:`pipeline.vision.points`; everything is vectorised over the
     trials (10,000 trials, all six estimators: about 4 s on one core here).
 ``image``
     Every trial renders both sessions' images with :func:`synth.generate.generate`
     (pyrender) and runs the real extraction of :mod:`pipeline.run`'s stages
-    (:func:`pipeline.blobs.extract_blob`, :func:`pipeline.points.camera_points`
-    with the blob's own area noise, :func:`pipeline.points.encoder_points`), then
+    (:func:`pipeline.vision.blobs.extract_blob`, :func:`pipeline.vision.points.camera_points`
+    with the blob's own area noise, :func:`pipeline.vision.points.encoder_points`), then
     the library estimators. About 2.2 s a trial here (36 frames), so a few
     hundred trials a level; the difference from the measurement level is what
     the images and the extraction add.
@@ -24,29 +24,29 @@ measurement chain, each estimator on the same draws. Two levels of realism:
 The six estimators (:data:`ESTIMATORS`), as ``basecal run`` reports them:
 
 ``camera``, ``encoders``
-    :func:`pipeline.estimators.estimate_weighted` (robust ML, library
+    :func:`pipeline.estimation.estimators.estimate_weighted` (robust ML, library
     defaults) on one sensor's pairs.
 ``fused``
-    :func:`pipeline.fusion.kalman_fuse` over both sensors' pairs, in the
+    :func:`pipeline.estimation.fusion.kalman_fuse` over both sensors' pairs, in the
     arrival order of ``basecal run``. At the measurement level in its
     batch-equivalent form (the filter's final estimate minimises the same
-    Mahalanobis cost; see :mod:`pipeline.fusion`): weighted least squares over
+    Mahalanobis cost; see :mod:`pipeline.estimation.fusion`): weighted least squares over
     SE(3) on all pairs, every weight at the final rotation. The filter folds
     its first measurements with weights at an intermediate rotation; the two
     agree to ~0.002 sigma on the median draw, but on about one draw in 300
     (default rig, 0.1 px) by 0.3-0.7 sigma (tested: median < 0.02, all < 1).
 ``weighted``
     The Gaussian maximum-likelihood estimate from both sensors:
-    :func:`pipeline.estimators.estimate_weighted` (``loss="linear"``, no outlier
+    :func:`pipeline.estimation.estimators.estimate_weighted` (``loss="linear"``, no outlier
     rejection: the noise is Gaussian by construction) on one pair a grid
     point, each the information-weighted mean of the two sensors' points
     (what both sensors say about the same point; the Kalman filter instead
     takes the two sensors' pairs as independent measurements).
 ``paper``
-    :func:`pipeline.estimators.estimate_paper_gauss_newton` (eqs 4-6), unweighted,
+    :func:`pipeline.estimation.estimators.estimate_paper_gauss_newton` (eqs 4-6), unweighted,
     on the baseline sensor's pairs (the camera by default).
 ``closed_form``
-    Unweighted Kabsch (:func:`pipeline.estimators.estimate_closed_form`; scipy's
+    Unweighted Kabsch (:func:`pipeline.estimation.estimators.estimate_closed_form`; scipy's
     ``Rotation.align_vectors`` is the peer implementation, tested equal) on the
     baseline sensor's pairs.
 
@@ -58,7 +58,7 @@ equivalents (:func:`kabsch_batch`, :func:`paper_gauss_newton_batch`,
 little short of the IRLS fixed point that the batch solves to);
 ``backend="library"`` runs the library ones trial by trial instead.
 
-Each estimator is scored against the Cramér-Rao bound (:mod:`pipeline.crlb`)
+Each estimator is scored against the Cramér-Rao bound (:mod:`synth.accuracy.crlb`)
 of the data it uses: camera, encoders, or both (fused).
 
 Reproducibility and scale-out
@@ -86,7 +86,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from cameras.transforms import apply_T, exp_se3, invert_T, log_se3, make_T, skew
-from pipeline import crlb
+from synth.accuracy import crlb
 from synth import scene
 
 __all__ = [
@@ -192,8 +192,8 @@ class Rig:
     shape : {"sphere", "disc"}
     radius : float, mm
     A0, z0 : float
-        Area-law constant (px² at mm) for :class:`pipeline.points.CameraModel`.
-    robot : pipeline.kinematics.DHRobot
+        Area-law constant (px² at mm) for :class:`pipeline.vision.points.CameraModel`.
+    robot : pipeline.robot.kinematics.DHRobot
     grid : (N, 3) float, mm, planned frame
         True target positions.
     R_planned_tool : (N, 3, 3) float
@@ -245,8 +245,8 @@ class Rig:
         return len(self.grid)
 
     def camera_model(self):
-        """The :class:`pipeline.points.CameraModel` of this rig (no distortion)."""
-        from pipeline.points import CameraModel
+        """The :class:`pipeline.vision.points.CameraModel` of this rig (no distortion)."""
+        from pipeline.vision.points import CameraModel
 
         return CameraModel(K=self.K, dist=None, T_base_camera=self.T_base_camera, shape=self.shape,
                            radius=float(self.radius), A0=float(self.A0), z0=float(self.z0))
@@ -275,7 +275,7 @@ class Rig:
 
 def _solve_joints(robot, grid, R_tool, T_base_planned, seeds=None) -> np.ndarray:
     """Joints reaching ``T_base_planned @ (R_tool_i, grid_i)`` for every point, path-seeded."""
-    from pipeline.kinematics import IKError, ik
+    from pipeline.robot.kinematics import IKError, ik
 
     qs = []
     q_prev = None
@@ -307,7 +307,7 @@ def _preset_base(name: str) -> dict:
 
 #: Named rigs: overrides of the demo rig (``synth.scene`` defaults, the
 #: generator's noise figures; the area's one-sigma is
-#: :data:`pipeline.points.AREA_STD_REL_FLOOR` of the area).
+#: :data:`pipeline.vision.points.AREA_STD_REL_FLOOR` of the area).
 PRESETS: dict[str, dict] = {
     "default": {},
     "disc": {"shape": "disc"},
@@ -325,7 +325,7 @@ def preset_rig(name: str = "default") -> Rig:
     """
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
-    from pipeline.kinematics import zebra_zero_like
+    from pipeline.robot.kinematics import zebra_zero_like
 
     b = _preset_base(name)
     robot = zebra_zero_like()
@@ -360,7 +360,7 @@ def rig_from_dataset(path: str | os.PathLike, *, area_std_rel: float | None = No
     path : path-like
         The dataset folder.
     area_std_rel : float, optional
-        Area noise; default :data:`pipeline.points.AREA_STD_REL_FLOOR`.
+        Area noise; default :data:`pipeline.vision.points.AREA_STD_REL_FLOOR`.
 
     Returns
     -------
@@ -368,15 +368,15 @@ def rig_from_dataset(path: str | os.PathLike, *, area_std_rel: float | None = No
 
     Raises
     ------
-    pipeline.dataset.DatasetError, ValueError
+    pipeline.io.dataset.DatasetError, ValueError
         Not a dataset, no DH robot, fewer than 3 points, unreachable points.
     """
     import warnings
 
-    from pipeline.dataset import DatasetWarning, load_dataset
-    from pipeline.estimators import estimate_weighted
-    from pipeline.kinematics import DHRobot, fk_batch
-    from pipeline.points import AREA_STD_REL_FLOOR, CameraModel, encoder_points
+    from pipeline.io.dataset import DatasetWarning, load_dataset
+    from pipeline.estimation.estimators import estimate_weighted
+    from pipeline.robot.kinematics import DHRobot, fk_batch
+    from pipeline.vision.points import AREA_STD_REL_FLOOR, CameraModel, encoder_points
     from pipeline.run import DEFAULT_JOINT_STD, DEFAULT_PIXEL_STD
 
     with warnings.catch_warnings():
@@ -610,7 +610,7 @@ def true_blobs(rig: Rig) -> dict:
 def rig_bounds(rig: Rig) -> dict:
     """Cramér-Rao bounds (6, 6) of ``xi`` for the camera, the encoders and both (fused).
 
-    The measurement-level noise model of the rig (:mod:`pipeline.crlb`).
+    The measurement-level noise model of the rig (:mod:`synth.accuracy.crlb`).
     """
     tb = true_blobs(rig)
     info = {}
@@ -682,7 +682,7 @@ def _T_batch(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
-# =========================================================================== points (vectorised pipeline.points)
+# =========================================================================== points (vectorised pipeline.vision.points)
 def _soa_inv3(H):
     """Inverse of a 3x3 matrix given as nested lists of (P,) component arrays."""
     (a, b, c), (d, e, f), (g, h, i) = H
@@ -711,7 +711,7 @@ def _soa_cov(J, s2) -> np.ndarray:
 
 
 def camera_points_batch(rig: Rig, uv: np.ndarray, area: np.ndarray, pixel_std: float, area_std: np.ndarray):
-    """Vectorised :func:`pipeline.points.camera_points` (silhouette depth, no distortion).
+    """Vectorised :func:`pipeline.vision.points.camera_points` (silhouette depth, no distortion).
 
     The centre is :func:`cameras.silhouette.sphere_from_ellipse` (or
     ``disc_from_ellipse``); the covariance uses the inverse of the analytic
@@ -801,11 +801,11 @@ def _fk_position_jacobian(robot, Q: np.ndarray):
 
 
 def encoder_points_batch(robot, Q: np.ndarray, joint_std: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorised :func:`pipeline.points.encoder_points` (same numbers, tested).
+    """Vectorised :func:`pipeline.vision.points.encoder_points` (same numbers, tested).
 
     Parameters
     ----------
-    robot : pipeline.kinematics.DHRobot
+    robot : pipeline.robot.kinematics.DHRobot
     Q : (P, n) float, rad
     joint_std : float, rad
 
@@ -979,7 +979,7 @@ def _unit_weight_cov(R, t, pp, pa) -> np.ndarray:
 
 
 def closed_form_batch(pp: np.ndarray, pa: np.ndarray):
-    """Vectorised :func:`pipeline.estimators.estimate_closed_form` without weights.
+    """Vectorised :func:`pipeline.estimation.estimators.estimate_closed_form` without weights.
 
     Returns
     -------
@@ -1007,7 +1007,7 @@ def _euler_partials_batch(ang: np.ndarray):
 
 
 def paper_gauss_newton_batch(pp: np.ndarray, pa: np.ndarray, *, beta: float = 0.75, n_iter: int = PAPER_ITERATIONS):
-    """Vectorised :func:`pipeline.estimators.estimate_paper_gauss_newton` (eqs 4-6).
+    """Vectorised :func:`pipeline.estimation.estimators.estimate_paper_gauss_newton` (eqs 4-6).
 
     ``x(k+1) = x(k) - beta pinv(J_f) f`` from ``x = 0``, with ``pinv(J_f) f``
     formed from the normal equations, whose sums reduce to the point sets'
@@ -1181,7 +1181,7 @@ def weighted_ml_batch(
     n_iter: int = WEIGHTED_ITERATIONS,
     resolve_iter: int = RESOLVE_ITERATIONS,
 ):
-    """Vectorised :func:`pipeline.estimators.estimate_weighted`.
+    """Vectorised :func:`pipeline.estimation.estimators.estimate_weighted`.
 
     Start: the closed form weighted by ``1 / trace(S_i)``; then ``n_iter``
     IRLS Gauss-Newton steps on the left perturbation (``S_i = cp_i + R ca_i R^T``
@@ -1197,9 +1197,9 @@ def weighted_ml_batch(
     cp, ca : (M, N, 3, 3) float, mm²
     loss : {"huber", "linear"}
     f_scale : float, optional
-        Default :data:`pipeline.estimators.DEFAULT_F_SCALE`.
+        Default :data:`pipeline.estimation.estimators.DEFAULT_F_SCALE`.
     outlier_threshold : float or None
-        Default :data:`pipeline.estimators.OUTLIER_THRESHOLD`; None: no rejection.
+        Default :data:`pipeline.estimation.estimators.OUTLIER_THRESHOLD`; None: no rejection.
     n_iter, resolve_iter : int
 
     Returns
@@ -1209,7 +1209,7 @@ def weighted_ml_batch(
     ok : (M,) bool
     n_outliers : (M,) int
     """
-    from pipeline.estimators import DEFAULT_F_SCALE, OUTLIER_THRESHOLD
+    from pipeline.estimation.estimators import DEFAULT_F_SCALE, OUTLIER_THRESHOLD
 
     if loss not in ("huber", "linear"):
         raise ValueError(f"loss must be 'huber' or 'linear', got {loss!r}")
@@ -1271,8 +1271,8 @@ def estimate_all_batch(draws: MeasurementDraws, baseline_sensor: str = "camera")
 
 def _library_one(name: str, pp, pa, cp, ca, cam=None, enc=None):
     """One library estimate: ``(T, cov)``; raises on failure."""
-    from pipeline.estimators import estimate_closed_form, estimate_paper_gauss_newton, estimate_weighted
-    from pipeline.fusion import Measurement, kalman_fuse
+    from pipeline.estimation.estimators import estimate_closed_form, estimate_paper_gauss_newton, estimate_weighted
+    from pipeline.estimation.fusion import Measurement, kalman_fuse
 
     if name in ("camera", "encoders"):
         r = estimate_weighted(pp, pa, cp, ca)
@@ -1363,9 +1363,9 @@ def _draw_pairs(draws: MeasurementDraws, m: int) -> dict:
 # =========================================================================== image level
 def _image_trial_pairs(rig: Rig, seed: int) -> dict:
     """Render one trial (both sessions) and extract its point pairs as ``basecal run`` does."""
-    from pipeline.blobs import BlobParams, BlobRejected, extract_blob
-    from pipeline.kinematics import zebra_zero_like
-    from pipeline.points import camera_points, default_area_std, encoder_points
+    from pipeline.vision.blobs import BlobParams, BlobRejected, extract_blob
+    from pipeline.robot.kinematics import zebra_zero_like
+    from pipeline.vision.points import camera_points, default_area_std, encoder_points
     from synth.generate import GeneratorConfig, generate
 
     if rig.robot != zebra_zero_like():
@@ -1527,7 +1527,7 @@ def summarise_level(rig: Rig, e: np.ndarray, nees_values: np.ndarray, ok: np.nda
         ``bound``, ``bias_*``, ``mse_*``, ``rmse_t_mm``, ``rmse_r_rad``,
         ``crlb_rmse_*``, ``efficiency_t``, ``efficiency_r`` (traces) with
         Monte-Carlo standard errors ``*_se``, ``efficiency_axes`` (6), ``nees``
-        (:func:`pipeline.crlb.nees_consistency`)), ``checks``.
+        (:func:`synth.accuracy.crlb.nees_consistency`)), ``checks``.
     """
     out_b = {}
     var = {}
@@ -1587,7 +1587,7 @@ class SweepResults:
     ----------
     data : dict
         JSON-able results (``setup``, ``sweeps``, optional ``reference``,
-        ``timing``): what :mod:`pipeline.report` writes.
+        ``timing``): what :mod:`synth.accuracy.report` writes.
     raw : dict
         ``(sweep index, level index)`` -> ``{"e", "nees", "ok"}`` arrays of every
         trial (and ``("reference", s, l)`` for the image level's measurement reference).
