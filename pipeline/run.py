@@ -28,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import defaults
 from cameras.transforms import R_to_quat, invert_T, log_se3, skew, vec6_from_T
+from pipeline.robot import robot_from_dataset
 from pipeline.io.dataset import DatasetError, load_dataset, read_image
 from pipeline.vision.points import (
     DEPTH_MODELS,
@@ -45,9 +47,9 @@ __all__ = ["RunError", "RunResult", "run_pipeline", "write_result", "SENSORS", "
 SENSORS = ("camera", "encoders", "fused")
 
 #: Centroid one-sigma assumed when the manifest's ``noise.pixel_std`` is absent, px.
-DEFAULT_PIXEL_STD = 0.5
+DEFAULT_PIXEL_STD = defaults.PIXEL_STD
 #: Encoder one-sigma assumed when the manifest's ``noise.joint_std`` is absent, rad.
-DEFAULT_JOINT_STD = 1.0e-3
+DEFAULT_JOINT_STD = defaults.JOINT_STD
 
 #: Chi-square tail probability below which a point set is "collinear within its
 #: noise": the perpendicular scatter about its best-fit line is no larger than
@@ -298,7 +300,6 @@ def run_pipeline(
     from pipeline.vision.blobs import BlobParams, BlobRejected
     from pipeline.estimation.estimators import DegenerateGeometryError, estimate_paper_gauss_newton, estimate_weighted
     from pipeline.estimation.fusion import Measurement, kalman_fuse
-    from pipeline.robot.kinematics import DHRobot
 
     t0 = time.perf_counter()
     for s in sensors:
@@ -361,17 +362,7 @@ def run_pipeline(
     enc: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     robot = None
     if want_encoders:
-        if ds.robot.dh is None:  # URDF only (DH rows win when both are given)
-            from pipeline.robot.urdf import URDFRobot
-
-            robot = URDFRobot.from_dataset(ds)  # DatasetError naming the URDF file and field
-        else:
-            # from the validated rows (the loader keeps unknown keys and reads a null offset as 0)
-            from pipeline.robot.kinematics import DHRow
-
-            robot = DHRobot(name=ds.robot.name or "robot",
-                            rows=tuple(DHRow(*map(float, row)) for row in ds.robot.dh_table),
-                            T_base_link0=ds.robot.T_base_link0, T_flange_tool=ds.robot.T_flange_tool)
+        robot = robot_from_dataset(ds)  # DatasetError naming the URDF file and field
         with_joints = [f for f in ds.frames if f.joints is not None]
         if with_joints:
             Q = np.array([f.joints for f in with_joints])

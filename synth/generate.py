@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from cameras.transforms import invert_T, make_T
-from synth import scene
+from pipeline import defaults
 from synth.effects import Effect, FrameContext, TrueCamera
 
 __all__ = ["GeneratorConfig", "GeneratedDataset", "generate", "generate_to_folder", "GENERATOR_VERSION"]
@@ -68,7 +68,7 @@ class GeneratorConfig:
     bit_depth : {8, 16}
     effects : tuple of Effect
     grid : (N, 3) float or None
-        Grid points in the planned frame, mm; None: ``scene.default_grid(n_points)``.
+        Grid points in the planned frame, mm; None: ``defaults.default_grid(n_points)``.
     write_area_law : bool
         Put the on-axis area law (derived from the nominal camera and radius at
         ``area_law_z0``) in the manifest.
@@ -78,15 +78,15 @@ class GeneratorConfig:
 
     n_points: int = 18
     seed: int = 0
-    pixel_std: float = 0.3
-    joint_std: float = 2.0e-4
-    image_noise_std: float = 0.01
-    T_planned_actual: np.ndarray = field(default_factory=lambda: scene.DEFAULT_T_PLANNED_ACTUAL.copy())
+    pixel_std: float = defaults.PIXEL_STD
+    joint_std: float = defaults.JOINT_STD
+    image_noise_std: float = defaults.IMAGE_NOISE_STD
+    T_planned_actual: np.ndarray = field(default_factory=lambda: defaults.DEFAULT_T_PLANNED_ACTUAL.copy())
     shape: str = "sphere"
-    radius: float = scene.DEFAULT_TARGET_RADIUS
-    image_size: tuple[int, int] = scene.DEFAULT_IMAGE_SIZE
-    K: np.ndarray = field(default_factory=lambda: scene.DEFAULT_K.copy())
-    T_base_camera: np.ndarray = field(default_factory=lambda: scene.DEFAULT_T_BASE_CAMERA.copy())
+    radius: float = defaults.DEFAULT_TARGET_RADIUS
+    image_size: tuple[int, int] = defaults.DEFAULT_IMAGE_SIZE
+    K: np.ndarray = field(default_factory=lambda: defaults.DEFAULT_K.copy())
+    T_base_camera: np.ndarray = field(default_factory=lambda: defaults.DEFAULT_T_BASE_CAMERA.copy())
     bit_depth: int = 8
     effects: tuple = ()
     grid: np.ndarray | None = None
@@ -211,7 +211,7 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
         map_u, map_v = _distortion_maps(cam_true.K, cam_true.dist, cfg.image_size)
     image_effects = [e for e in cfg.effects if e.stage == "image"]
 
-    p_planned = np.asarray(cfg.grid, dtype=float) if cfg.grid is not None else scene.default_grid(cfg.n_points)
+    p_planned = np.asarray(cfg.grid, dtype=float) if cfg.grid is not None else defaults.default_grid(cfg.n_points)
     if p_planned.ndim != 2 or p_planned.shape[1] != 3:
         raise ValueError(f"grid must have shape (N, 3), got {p_planned.shape}")
     n = len(p_planned)
@@ -223,7 +223,7 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
         qs, Ts = [], []
         q_prev = None
         for i, p in enumerate(p_planned):
-            T_target = T_base_planned @ make_T(scene.DEFAULT_R_PLANNED_TOOL, p)
+            T_target = T_base_planned @ make_T(defaults.DEFAULT_R_PLANNED_TOOL, p)
             try:
                 res = ik(robot_true, T_target, q0=q_prev)
             except IKError as exc:

@@ -10,7 +10,7 @@ from synth.accuracy import crlb
 from pipeline.estimation.estimators import estimate_weighted
 from pipeline.robot.kinematics import ik, zebra_zero_like
 from pipeline.vision.points import CameraModel, camera_points, encoder_points
-from synth.scene import DEFAULT_K, DEFAULT_T_BASE_CAMERA, DEFAULT_T_PLANNED_ACTUAL, default_grid
+from pipeline.defaults import DEFAULT_K, DEFAULT_T_BASE_CAMERA, DEFAULT_T_PLANNED_ACTUAL, default_grid
 
 RADIUS = 12.0
 #: The library's covariance differentiates numerically (1e-3 px steps).

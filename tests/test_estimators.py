@@ -40,7 +40,7 @@ from pipeline.estimation.estimators import (
     residual_jacobian_xi,
     whitened_residuals_and_jacobian,
 )
-from synth.scene import DEFAULT_T_BASE_CAMERA, DEFAULT_T_PLANNED_ACTUAL, default_grid
+from pipeline.defaults import DEFAULT_T_BASE_CAMERA, DEFAULT_T_PLANNED_ACTUAL, default_grid
 
 # ---------------------------------------------------------------- tolerances
 #: noiseless recovery, mm and rad

@@ -6,7 +6,7 @@ from scipy.optimize import least_squares
 
 from cameras.transforms import T_from_vec6, apply_T, invert_T, log_se3, vec6_from_T
 from pipeline.estimation.fusion import KalmanFusion, Measurement, kalman_fuse, so3_left_jacobian
-from synth.scene import DEFAULT_T_PLANNED_ACTUAL, default_grid
+from pipeline.defaults import DEFAULT_T_PLANNED_ACTUAL, default_grid
 
 #: The filter's final estimate may differ from the batch one by this many sigma.
 BATCH_AGREEMENT_SIGMA = 0.1

@@ -10,7 +10,7 @@ from cameras.distortion import distort_pixels
 from cameras.silhouette import disc_ellipse, sphere_ellipse
 from cameras.transforms import apply_T, invert_T, make_T
 from pipeline.io.dataset import load_dataset, load_truth
-from synth import scene
+from pipeline import defaults
 from synth.effects import EFFECTS, CameraTilt, JointOffsets, LensDistortion, effect_from_json, parse_effect
 from synth.generate import GeneratorConfig, generate, generate_to_folder
 
@@ -65,7 +65,7 @@ def test_dataset_loads_and_truth_is_complete(tmp_path):
     ds = load_dataset(tmp_path / "d")
     assert len(ds.pairs()) == 4
     truth = load_truth(tmp_path / "d")
-    assert np.allclose(truth["T_planned_actual"], scene.DEFAULT_T_PLANNED_ACTUAL)
+    assert np.allclose(truth["T_planned_actual"], defaults.DEFAULT_T_PLANNED_ACTUAL)
     for key in ("joints_true", "seed", "noise", "effects", "frames", "camera_true", "robot_true"):
         assert key in truth
     assert truth["noise"]["pixel_std"] == cfg.pixel_std and truth["seed"] == 3
@@ -79,8 +79,8 @@ def test_dataset_loads_and_truth_is_complete(tmp_path):
 def test_sphere_mask_area_matches_exact_ellipse(x, y, z, radius):
     from synth.render import TargetRenderer
 
-    K = scene.DEFAULT_K
-    with TargetRenderer(scene.DEFAULT_IMAGE_SIZE, "sphere", radius) as r:
+    K = defaults.DEFAULT_K
+    with TargetRenderer(defaults.DEFAULT_IMAGE_SIZE, "sphere", radius) as r:
         out = r.render(K, make_T(np.eye(3), [x, y, z]))
     e = sphere_ellipse(K, np.array([[x, y, z]], float), radius)
     r_px = np.sqrt(e.area[0] / np.pi)
@@ -92,9 +92,9 @@ def test_sphere_mask_area_matches_exact_ellipse(x, y, z, radius):
 def test_disc_mask_matches_exact_ellipse():
     from synth.render import TargetRenderer
 
-    K = scene.DEFAULT_K
+    K = defaults.DEFAULT_K
     c = np.array([120.0, -60.0, 650.0])
-    with TargetRenderer(scene.DEFAULT_IMAGE_SIZE, "disc", 14.0) as r:
+    with TargetRenderer(defaults.DEFAULT_IMAGE_SIZE, "disc", 14.0) as r:
         # tool z along -camera z: the disc faces the camera
         out = r.render(K, make_T(np.diag([1.0, -1.0, -1.0]), c))
     e = disc_ellipse(K, c[None], 14.0)
@@ -113,7 +113,7 @@ def test_lens_distortion_effect_moves_the_image_as_modelled():
     for rel in plain.masks:
         uv0 = np.array(plain.truth["frames"][list(plain.masks).index(rel)]["mask_centroid_uv"])
         uv1 = np.array(dist.truth["frames"][list(dist.masks).index(rel)]["mask_centroid_uv"])
-        predicted = distort_pixels(scene.DEFAULT_K, np.array([k1, 0, 0, 0, 0]), uv0[None])[0]
+        predicted = distort_pixels(defaults.DEFAULT_K, np.array([k1, 0, 0, 0, 0]), uv0[None])[0]
         assert np.linalg.norm(uv1 - predicted) < DISTORTION_TOL_PX, rel
         moves.append(np.linalg.norm(uv1 - uv0))
     assert max(moves) > 10 * DISTORTION_TOL_PX  # it did move the off-axis points
@@ -123,14 +123,14 @@ def test_camera_tilt_effect():
     tilt = CameraTilt(rx=0.01)
     ds = generate(GeneratorConfig(seed=4, pixel_std=0.0, effects=(tilt,), **SMALL))
     T_true = np.array(ds.truth["camera_true"]["T_base_camera"])
-    assert not np.allclose(T_true, scene.DEFAULT_T_BASE_CAMERA)
-    assert np.allclose(np.array(ds.manifest["camera"]["T_base_camera"]), scene.DEFAULT_T_BASE_CAMERA)
+    assert not np.allclose(T_true, defaults.DEFAULT_T_BASE_CAMERA)
+    assert np.allclose(np.array(ds.manifest["camera"]["T_base_camera"]), defaults.DEFAULT_T_BASE_CAMERA)
     # the true camera sees the target where the tilted projection puts it
     f0 = ds.truth["frames"][0]
     p_base = np.array(ds.manifest["grid"][0])
     p_cam = apply_T(invert_T(T_true), p_base)
-    uv = scene.DEFAULT_K @ (p_cam / p_cam[2])
-    e = sphere_ellipse(scene.DEFAULT_K, p_cam[None], scene.DEFAULT_TARGET_RADIUS)
+    uv = defaults.DEFAULT_K @ (p_cam / p_cam[2])
+    e = sphere_ellipse(defaults.DEFAULT_K, p_cam[None], defaults.DEFAULT_TARGET_RADIUS)
     assert np.linalg.norm(np.array(f0["mask_centroid_uv"]) - e.centre_uv[0]) < 0.1
     assert np.linalg.norm(uv[:2] - np.array(ds.truth["frames"][0]["mask_centroid_uv"])) < 2.0
 

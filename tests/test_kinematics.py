@@ -29,7 +29,7 @@ from pipeline.robot.kinematics import (
     wrap_angles,
     zebra_zero_like,
 )
-from synth.scene import DEFAULT_R_PLANNED_TOOL, DEFAULT_T_PLANNED_ACTUAL, default_grid
+from pipeline.defaults import DEFAULT_R_PLANNED_TOOL, DEFAULT_T_PLANNED_ACTUAL, default_grid
 
 #: Exact-arithmetic comparisons (FK by hand, batched vs loop), mm or unitless.
 EXACT_TOL = 1e-9

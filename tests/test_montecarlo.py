@@ -13,7 +13,7 @@ from pipeline.vision.points import camera_points, encoder_points
 from synth.accuracy import montecarlo as mc
 
 DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
-from synth.scene import DEFAULT_T_PLANNED_ACTUAL
+from pipeline.defaults import DEFAULT_T_PLANNED_ACTUAL
 
 #: Trials a level in the efficiency test (the benchmark runs 10,000).
 TRIALS = 2500

@@ -8,7 +8,7 @@ from cameras.silhouette import area_law_constant, disc_ellipse, sphere_ellipse
 from cameras.transforms import apply_T, invert_T
 from pipeline.robot.kinematics import fk_points, zebra_zero_like
 from pipeline.vision.points import CameraModel, camera_points, default_area_std, encoder_points, self_calibrate_area_law
-from synth import scene
+from pipeline import defaults
 
 #: The exact silhouette model recovers the sphere centre to this, mm.
 EXACT_TOL_MM = 1e-6
@@ -19,13 +19,13 @@ MC_STD_RTOL = 0.08
 #: With undeclared-but-known distortion, the centre is recovered to this, mm.
 DISTORTED_TOL_MM = 0.05
 
-K = scene.DEFAULT_K
+K = defaults.DEFAULT_K
 R_SPHERE = 12.0
 
 
 def _model(shape="sphere", dist=None, T=None):
     z0 = 750.0
-    return CameraModel(K=K, dist=dist, T_base_camera=scene.DEFAULT_T_BASE_CAMERA if T is None else T, shape=shape,
+    return CameraModel(K=K, dist=dist, T_base_camera=defaults.DEFAULT_T_BASE_CAMERA if T is None else T, shape=shape,
                        radius=R_SPHERE, A0=area_law_constant(K, shape, R_SPHERE, z0), z0=z0)
 
 
@@ -114,7 +114,7 @@ def test_encoder_points_covariance():
 
 def test_self_calibrate_area_law_recovers_the_constant():
     m = _model("disc")
-    p_base = scene.default_grid(18)
+    p_base = defaults.default_grid(18)
     c_cam = apply_T(invert_T(m.T_base_camera), p_base)
     e = disc_ellipse(K, c_cam, R_SPHERE)
     A0, z0, rel = self_calibrate_area_law(m, e.area, p_base, z0=750.0)

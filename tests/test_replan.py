@@ -50,7 +50,7 @@ from pipeline.replanning.replan import (
 )
 from synth.app.replan_cmd import ReplanError, add_replan_parser, grid_from_dataset, main
 from pipeline.replanning.trajectory import CircleTrajectory, default_circle
-from synth.scene import default_grid
+from pipeline.defaults import default_grid
 
 DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
 #: The paper's estimated displacement (section 6.1): p = [-11.8, -57.7, 2.6] mm, Phi = [0.38, 0, 0] rad (ZYX).

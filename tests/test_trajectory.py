@@ -23,7 +23,7 @@ from pipeline.replanning.trajectory import (
     singularity_kind,
     write_trajectory_csv,
 )
-from synth.scene import DEFAULT_T_PLANNED_ACTUAL
+from pipeline.defaults import DEFAULT_T_PLANNED_ACTUAL
 
 #: The paper's estimated displacement (section 6.1), used for its simulation (section 6.2).
 T_PAPER = T_from_vec6([-11.8, -57.7, 2.6, 0.38, 0.0, 0.0])

@@ -1192,11 +1192,11 @@ def virtual_grid(
     T_planned_actual : (4, 4) float
         The displacement that generates the actual-frame poses.
     p_planned : (N, 3) float, mm
-        Grid points in the planned frame (e.g. ``synth.scene.default_grid(18)``,
+        Grid points in the planned frame (e.g. ``pipeline.defaults.default_grid(18)``,
         the paper's 18 points, or a dataset's ``grid``).
     R_planned_tool : (3, 3) float, optional
         Tool orientation at every point (default identity, tool z up, as
-        ``synth.scene.DEFAULT_R_PLANNED_TOOL``).
+        ``pipeline.defaults.DEFAULT_R_PLANNED_TOOL``).
 
     Returns
     -------

@@ -70,13 +70,13 @@ CIRCLE_RADIUS_MM = 75.0
 #: The paper's circle angular velocity ``omega_o`` (section 6), rad/s.
 CIRCLE_OMEGA_RAD_S = math.pi / 5.0
 #: Default circle centre in the planned frame, mm: over the middle of the
-#: default calibration grid (``synth.scene.default_grid``: x 200..340,
+#: default calibration grid (``pipeline.defaults.default_grid``: x 200..340,
 #: y -80..80, z 100..180), in the Zebra-Zero-like arm's well-conditioned
 #: elbow-up workspace from the planned base, from
-#: ``synth.scene.DEFAULT_T_PLANNED_ACTUAL`` and from the paper's estimate.
+#: ``pipeline.defaults.DEFAULT_T_PLANNED_ACTUAL`` and from the paper's estimate.
 DEFAULT_CIRCLE_CENTRE = np.array([270.0, 0.0, 180.0])
 #: Default constant tool orientation in the planned frame: tool z up, as at
-#: the calibration grid (``synth.scene.DEFAULT_R_PLANNED_TOOL``).
+#: the calibration grid (``pipeline.defaults.DEFAULT_R_PLANNED_TOOL``).
 DEFAULT_R_PLANNED_TOOL = np.eye(3)
 #: IK seed of the Zebra-Zero-like arm in its elbow-up branch with the wrist
 #: bent (rad). The elbow-down branch with the tool up keeps the forearm near

@@ -87,7 +87,8 @@ import numpy as np
 
 from cameras.transforms import apply_T, exp_se3, invert_T, log_se3, make_T, skew
 from synth.accuracy import crlb
-from synth import scene
+from pipeline import defaults
+from pipeline.robot import robot_from_dataset
 
 __all__ = [
     "ESTIMATORS",
@@ -231,10 +232,10 @@ class Rig:
     T_nominal: np.ndarray
     q_planned: np.ndarray
     q_actual: np.ndarray
-    pixel_std: float = 0.3
-    joint_std: float = 2.0e-4
-    area_std_rel: float = 0.005
-    image_noise_std: float = 0.01
+    pixel_std: float = defaults.PIXEL_STD
+    joint_std: float = defaults.JOINT_STD
+    area_std_rel: float = defaults.AREA_STD_REL
+    image_noise_std: float = defaults.IMAGE_NOISE_STD
     source: str = "preset:default"
     full_grid: np.ndarray | None = None
     full_R_planned_tool: np.ndarray | None = None
@@ -295,9 +296,10 @@ def _preset_base(name: str) -> dict:
     from cameras.silhouette import area_law_constant
 
     base = dict(
-        K=scene.DEFAULT_K.copy(), T_base_camera=scene.DEFAULT_T_BASE_CAMERA.copy(),
-        image_size=tuple(scene.DEFAULT_IMAGE_SIZE), shape="sphere", radius=scene.DEFAULT_TARGET_RADIUS,
-        n_points=18, pixel_std=0.3, joint_std=2.0e-4, area_std_rel=0.005, image_noise_std=0.01,
+        K=defaults.DEFAULT_K.copy(), T_base_camera=defaults.DEFAULT_T_BASE_CAMERA.copy(),
+        image_size=tuple(defaults.DEFAULT_IMAGE_SIZE), shape="sphere", radius=defaults.DEFAULT_TARGET_RADIUS,
+        n_points=18, pixel_std=defaults.PIXEL_STD, joint_std=defaults.JOINT_STD, area_std_rel=defaults.AREA_STD_REL,
+        image_noise_std=defaults.IMAGE_NOISE_STD,
     )
     base.update(PRESETS[name])
     base["A0"] = area_law_constant(base["K"], base["shape"], base["radius"], 750.0)
@@ -305,7 +307,7 @@ def _preset_base(name: str) -> dict:
     return base
 
 
-#: Named rigs: overrides of the demo rig (``synth.scene`` defaults, the
+#: Named rigs: overrides of the demo rig (``pipeline.defaults`` defaults, the
 #: generator's noise figures; the area's one-sigma is
 #: :data:`pipeline.vision.points.AREA_STD_REL_FLOOR` of the area).
 PRESETS: dict[str, dict] = {
@@ -329,9 +331,9 @@ def preset_rig(name: str = "default") -> Rig:
 
     b = _preset_base(name)
     robot = zebra_zero_like()
-    grid = scene.default_grid(b["n_points"])
-    R_tool = np.broadcast_to(scene.DEFAULT_R_PLANNED_TOOL, (len(grid), 3, 3)).copy()
-    T = scene.DEFAULT_T_PLANNED_ACTUAL.copy()
+    grid = defaults.default_grid(b["n_points"])
+    R_tool = np.broadcast_to(defaults.DEFAULT_R_PLANNED_TOOL, (len(grid), 3, 3)).copy()
+    T = defaults.DEFAULT_T_PLANNED_ACTUAL.copy()
     qp = _solve_joints(robot, grid, R_tool, np.eye(4))
     qa = _solve_joints(robot, grid, R_tool, invert_T(T))
     return Rig(
@@ -377,19 +379,18 @@ def rig_from_dataset(path: str | os.PathLike, *, area_std_rel: float | None = No
     from pipeline.estimation.estimators import estimate_weighted
     from pipeline.robot.kinematics import DHRobot, fk_batch
     from pipeline.vision.points import AREA_STD_REL_FLOOR, CameraModel, encoder_points
-    from pipeline.run import DEFAULT_JOINT_STD, DEFAULT_PIXEL_STD
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DatasetWarning)
         ds = load_dataset(path, on_bad_frame="drop")
     if ds.robot.dh is None:
         raise ValueError("the dataset's robot has no DH table (robot.dh); the simulation needs one")
-    robot = DHRobot.from_manifest(ds.robot.raw)
+    robot = robot_from_dataset(ds)
     model = CameraModel.from_dataset(ds)
     noise = ds.noise or {}
-    pixel_std = float(noise.get("pixel_std") if noise.get("pixel_std") is not None else DEFAULT_PIXEL_STD)
+    pixel_std = float(noise.get("pixel_std") if noise.get("pixel_std") is not None else defaults.PIXEL_STD)
     js = noise.get("joint_std")
-    joint_std = float(np.max(np.asarray(js, float))) if js is not None else DEFAULT_JOINT_STD
+    joint_std = float(np.max(np.asarray(js, float))) if js is not None else defaults.JOINT_STD
 
     by_point: dict[int, dict] = {}
     for f in ds.frames:
@@ -416,7 +417,7 @@ def rig_from_dataset(path: str | os.PathLike, *, area_std_rel: float | None = No
             grid.append(grid_all[p] if grid_all is not None else T[:3, 3])
             seeds_p.append(np.asarray(q, float))
         else:
-            R_tool.append(scene.DEFAULT_R_PLANNED_TOOL)
+            R_tool.append(defaults.DEFAULT_R_PLANNED_TOOL)
             grid.append(grid_all[p])
             seeds_p.append(None)
     grid = np.array(grid, float)
@@ -461,7 +462,7 @@ def rig_at(rig: Rig, param: str, value) -> Rig:
     param : str
         A key of :data:`SWEEP_PARAMS` (or an alias).
     value : float or int
-        ``n_points``: a preset takes ``synth.scene.default_grid(n)``, a
+        ``n_points``: a preset takes ``pipeline.defaults.default_grid(n)``, a
         recorded rig its first ``n`` points. ``displacement``: the nominal
         displacement's translation and rotation vector scaled by ``value``.
 
@@ -486,8 +487,8 @@ def rig_at(rig: Rig, param: str, value) -> Rig:
             grid, R_tool, seeds = rig.full_grid[:n], rig.full_R_planned_tool[:n], rig.full_q_planned[:n]
             qp = seeds
         else:
-            grid = scene.default_grid(n)
-            R_tool = np.broadcast_to(scene.DEFAULT_R_PLANNED_TOOL, (n, 3, 3)).copy()
+            grid = defaults.default_grid(n)
+            R_tool = np.broadcast_to(defaults.DEFAULT_R_PLANNED_TOOL, (n, 3, 3)).copy()
             qp = _solve_joints(rig.robot, grid, R_tool, np.eye(4))
         qa = _solve_joints(rig.robot, grid, R_tool, invert_T(rig.T_planned_actual))
         return dataclasses.replace(rig, grid=grid, R_planned_tool=R_tool, q_planned=qp, q_actual=qa)
@@ -1370,7 +1371,7 @@ def _image_trial_pairs(rig: Rig, seed: int) -> dict:
 
     if rig.robot != zebra_zero_like():
         raise ValueError("the image level renders with the generator's robot (zebra-zero-like) only")
-    if not np.allclose(rig.R_planned_tool, scene.DEFAULT_R_PLANNED_TOOL):
+    if not np.allclose(rig.R_planned_tool, defaults.DEFAULT_R_PLANNED_TOOL):
         raise ValueError("the image level needs the generator's tool orientation (target facing the camera)")
     cfg = GeneratorConfig(
         n_points=rig.n_points, seed=int(seed), pixel_std=rig.pixel_std, joint_std=rig.joint_std,

@@ -8,6 +8,7 @@ reporting, not estimation).
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -15,34 +16,11 @@ import numpy as np
 from cameras.transforms import rotation_angle, vec6_from_T
 from pipeline.io.dataset import load_truth
 from pipeline.run import run_pipeline, write_result
+from synth.app.common import DEMO_DATASET, refuse_inside
+from synth.app.run_cmd import format_summary
+from synth.app.replan_cmd import format_replan_summary, replan, write_outputs
 
-__all__ = ["run_demo", "format_summary", "accuracy_table"]
-
-
-def format_summary(result) -> str:
-    """A short human summary of a run (what ``basecal run`` prints)."""
-    n_cam = sum(1 for f in result.frames_used if f["camera"])
-    n_enc = sum(1 for f in result.frames_used if f["encoders"])
-    lines = [f"dataset {result.name}: {len(result.frames_used)} frames used ({n_cam} images, {n_enc} joint readings), "
-             f"{len(result.frames_rejected)} rejected"]
-    for r in result.frames_rejected:
-        what = {"camera": "the image", "encoders": "the joints"}.get(r.get("sensor"), "the whole frame")
-        lines.append(f"  rejected {what} of frame {r['frame']} ({r.get('session')}, point {r.get('point')}): {r['reason']}")
-    lines.append(f"{'sensor':<10} {'x mm':>9} {'y mm':>9} {'z mm':>9} {'phi deg':>9} {'theta deg':>9} {'psi deg':>9}  "
-                 f"{'std xyz mm':>22}  iters")
-    for key in ("camera", "encoders", "fused"):
-        e = result.sensors.get(key)
-        if e is None:
-            continue
-        t = e["translation_mm"]
-        a = np.degrees(e["euler_zyx_rad"])
-        s = e["std"][:3]
-        it = e.get("iterations", e.get("n_updates", ""))
-        lines.append(f"{key:<10} {t[0]:9.3f} {t[1]:9.3f} {t[2]:9.3f} {a[0]:9.4f} {a[1]:9.4f} {a[2]:9.4f}  "
-                     f"{s[0]:6.3f} {s[1]:6.3f} {s[2]:6.3f}  {it}")
-    for w in result.warnings:
-        lines.append(f"warning: {w}")
-    return "\n".join(lines)
+__all__ = ["run_demo", "accuracy_table", "add_demo_parser", "cmd_demo"]
 
 
 def accuracy_table(result, T_true: np.ndarray) -> str:
@@ -80,11 +58,23 @@ def run_demo(dataset: Path, out: Path) -> int:
     print()
     print(f"result written to {path}")
     # the main job ends with the replanned circle and its tracking error
-    from synth.app.replan_cmd import format_replan_summary, replan, write_outputs
-
     outcome = replan(path, dataset=dataset)
     write_outputs(outcome, Path(out) / "replan")
     print()
     print(format_replan_summary(outcome))
     print(f"replanned trajectory, tracking and plots written to {Path(out) / 'replan'}")
     return 0
+
+
+def cmd_demo(args) -> int:
+    """Handler of ``basecal demo``."""
+    refuse_inside(Path(args.out), DEMO_DATASET)
+    return run_demo(DEMO_DATASET, out=Path(args.out))
+
+
+def add_demo_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``demo`` sub-command to an ``argparse`` sub-parsers object."""
+    d = subparsers.add_parser("demo", help="the embedded default dataset through the pipeline")
+    d.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    d.set_defaults(func=cmd_demo)
+    return d

@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.robot import robot_from_dataset
+
 __all__ = [
     "ReplanError",
     "ReplanOutcome",
@@ -161,7 +163,7 @@ def grid_from_dataset(dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False, on_bad_frame="drop")
     if ds.robot.dh is None:
         raise ReplanError("the dataset's robot has no DH table (robot.dh); the replanner needs one")
-    robot = DHRobot.from_manifest(ds.robot.raw)
+    robot = robot_from_dataset(ds)
     pairs = [(a, b) for a, b in ds.pairs() if a.joints is not None and b.joints is not None]
     if len(pairs) < 3:
         raise ReplanError(f"the dataset has {len(pairs)} grid point(s) with joints at both bases; "
@@ -262,7 +264,7 @@ def replan(
     robot = zebra_zero_like()
     robot_source = "preset zebra-zero-like"
     if ds is not None and ds.robot.dh is not None:
-        robot = DHRobot.from_manifest(ds.robot.raw)
+        robot = robot_from_dataset(ds)
         robot_source = f"dataset {ds_path}"
     T_true, robot_true, truth_source = T_est, None, "the estimate itself (no truth.json)"
     notes = []
@@ -298,7 +300,7 @@ def replan(
             if ds is not None and ds.grid is not None and len(ds.grid) >= 3:
                 pts = np.asarray(ds.grid, float)
             else:
-                from synth.scene import default_grid  # the default rig (the CLI composes the layers)
+                from pipeline.defaults import default_grid
 
                 pts = default_grid(18)
             p0, q0, pd, qd = virtual_grid(T_est, pts)

@@ -1,4 +1,8 @@
-"""The default synthetic rig: camera, calibration grid, displacement, tool orientation.
+"""basecal's defaults, in one place: the default rig (camera, calibration grid,
+displacement, tool orientation, target) and the nominal noise figures.
+
+The generator, the Monte-Carlo sweeps, the CLI and ``basecal run`` (for a
+manifest without ``noise``) all read them from here.
 
 Everything is expressed in the conventions of ``docs/conventions.md``: mm,
 rad, ``T_a_b`` maps frame b into frame a. The defaults are chosen so that the
@@ -20,8 +24,27 @@ __all__ = [
     "DEFAULT_T_PLANNED_ACTUAL",
     "DEFAULT_R_PLANNED_TOOL",
     "DEFAULT_TARGET_RADIUS",
+    "PIXEL_STD",
+    "JOINT_STD",
+    "IMAGE_NOISE_STD",
+    "AREA_STD_REL",
     "default_grid",
 ]
+
+#: Centroid one-sigma, px: the generator's default, and what ``basecal run``
+#: assumes when the manifest has no ``noise.pixel_std`` (with a warning).
+PIXEL_STD = 0.3
+
+#: Encoder one-sigma, rad: the generator's default, and what ``basecal run``
+#: assumes when the manifest has no ``noise.joint_std`` (with a warning).
+JOINT_STD = 2.0e-4
+
+#: Sensor noise of rendered images, one-sigma in units of full scale.
+IMAGE_NOISE_STD = 0.01
+
+#: Relative one-sigma of a blob's area in the Monte-Carlo rig (the floor of
+#: :func:`pipeline.vision.points.default_area_std`).
+AREA_STD_REL = 0.005
 
 #: Image size ``(width, height)``, px.
 DEFAULT_IMAGE_SIZE = (640, 480)

@@ -1,0 +1,93 @@
+"""``basecal generate``: a synthetic dataset folder from the renderer, with unmodelled effects."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import defaults
+from synth.app.common import CLIError, parse_vec
+
+__all__ = ["add_generate_parser", "cmd_generate"]
+
+
+def cmd_generate(args) -> int:
+    from cameras.transforms import T_from_vec6
+    from synth.effects import parse_effect
+    from synth.generate import GeneratorConfig, generate_to_folder
+
+    kwargs = {}
+    if args.displacement is not None:
+        kwargs["T_planned_actual"] = T_from_vec6(parse_vec(args.displacement, 6, "--displacement"))
+    if args.intrinsics is not None:
+        fx, fy, cx, cy = parse_vec(args.intrinsics, 4, "--intrinsics")
+        kwargs["K"] = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif args.image_size is not None:
+        # keep the focal length, centre the principal point in the new image
+        w, h = args.image_size
+        K = defaults.DEFAULT_K.copy()
+        K[0, 2], K[1, 2] = (w - 1) / 2.0, (h - 1) / 2.0
+        kwargs["K"] = K
+    if args.image_size is not None:
+        kwargs["image_size"] = tuple(args.image_size)
+    try:
+        effects = tuple(parse_effect(s) for s in args.effect)
+    except ValueError as exc:
+        raise CLIError(f"--effect: {exc}") from None
+    cfg = GeneratorConfig(
+        n_points=args.points,
+        seed=args.seed,
+        pixel_std=args.pixel_std,
+        joint_std=args.joint_std,
+        image_noise_std=args.image_noise_std,
+        shape=args.shape,
+        radius=args.radius,
+        bit_depth=args.bit_depth,
+        effects=effects,
+        name=args.name or Path(args.out).name,
+        write_area_law=not args.no_area_law,
+        **kwargs,
+    )
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise CLIError(f"{out} exists; pass --overwrite to replace it")
+    ds, seconds = generate_to_folder(out, cfg, overwrite=args.overwrite, progress=sys.stderr.isatty())
+    n = len(ds.manifest["frames"])
+    print(f"wrote {out}: {n} frames ({n // 2} points x 2 sessions) in {seconds:.2f} s")
+    if effects:
+        print("effects: " + ", ".join(e.name for e in effects))
+    return 0
+
+
+def add_generate_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``generate`` sub-command to an ``argparse`` sub-parsers object."""
+    g = subparsers.add_parser("generate", help="make a synthetic dataset folder (renders with pyrender; needs EGL)")
+    g.add_argument("out", help="output dataset folder (must not exist unless --overwrite)")
+    g.add_argument("--points", type=int, default=18, help="grid points, frames per session (default 18)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--pixel-std", type=float, default=defaults.PIXEL_STD, help=f"centroid noise, px (default {defaults.PIXEL_STD})")
+    g.add_argument("--joint-std", type=float, default=defaults.JOINT_STD, help=f"encoder noise, rad (default {defaults.JOINT_STD:g})")
+    g.add_argument("--image-noise-std", type=float, default=defaults.IMAGE_NOISE_STD, help="sensor noise, fraction of full scale")
+    g.add_argument(
+        "--displacement",
+        help="true T_planned_actual as x,y,z,phi,theta,psi (mm, rad, ZYX); default the paper's -10,-60,0,pi/9,0,0",
+    )
+    g.add_argument("--shape", choices=["sphere", "disc"], default="sphere")
+    g.add_argument("--radius", type=float, default=defaults.DEFAULT_TARGET_RADIUS, help="target radius, mm")
+    g.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"))
+    g.add_argument("--intrinsics", help="fx,fy,cx,cy in px (OpenCV convention)")
+    g.add_argument("--bit-depth", type=int, choices=[8, 16], default=8)
+    g.add_argument("--effect", action="append", default=[], metavar="NAME:key=value,...",
+                   help="turn an unmodelled effect on (repeatable), e.g. lens_distortion:k1=-0.2")
+    g.add_argument("--no-area-law", action="store_true", help="leave target.area_law out of the manifest")
+    g.add_argument("--name", help="dataset name (default: the folder name)")
+    g.add_argument("--overwrite", action="store_true")
+    g.set_defaults(func=cmd_generate)
+    return g

@@ -1,0 +1,74 @@
+"""``basecal run``: a dataset folder in, ``result.json`` out."""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.io.dataset import DatasetError, DatasetWarning
+from pipeline.run import RunError, run_pipeline, write_result
+from synth.app.common import CLIError, dataset_root, refuse_inside
+
+__all__ = ["add_run_parser", "cmd_run", "format_summary"]
+
+
+def format_summary(result) -> str:
+    """A short human summary of a run (what ``basecal run`` prints)."""
+    n_cam = sum(1 for f in result.frames_used if f["camera"])
+    n_enc = sum(1 for f in result.frames_used if f["encoders"])
+    lines = [f"dataset {result.name}: {len(result.frames_used)} frames used ({n_cam} images, {n_enc} joint readings), "
+             f"{len(result.frames_rejected)} rejected"]
+    for r in result.frames_rejected:
+        what = {"camera": "the image", "encoders": "the joints"}.get(r.get("sensor"), "the whole frame")
+        lines.append(f"  rejected {what} of frame {r['frame']} ({r.get('session')}, point {r.get('point')}): {r['reason']}")
+    lines.append(f"{'sensor':<10} {'x mm':>9} {'y mm':>9} {'z mm':>9} {'phi deg':>9} {'theta deg':>9} {'psi deg':>9}  "
+                 f"{'std xyz mm':>22}  iters")
+    for key in ("camera", "encoders", "fused"):
+        e = result.sensors.get(key)
+        if e is None:
+            continue
+        t = e["translation_mm"]
+        a = np.degrees(e["euler_zyx_rad"])
+        s = e["std"][:3]
+        it = e.get("iterations", e.get("n_updates", ""))
+        lines.append(f"{key:<10} {t[0]:9.3f} {t[1]:9.3f} {t[2]:9.3f} {a[0]:9.4f} {a[1]:9.4f} {a[2]:9.4f}  "
+                     f"{s[0]:6.3f} {s[1]:6.3f} {s[2]:6.3f}  {it}")
+    for w in result.warnings:
+        lines.append(f"warning: {w}")
+    return "\n".join(lines)
+
+
+def cmd_run(args) -> int:
+    """Handler of ``basecal run``."""
+    sensors = tuple(s.strip() for s in args.sensors.split(",") if s.strip())
+    dataset = Path(args.dataset)
+    root = dataset_root(dataset)
+    out = Path(args.out) if args.out else Path("out") / (root.name or "run")
+    refuse_inside(out, root)
+    try:
+        with warnings.catch_warnings():  # dropped frames are reported in the summary, not as Python warnings
+            warnings.simplefilter("ignore", DatasetWarning)
+            result = run_pipeline(dataset, sensors=sensors, depth=args.depth, self_calibrate=args.self_calibrate)
+    except (DatasetError, RunError) as exc:
+        raise CLIError(str(exc)) from None
+    path = write_result(result, out)
+    print(format_summary(result))
+    print(f"result written to {path}")
+    return 0
+
+
+def add_run_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``run`` sub-command to an ``argparse`` sub-parsers object."""
+    r = subparsers.add_parser("run", help="estimate T_planned_actual from a dataset folder")
+    r.add_argument("dataset", help="dataset folder (dataset.json inside)")
+    r.add_argument("--out", help="output folder for result.json (default out/<dataset name>)")
+    r.add_argument("--sensors", default="camera,encoders,fused", help="comma-separated: camera, encoders, fused")
+    r.add_argument("--depth", choices=["silhouette", "area-law"], default="silhouette",
+                   help="camera depth model: the exact sphere/disc silhouette (default) or the paper's area law (eq 17)")
+    r.add_argument("--self-calibrate", action="store_true",
+                   help="fit the area-law constant from the planned frames' encoder points")
+    r.set_defaults(func=cmd_run)
+    return r
