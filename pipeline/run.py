@@ -31,13 +31,13 @@ import numpy as np
 from pipeline import defaults
 from cameras.transforms import R_to_quat, invert_T, log_se3, skew, vec6_from_T
 from pipeline.robot import robot_from_dataset
+from pipeline.robot.encoders import encoder_points
 from pipeline.io.dataset import DatasetError, load_dataset, read_image
 from pipeline.vision.points import (
     DEPTH_MODELS,
     CameraModel,
     camera_points,
     default_area_std,
-    encoder_points,
     self_calibrate_area_law,
     self_calibrate_radius,
 )

@@ -9,7 +9,8 @@ from cameras.transforms import apply_T, exp_se3, invert_T, log_se3, skew
 from synth.accuracy import crlb
 from pipeline.estimation.estimators import estimate_weighted
 from pipeline.robot.kinematics import ik, zebra_zero_like
-from pipeline.vision.points import CameraModel, camera_points, encoder_points
+from pipeline.robot.encoders import encoder_points
+from pipeline.vision.points import CameraModel, camera_points
 from pipeline.defaults import DEFAULT_K, DEFAULT_T_BASE_CAMERA, DEFAULT_T_PLANNED_ACTUAL, default_grid
 
 RADIUS = 12.0

@@ -9,7 +9,8 @@ from scipy.spatial.transform import Rotation
 from cameras.transforms import apply_T, invert_T, log_se3
 from pipeline.estimation.estimators import estimate_closed_form
 from pipeline.robot.kinematics import fk_points
-from pipeline.vision.points import camera_points, encoder_points
+from pipeline.robot.encoders import encoder_points
+from pipeline.vision.points import camera_points
 from synth.accuracy import montecarlo as mc
 
 DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"

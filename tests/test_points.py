@@ -7,7 +7,8 @@ from cameras.distortion import distort_pixels
 from cameras.silhouette import area_law_constant, disc_ellipse, sphere_ellipse
 from cameras.transforms import apply_T, invert_T
 from pipeline.robot.kinematics import fk_points, zebra_zero_like
-from pipeline.vision.points import CameraModel, camera_points, default_area_std, encoder_points, self_calibrate_area_law
+from pipeline.robot.encoders import encoder_points
+from pipeline.vision.points import CameraModel, camera_points, default_area_std, self_calibrate_area_law
 from pipeline import defaults
 
 #: The exact silhouette model recovers the sphere centre to this, mm.

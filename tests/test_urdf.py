@@ -15,7 +15,7 @@ import pytest
 from cameras.transforms import log_so3
 from pipeline.robot import kinematics as kin
 from pipeline.io.dataset import DatasetError, load_dataset
-from pipeline.vision.points import encoder_points
+from pipeline.robot.encoders import encoder_points
 from pipeline.robot.urdf import URDFError, URDFRobot, load_urdf_robot
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""3-D points with covariances, from the camera and from the encoders.
+"""Stage 3 (camera): 3-D target centres with covariances from the blobs.
 
 Camera (paper section 3.2, and beyond it)
     The blob's centroid is undistorted with the manifest's ``dist``; its area
@@ -21,15 +21,17 @@ Camera (paper section 3.2, and beyond it)
     (central differences through the whole chain, undistortion included).
     Depth is far noisier than x, y, and the estimators see it.
 
-Encoders
-    Forward kinematics of each frame's joints, covariance ``J Sigma_q J^T`` from
-    ``noise.joint_std``.
+:func:`measure_camera_points` is the stage: a :class:`pipeline.vision.targets.Blobs`
+record in, a :class:`CameraPoints` record out (per frame: the point in the base
+frame with its covariance, and the centroid, area and camera-frame point it
+came from). The encoders' points are :mod:`pipeline.robot.encoders`.
 
 Everything here is pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,13 +43,15 @@ from cameras.silhouette import (
     disc_from_ellipse,
     sphere_from_ellipse,
 )
-from cameras.transforms import apply_T
+from cameras.transforms import apply_T, invert_T
 
 __all__ = [
     "DEPTH_MODELS",
     "CameraModel",
+    "CameraPoints",
     "camera_points",
-    "encoder_points",
+    "measure_camera_points",
+    "self_calibrate",
     "self_calibrate_area_law",
     "self_calibrate_radius",
     "default_area_std",
@@ -229,36 +233,6 @@ def camera_points(
     return p_base, cov_lat + cov_area
 
 
-def encoder_points(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tool points in the base frame from joint readings, with ``J Sigma_q J^T``.
-
-    Parameters
-    ----------
-    robot : pipeline.robot.kinematics.DHRobot or pipeline.robot.urdf.URDFRobot
-        A URDF robot (or any object with ``fk_points(Q)`` and
-        ``position_jacobian_batch(Q)`` methods) takes its joints in chain order.
-    Q : (N, n) float, rad (mm for a URDF robot's prismatic joints)
-    joint_std : float or (n,) float, rad (mm for prismatic joints)
-
-    Returns
-    -------
-    p_base : (N, 3) float, mm
-    cov_base : (N, 3, 3) float, mm²
-    """
-    from pipeline.robot.kinematics import DHRobot, fk_points, position_jacobian_batch
-
-    Q = np.atleast_2d(np.asarray(Q, dtype=float))
-    s = np.broadcast_to(np.asarray(joint_std, dtype=float), (Q.shape[1],))
-    if isinstance(robot, DHRobot):
-        p = fk_points(robot, Q)
-        J = position_jacobian_batch(robot, Q)
-    else:  # a URDF robot: the same quantities as methods
-        p = robot.fk_points(Q)
-        J = robot.position_jacobian_batch(Q)
-    cov = (J * (s**2)[None, None, :]) @ np.transpose(J, (0, 2, 1))
-    return p, cov
-
-
 def self_calibrate_area_law(
     model: CameraModel, area_px2: np.ndarray, p_base_encoders: np.ndarray, *, z0: float | None = None
 ) -> tuple[float, float, float]:
@@ -284,8 +258,6 @@ def self_calibrate_area_law(
     rel_rms : float
         RMS relative misfit of the law over the frames (how well it holds).
     """
-    from cameras.transforms import invert_T
-
     area = np.asarray(area_px2, float)
     if len(area) < 2:
         raise ValueError("self-calibrating the area law needs at least 2 frames seen by both sensors")
@@ -325,8 +297,6 @@ def self_calibrate_radius(
     rel_rms : float
         RMS relative misfit of the depths after the fit.
     """
-    from cameras.transforms import invert_T
-
     uv = np.asarray(centroid_uv, float).reshape(-1, 2)
     if len(uv) < 2:
         raise ValueError("self-calibrating the target radius needs at least 2 frames seen by both sensors")
@@ -337,3 +307,163 @@ def self_calibrate_radius(
     z_cam = p_cam[:, 2]
     s = float(z_enc @ z_cam / (z_cam @ z_cam))
     return s * model.radius, float(np.sqrt(np.mean((s * z_cam / z_enc - 1.0) ** 2)))
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+@dataclass(frozen=True, eq=False)
+class CameraPoints:
+    """The record of the camera-points stage: one entry a frame whose target was measured.
+
+    Attributes
+    ----------
+    frames : (N,) int
+        Frame indices (manifest ``frames[]``), in manifest order.
+    centroid_uv : (N, 2) float, px
+        The blob centroids the points came from, as measured (distorted).
+    area_px2 : (N,) float, px²
+        The blob areas.
+    area_std_px2 : (N,) float, px²
+        One-sigma of each area (:func:`default_area_std` from the blob's quality).
+    pixel_std : float, px
+        One-sigma of each centroid coordinate.
+    p_camera : (N, 3) float, mm, camera frame
+        Target centres; ``p_camera[:, 2]`` is the depth along the optical axis.
+    p_base : (N, 3) float, mm, base frame (the base the camera is fixed to)
+    cov_base : (N, 3, 3) float, mm²
+        ``cov_lateral + cov_area``.
+    cov_lateral, cov_area : (N, 3, 3) float, mm²
+        The centroid's and the area's parts of the covariance.
+    depth_model : str
+        ``"silhouette"`` or ``"area-law"``.
+    model : CameraModel
+        The camera model used (after any self-calibration).
+    rejected : tuple of (int, str)
+        ``(frame, reason)`` of the blobs that gave no 3-D point.
+    """
+
+    frames: np.ndarray
+    centroid_uv: np.ndarray
+    area_px2: np.ndarray
+    area_std_px2: np.ndarray
+    pixel_std: float
+    p_camera: np.ndarray
+    p_base: np.ndarray
+    cov_base: np.ndarray
+    cov_lateral: np.ndarray
+    cov_area: np.ndarray
+    depth_model: str
+    model: CameraModel
+    rejected: tuple = ()
+
+    sensor = "camera"
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def by_frame(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """``{frame: (p_base (3,), cov_base (3, 3))}``."""
+        return {int(i): (self.p_base[k], self.cov_base[k]) for k, i in enumerate(self.frames)}
+
+
+def _area_std(blobs: list) -> np.ndarray:
+    q = [b.quality for b in blobs]
+    A = np.array([b.area_px2 for b in blobs], dtype=float)
+    return default_area_std(A, [x.noise_std for x in q], [x.plateau for x in q], [x.edge_width_px for x in q])
+
+
+def measure_camera_points(model: CameraModel, blobs, *, pixel_std: float, depth: str = "silhouette") -> CameraPoints:
+    """3-D target centres with covariances from every accepted blob.
+
+    Parameters
+    ----------
+    model : CameraModel
+    blobs : pipeline.vision.targets.Blobs
+    pixel_std : float, px
+        One-sigma of each centroid coordinate (floored at 1e-3 px).
+    depth : {"silhouette", "area-law"}
+
+    Returns
+    -------
+    CameraPoints
+        A blob that yields no point (for example a depth behind the camera)
+        is refused alone, with its reason in ``rejected``.
+    """
+    if depth not in DEPTH_MODELS:
+        raise ValueError(f"depth model must be one of {DEPTH_MODELS}, got {depth!r}")
+    s_px = max(float(pixel_std), 1e-3)
+    acc = blobs.accepted
+    keep, rejected = [], []
+    if acc:
+        uv, A = blobs.centroid_uv, blobs.area_px2
+        s_A = _area_std([t.blob for t in acc])
+        try:
+            camera_points(model, uv, A, pixel_std=s_px, area_std_px2=s_A, depth=depth)
+            keep = list(range(len(acc)))
+        except ValueError:  # find the blobs that fail and refuse those alone
+            for k, t in enumerate(acc):
+                try:
+                    camera_points(model, uv[k:k + 1], A[k:k + 1], pixel_std=s_px, area_std_px2=s_A[k:k + 1], depth=depth)
+                    keep.append(k)
+                except ValueError as exc:
+                    rejected.append((t.frame, f"{t.image}: frames[{t.frame}]: no 3-D point from the blob: {exc}"))
+    n = len(keep)
+    uv = blobs.centroid_uv[keep] if n else np.zeros((0, 2))
+    A = blobs.area_px2[keep] if n else np.zeros(0)
+    s_A = _area_std([acc[k].blob for k in keep]) if n else np.zeros(0)
+    if n:
+        p, C, C_lat, C_area = camera_points(model, uv, A, pixel_std=s_px, area_std_px2=s_A, depth=depth, components=True)
+    else:
+        p, C_lat, C_area = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
+        C = C_lat
+    return CameraPoints(
+        frames=np.array([acc[k].frame for k in keep], dtype=int), centroid_uv=uv, area_px2=A, area_std_px2=s_A,
+        pixel_std=s_px, p_camera=apply_T(invert_T(model.T_base_camera), p), p_base=p, cov_base=C,
+        cov_lateral=C_lat, cov_area=C_area, depth_model=depth, model=model, rejected=tuple(rejected),
+    )
+
+
+def self_calibrate(model: CameraModel, blobs, encoder_points, planned_frames, depth: str) -> tuple[CameraModel, dict]:
+    """Calibrate the camera's depth scale on frames seen by both sensors.
+
+    The area-law constant ``A0`` for ``depth="area-law"`` (:func:`self_calibrate_area_law`),
+    the target's effective radius for ``depth="silhouette"`` (:func:`self_calibrate_radius`).
+
+    Parameters
+    ----------
+    model : CameraModel
+    blobs : pipeline.vision.targets.Blobs
+    encoder_points : pipeline.robot.encoders.EncoderPoints
+    planned_frames : iterable of int
+        The frames that may be used (the planned session's).
+    depth : {"silhouette", "area-law"}
+
+    Returns
+    -------
+    model : CameraModel
+        With the calibrated constant.
+    area_law : dict
+        What was calibrated and from how many frames: the entries that update
+        ``result.json``'s ``area_law``.
+
+    Raises
+    ------
+    ValueError
+        Fewer than 2 usable frames.
+    """
+    bl, enc = blobs.by_frame(), encoder_points.by_frame()
+    both = [i for i in planned_frames if i in bl and i in enc]
+    if len(both) < 2:
+        raise ValueError("--self-calibrate needs at least 2 planned frames with both a usable image and joints")
+    uv = np.array([bl[i].centroid_uv for i in both])
+    A = np.array([bl[i].area_px2 for i in both])
+    p = np.array([enc[i][0] for i in both])
+    src = f"self-calibrated from {len(both)} planned frames"
+    if depth == "area-law":
+        A0, z0, rel = self_calibrate_area_law(model, A, p)
+        return dataclasses.replace(model, A0=A0, z0=z0), {"A0": A0, "z0": z0, "source": src, "rel_rms": rel}
+    radius, rel = self_calibrate_radius(model, uv, A, p)
+    info = {"target_radius_mm": radius, "nominal_radius_mm": model.radius,
+            "radius_source": f"{src} (rel. rms {rel:.2g})"}
+    return dataclasses.replace(model, radius=radius), info
