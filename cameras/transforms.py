@@ -14,10 +14,19 @@ Conventions (see ``docs/conventions.md``):
 * The 6-parameter pose vector ``x = [x, y, z, phi, theta, psi]`` is the
   paper's eq 2: translation (mm) then ZYX angles (rad).
 
+**Batches.** Every function except :func:`is_rigid` and :func:`check_rigid`
+works on leading batch dimensions, as kornia does: rotations ``(..., 3, 3)``,
+transforms ``(..., 4, 4)``, vectors ``(..., 3)`` / ``(..., 6)``, quaternions
+``(..., 4)``; the leading dimensions broadcast. A single transform is the
+batch of none (shape (4, 4)), so there is one implementation of each piece
+of math for single and batched use.
+
 Everything here is pure numpy/scipy on arrays.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -36,55 +45,69 @@ __all__ = [
     "R_to_quat",
     "quat_multiply",
     "quat_conjugate",
+    "quat_left",
+    "quat_right",
     "T_from_vec6",
     "vec6_from_T",
     "exp_so3",
     "log_so3",
+    "left_jacobian_so3",
     "exp_se3",
     "log_se3",
     "adjoint",
     "rotation_angle",
+    "kabsch",
 ]
 
 #: Tolerance on ``R^T R - I`` and ``det R - 1`` for a matrix to count as rigid.
 RIGIDITY_TOL = 1e-6
 
+#: Below this squared angle (rad^2) the Rodrigues coefficients are taken from
+#: their Taylor series (truncation error below 1e-24; the closed forms lose
+#: relative precision there through ``1 - cos``).
+_SMALL_ANGLE2 = 1e-8
+
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Build a homogeneous transform.
+    """Build homogeneous transforms.
 
     Parameters
     ----------
-    R : (3, 3) float
-        Rotation matrix.
-    t : (3,) float, mm
-        Translation.
+    R : (..., 3, 3) float
+        Rotation matrices.
+    t : (..., 3) float, mm
+        Translations; the leading dimensions broadcast with ``R``'s.
 
     Returns
     -------
-    T : (4, 4) float64
+    T : (..., 4, 4) float64
     """
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(R, dtype=float)
-    T[:3, 3] = np.asarray(t, dtype=float).reshape(3)
+    R = np.asarray(R, dtype=float)
+    t = np.asarray(t, dtype=float)
+    if R.ndim == 2 and t.size == 3:
+        t = t.reshape(3)
+    lead = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    T = np.zeros(lead + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
     return T
 
 
 def invert_T(T_a_b: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid transform: returns ``T_b_a``.
+    """Inverse of rigid transforms: returns ``T_b_a``.
 
     Parameters
     ----------
-    T_a_b : (4, 4) float
+    T_a_b : (..., 4, 4) float
 
     Returns
     -------
-    T_b_a : (4, 4) float64
+    T_b_a : (..., 4, 4) float64
     """
     T_a_b = np.asarray(T_a_b, dtype=float)
-    R = T_a_b[:3, :3]
-    t = T_a_b[:3, 3]
-    return make_T(R.T, -R.T @ t)
+    Rt = np.swapaxes(T_a_b[..., :3, :3], -1, -2)
+    return make_T(Rt, -(Rt @ T_a_b[..., :3, 3, None])[..., 0])
 
 
 def apply_T(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
@@ -92,16 +115,24 @@ def apply_T(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    T_a_b : (4, 4) float
-    p_b : (N, 3) or (3,) float, mm
+    T_a_b : (..., 4, 4) float
+    p_b : (..., N, 3) or (..., 3) float, mm
+        Points: with one more dimension than ``T_a_b`` has batch dimensions
+        plus one, a set of N points per transform (``(4, 4)`` with ``(N, 3)``,
+        ``(M, 4, 4)`` with ``(M, N, 3)``); otherwise one point per transform
+        (``(4, 4)`` with ``(3,)``, ``(M, 4, 4)`` with ``(M, 3)``).
 
     Returns
     -------
-    p_a : same shape as ``p_b``, mm
+    p_a : same shape as ``p_b`` (broadcast), mm
     """
     T_a_b = np.asarray(T_a_b, dtype=float)
     p_b = np.asarray(p_b, dtype=float)
-    return p_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+    R = T_a_b[..., :3, :3]
+    t = T_a_b[..., :3, 3]
+    if p_b.ndim >= T_a_b.ndim:  # (..., N, 3): a set of points per transform
+        return p_b @ np.swapaxes(R, -1, -2) + t[..., None, :]
+    return (p_b[..., None, :] @ np.swapaxes(R, -1, -2))[..., 0, :] + t
 
 
 def is_rigid(T: np.ndarray, tol: float = RIGIDITY_TOL) -> bool:
@@ -136,35 +167,55 @@ def check_rigid(T: np.ndarray, name: str = "T", tol: float = RIGIDITY_TOL) -> np
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrix: ``skew(a) @ b == np.cross(a, b)``.
+    """Cross-product matrices: ``skew(a) @ b == np.cross(a, b)``.
 
     Parameters
     ----------
-    v : (3,) float
+    v : (..., 3) float
 
     Returns
     -------
-    (3, 3) float
+    (..., 3, 3) float
     """
-    x, y, z = np.asarray(v, dtype=float).reshape(3)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    v = np.asarray(v, dtype=float)
+    if v.ndim == 1:  # one vector: a literal is several times faster than the indexed writes
+        x, y, z = v.tolist()
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def _scipy(R: np.ndarray) -> Rotation:
+    """A scipy Rotation of (3, 3) or (..., 3, 3) matrices (flattened batch)."""
+    return Rotation.from_matrix(R if R.ndim == 2 else R.reshape(-1, 3, 3))
+
+
+def _unflatten(x: np.ndarray, lead: tuple, tail: tuple) -> np.ndarray:
+    return x.reshape(lead + tail)
 
 
 def euler_zyx_to_R(phi_zyx: np.ndarray) -> np.ndarray:
-    """Rotation from the paper's ZYX Euler angles ``[phi, theta, psi]`` (rad).
+    """Rotations from the paper's ZYX Euler angles ``[phi, theta, psi]`` (rad), (..., 3) -> (..., 3, 3).
 
     ``R = Rz(phi) @ Ry(theta) @ Rx(psi)``.
     """
-    return Rotation.from_euler("ZYX", np.asarray(phi_zyx, dtype=float).reshape(3)).as_matrix()
+    a = np.asarray(phi_zyx, dtype=float)
+    if a.ndim <= 1:
+        return Rotation.from_euler("ZYX", a.reshape(3)).as_matrix()
+    return _unflatten(Rotation.from_euler("ZYX", a.reshape(-1, 3)).as_matrix(), a.shape[:-1], (3, 3))
 
 
 def R_to_euler_zyx(R: np.ndarray) -> np.ndarray:
-    """ZYX Euler angles ``[phi, theta, psi]`` (rad) of a rotation; ``theta`` in [-pi/2, pi/2]."""
+    """ZYX Euler angles ``[phi, theta, psi]`` (rad) of rotations, (..., 3, 3) -> (..., 3); ``theta`` in [-pi/2, pi/2]."""
     import warnings
 
+    R = np.asarray(R, dtype=float)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # gimbal lock: scipy warns and picks psi = 0
-        return Rotation.from_matrix(np.asarray(R, dtype=float)).as_euler("ZYX")
+        return _unflatten(_scipy(R).as_euler("ZYX"), R.shape[:-2], (3,))
 
 
 def _canon(q: np.ndarray) -> np.ndarray:
@@ -173,65 +224,140 @@ def _canon(q: np.ndarray) -> np.ndarray:
 
 
 def quat_to_R(q_wxyz: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a unit quaternion ``[w, x, y, z]`` (normalised first)."""
+    """Rotation matrices of unit quaternions ``[w, x, y, z]`` (normalised first), (..., 4) -> (..., 3, 3)."""
     q = np.asarray(q_wxyz, dtype=float)
-    return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
+    if q.ndim <= 2:
+        return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
+    return _unflatten(Rotation.from_quat(q.reshape(-1, 4)[:, [1, 2, 3, 0]]).as_matrix(), q.shape[:-1], (3, 3))
 
 
 def R_to_quat(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``[w, x, y, z]`` with ``w >= 0`` of a rotation matrix."""
-    q = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()
+    """Unit quaternions ``[w, x, y, z]`` with ``w >= 0`` of rotation matrices, (..., 3, 3) -> (..., 4)."""
+    R = np.asarray(R, dtype=float)
+    q = _unflatten(_scipy(R).as_quat(), R.shape[:-2], (4,))
     return _canon(q[..., [3, 0, 1, 2]])
 
 
 def quat_multiply(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    """Hamilton product ``q1 * q2`` of ``[w, x, y, z]`` quaternions (no normalisation)."""
-    w1, v1 = q1[0], np.asarray(q1[1:], dtype=float)
-    w2, v2 = q2[0], np.asarray(q2[1:], dtype=float)
-    return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+    """Hamilton products ``q1 * q2`` of ``[w, x, y, z]`` quaternions (no normalisation), (..., 4)."""
+    q1 = np.asarray(q1, dtype=float)
+    q2 = np.asarray(q2, dtype=float)
+    w1, v1 = q1[..., :1], q1[..., 1:]
+    w2, v2 = q2[..., :1], q2[..., 1:]
+    w = w1 * w2 - np.sum(v1 * v2, axis=-1, keepdims=True)
+    v = w1 * v2 + w2 * v1 + np.cross(v1, v2)
+    return np.concatenate([np.broadcast_to(w, v.shape[:-1] + (1,)), v], axis=-1)
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    """Conjugate (the inverse of a unit quaternion) ``[w, -x, -y, -z]``."""
+    """Conjugates (the inverse of a unit quaternion) ``[w, -x, -y, -z]``, (..., 4)."""
     q = np.asarray(q, dtype=float)
-    return np.concatenate([q[:1], -q[1:]])
+    return np.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
+
+
+def quat_left(a: np.ndarray) -> np.ndarray:
+    """Matrices of the left product, ``quat_left(a) @ b == a * b`` (Hamilton, ``[w, x, y, z]``), (..., 4) -> (..., 4, 4)."""
+    a = np.asarray(a, dtype=float)
+    w, x, y, z = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    return np.stack([np.stack([w, -x, -y, -z], -1), np.stack([x, w, -z, y], -1),
+                     np.stack([y, z, w, -x], -1), np.stack([z, -y, x, w], -1)], -2)
+
+
+def quat_right(b: np.ndarray) -> np.ndarray:
+    """Matrices of the right product, ``quat_right(b) @ a == a * b``, (..., 4) -> (..., 4, 4)."""
+    b = np.asarray(b, dtype=float)
+    w, x, y, z = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([np.stack([w, -x, -y, -z], -1), np.stack([x, w, z, -y], -1),
+                     np.stack([y, -z, w, x], -1), np.stack([z, y, -x, w], -1)], -2)
 
 
 def T_from_vec6(x: np.ndarray) -> np.ndarray:
-    """Transform from the paper's pose vector ``[x, y, z, phi, theta, psi]`` (mm, rad, ZYX)."""
-    x = np.asarray(x, dtype=float).reshape(6)
-    return make_T(euler_zyx_to_R(x[3:]), x[:3])
+    """Transforms from the paper's pose vectors ``[x, y, z, phi, theta, psi]`` (mm, rad, ZYX), (..., 6) -> (..., 4, 4)."""
+    x = np.asarray(x, dtype=float)
+    if x.ndim <= 1:
+        x = x.reshape(6)
+    return make_T(euler_zyx_to_R(x[..., 3:]), x[..., :3])
 
 
 def vec6_from_T(T: np.ndarray) -> np.ndarray:
-    """The paper's pose vector ``[x, y, z, phi, theta, psi]`` (mm, rad, ZYX) of a transform."""
+    """The paper's pose vectors ``[x, y, z, phi, theta, psi]`` (mm, rad, ZYX) of transforms, (..., 4, 4) -> (..., 6)."""
     T = np.asarray(T, dtype=float)
-    return np.concatenate([T[:3, 3], R_to_euler_zyx(T[:3, :3])])
+    return np.concatenate([T[..., :3, 3], R_to_euler_zyx(T[..., :3, :3])], axis=-1)
+
+
+def _series(t2):
+    """Taylor series of the three Rodrigues coefficients in ``t^2`` (floats or arrays)."""
+    return 1.0 - t2 / 6.0 + t2 * t2 / 120.0, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0
+
+
+def _closed(t2, xp):
+    """The closed forms of the three coefficients, with ``xp`` = math (floats) or numpy (arrays)."""
+    t = xp.sqrt(t2)
+    s, c = xp.sin(t), xp.cos(t)
+    return s / t, (1.0 - c) / t2, (t - s) / (t2 * t)
+
+
+def _rodrigues_coefficients(th2):
+    """``sin(t)/t``, ``(1 - cos t)/t^2`` and ``(t - sin t)/t^3`` of ``t = sqrt(th2)`` (series near 0).
+
+    One rotation (a 0-d ``th2``) is computed on Python floats: the estimators'
+    and the filter's inner loops call this once a step, where numpy's
+    per-call overhead on 0-d arrays would dominate.
+    """
+    if np.ndim(th2) == 0:
+        t2 = float(th2)
+        return _series(t2) if t2 < _SMALL_ANGLE2 else _closed(t2, math)
+    small = th2 < _SMALL_ANGLE2
+    closed = _closed(np.where(small, 1.0, th2), np)
+    return tuple(np.where(small, a, b) for a, b in zip(_series(th2), closed))
+
+
+def _mat(c):
+    """A per-rotation coefficient (float or (...,) array) ready to scale (..., 3, 3) matrices."""
+    return c if isinstance(c, float) else c[..., None, None]
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector (rad), by Rodrigues' formula.
+    """Rotation matrices of rotation vectors (rad), by Rodrigues' formula, (..., 3) -> (..., 3, 3).
 
-    (Plain numpy: this sits in the estimators' inner loops, where scipy's
-    ``Rotation.from_rotvec`` costs ten times more per call.)
+    ``R = I + sin(t)/t W + (1 - cos t)/t^2 W^2`` with ``W = skew(w)``,
+    ``t = |w|`` (Taylor series of the coefficients for ``t < 1e-4``). Plain
+    numpy: this sits in the estimators' inner loops, where scipy's
+    ``Rotation.from_rotvec`` costs ten times more per call.
     """
-    w = np.asarray(w, dtype=float).reshape(3)
-    th2 = float(w @ w)
+    w = np.asarray(w, dtype=float)
+    if w.ndim <= 1:
+        w = w.reshape(3)
     W = skew(w)
-    if th2 < 1e-12:
-        # Taylor: sin(t)/t = 1 - t^2/6, (1 - cos t)/t^2 = 1/2 - t^2/24
-        return np.eye(3) + (1.0 - th2 / 6.0) * W + (0.5 - th2 / 24.0) * (W @ W)
-    th = np.sqrt(th2)
-    return np.eye(3) + (np.sin(th) / th) * W + ((1.0 - np.cos(th)) / th2) * (W @ W)
+    A, B, _ = _rodrigues_coefficients(np.einsum("...i,...i->...", w, w))
+    return np.eye(3) + _mat(A) * W + _mat(B) * (W @ W)
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (rad, norm in [0, pi]) of a rotation matrix."""
-    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+    """Rotation vectors (rad, norm in [0, pi]) of rotation matrices, (..., 3, 3) -> (..., 3).
+
+    scipy's conversion, accurate near 0 and near pi (where the rotation
+    vector's sign is arbitrary: both ``w`` and ``-w`` give the same rotation).
+    """
+    R = np.asarray(R, dtype=float)
+    return _unflatten(_scipy(R).as_rotvec(), R.shape[:-2], (3,))
+
+
+def left_jacobian_so3(w: np.ndarray) -> np.ndarray:
+    """Left Jacobians of SO(3): ``exp(w + dw) = exp(J_l(w) dw) exp(w)`` to first order, (..., 3) -> (..., 3, 3).
+
+    ``J_l = I + (1 - cos t)/t^2 W + (t - sin t)/t^3 W^2`` with ``W = skew(w)``, ``t = |w|``.
+    """
+    w = np.asarray(w, dtype=float)
+    if w.ndim <= 1:
+        w = w.reshape(3)
+    W = skew(w)
+    _, B, C = _rodrigues_coefficients(np.einsum("...i,...i->...", w, w))
+    return np.eye(3) + _mat(B) * W + _mat(C) * (W @ W)
 
 
 def exp_se3(xi: np.ndarray) -> np.ndarray:
-    """Transform of a small motion ``xi = [rho, omega]`` taken as a *decoupled* increment.
+    """Transforms of small motions ``xi = [rho, omega]`` taken as *decoupled* increments, (..., 6) -> (..., 4, 4).
 
     ``exp_se3(xi) = make_T(exp_so3(omega), rho)``: the rotation part is the
     exponential of ``omega`` and the translation is ``rho`` itself. This is the
@@ -240,32 +366,95 @@ def exp_se3(xi: np.ndarray) -> np.ndarray:
     order, which is all an error-state needs, and keeps covariances of the
     translation directly in mm.
     """
-    xi = np.asarray(xi, dtype=float).reshape(6)
-    return make_T(exp_so3(xi[3:]), xi[:3])
+    xi = np.asarray(xi, dtype=float)
+    if xi.ndim <= 1:
+        xi = xi.reshape(6)
+    return make_T(exp_so3(xi[..., 3:]), xi[..., :3])
 
 
 def log_se3(T: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`exp_se3`: ``[t, log_so3(R)]``."""
+    """Inverse of :func:`exp_se3`: ``[t, log_so3(R)]``, (..., 4, 4) -> (..., 6)."""
     T = np.asarray(T, dtype=float)
-    return np.concatenate([T[:3, 3], log_so3(T[:3, :3])])
+    return np.concatenate([T[..., :3, 3], log_so3(T[..., :3, :3])], axis=-1)
 
 
 def adjoint(T_a_b: np.ndarray) -> np.ndarray:
-    """Adjoint of ``T_a_b`` acting on twists ordered ``[v, omega]`` (paper's eq 43).
+    """Adjoints of ``T_a_b`` acting on twists ordered ``[v, omega]`` (paper's eq 43), (..., 4, 4) -> (..., 6, 6).
 
     ``Ad = [[R, skew(p) @ R], [0, R]]``, so that a spatial twist of frame b maps
     to frame a as ``V_a = Ad @ V_b``.
     """
     T_a_b = np.asarray(T_a_b, dtype=float)
-    R, p = T_a_b[:3, :3], T_a_b[:3, 3]
-    Ad = np.zeros((6, 6))
-    Ad[:3, :3] = R
-    Ad[:3, 3:] = skew(p) @ R
-    Ad[3:, 3:] = R
+    R, p = T_a_b[..., :3, :3], T_a_b[..., :3, 3]
+    Ad = np.zeros(T_a_b.shape[:-2] + (6, 6))
+    Ad[..., :3, :3] = R
+    Ad[..., :3, 3:] = skew(p) @ R
+    Ad[..., 3:, 3:] = R
     return Ad
 
 
-def rotation_angle(R: np.ndarray) -> float:
-    """Angle (rad, in [0, pi]) of a rotation: the geodesic distance to identity."""
+def rotation_angle(R: np.ndarray) -> float | np.ndarray:
+    """Angles (rad, in [0, pi]) of rotations: the geodesic distance to identity.
+
+    Parameters
+    ----------
+    R : (3, 3) or (..., 3, 3) float
+
+    Returns
+    -------
+    float, or (...,) float for a batch
+    """
     # the norm of the rotation vector: arccos of the trace loses precision near 0
-    return float(np.linalg.norm(log_so3(R)))
+    a = np.linalg.norm(log_so3(R), axis=-1)
+    return float(a) if np.ndim(a) == 0 else a
+
+
+def kabsch(p_a: np.ndarray, p_b: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted least-squares rigid transform between paired points (Kabsch / Umeyama, no scale).
+
+    Finds ``R_a_b``, ``t_a_b`` minimising ``sum_i w_i |p_a_i - R p_b_i - t|^2``,
+    i.e. the rotation and translation of ``T_a_b`` with ``p_a ~ T_a_b @ p_b``.
+    With weighted centroids ``c_a``, ``c_b`` and the cross-covariance
+    ``H = sum_i w_i (p_b_i - c_b)(p_a_i - c_a)^T = U S V^T``:
+    ``R = V diag(1, 1, d) U^T`` with ``d = sign(det(V U^T))`` and ``t = c_a - R c_b``.
+
+    **Reflections.** When the best orthogonal matrix ``V U^T`` is a reflection
+    (``det = -1``: planar sets with noise, or nearly degenerate ones), ``d = -1``
+    flips the singular direction of the smallest singular value, which gives
+    the best *proper* rotation (Umeyama 1991); ``det = 0`` (rank <= 1) counts as
+    ``d = +1``. The result is always a rotation; whether it is *determined* is
+    the caller's test on the returned singular values (rank 2 suffices, e.g.
+    ``s[1] > tol * s[0]``).
+
+    Parameters
+    ----------
+    p_a : (..., N, 3) float, mm, frame a
+    p_b : (..., N, 3) float, mm, frame b
+    w : (..., N) float, optional
+        Non-negative weights (only their ratios matter); uniform by default.
+
+    Returns
+    -------
+    R_a_b : (..., 3, 3) float
+    t_a_b : (..., 3) float, mm
+    singular_values : (..., 3) float
+        ``S`` of the (normalised-weight) cross-covariance, descending, mm^2.
+    """
+    p_a = np.asarray(p_a, dtype=float)
+    p_b = np.asarray(p_b, dtype=float)
+    n = p_a.shape[-2]
+    ws = np.full(p_a.shape[:-1], 1.0 / n) if w is None else np.asarray(w, dtype=float)
+    ws = ws / ws.sum(axis=-1, keepdims=True)
+    c_b = (ws[..., None, :] @ p_b)[..., 0, :]
+    c_a = (ws[..., None, :] @ p_a)[..., 0, :]
+    H = np.swapaxes(p_b - c_b[..., None, :], -1, -2) @ (ws[..., None] * (p_a - c_a[..., None, :]))
+    U, S, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, -1, -2)
+    Ut = np.swapaxes(U, -1, -2)
+    d = np.sign(np.linalg.det(V @ Ut))
+    d = np.where(d == 0, 1.0, d)
+    D = np.ones(d.shape + (3,))
+    D[..., 2] = d
+    R = (V * D[..., None, :]) @ Ut
+    t = c_a - (R @ c_b[..., None])[..., 0]
+    return R, t, S

@@ -15,12 +15,16 @@ from cameras.transforms import (
     exp_se3,
     exp_so3,
     invert_T,
+    kabsch,
+    left_jacobian_so3,
     is_rigid,
     log_se3,
     log_so3,
     make_T,
     quat_conjugate,
+    quat_left,
     quat_multiply,
+    quat_right,
     quat_to_R,
     rotation_angle,
     skew,
@@ -30,6 +34,9 @@ from cameras.transforms import (
 R_TOL = 1e-12  # rotation-matrix elements
 ANGLE_TOL = 1e-9  # rad (Euler extraction loses digits near the edges)
 MM_TOL = 1e-9  # mm
+BATCH_TOL = 1e-12  # batched vs one-at-a-time (same arithmetic, rounding only)
+FD_STEP = 1e-6  # rad, central differences
+FD_TOL = 1e-8  # left Jacobian vs finite differences
 
 
 def random_T(rng, scale=500.0):
@@ -228,3 +235,131 @@ def test_check_rigid_refusals():
     nearly = good.copy()
     nearly[:3, :3] += RIGIDITY_TOL / 10
     assert is_rigid(nearly)
+
+
+# --------------------------------------------------------------------------- batches
+def test_every_function_batched_equals_one_at_a_time():
+    rng = np.random.default_rng(50)
+    w = rng.normal(size=(4, 5, 3))
+    w[0, 0] = 0.0
+    w[0, 1] = [1e-9, 0, 0]
+    w[0, 2] = [0, 0, np.pi - 1e-7]
+    t = rng.uniform(-300, 300, (4, 5, 3))
+    R = exp_so3(w)
+    T = make_T(R, t)
+    p = rng.uniform(-100, 100, (4, 5, 7, 3))
+    x6 = vec6_from_T(T)
+    q = R_to_quat(R)
+    assert R.shape == (4, 5, 3, 3) and T.shape == (4, 5, 4, 4)
+    for i in range(4):
+        for j in range(5):
+            Tij = make_T(exp_so3(w[i, j]), t[i, j])
+            np.testing.assert_allclose(T[i, j], Tij, rtol=0, atol=BATCH_TOL)
+            np.testing.assert_allclose(invert_T(T)[i, j], invert_T(Tij), rtol=0, atol=BATCH_TOL * 1e3)
+            np.testing.assert_allclose(apply_T(T, p)[i, j], apply_T(Tij, p[i, j]), rtol=0, atol=BATCH_TOL * 1e3)
+            np.testing.assert_allclose(apply_T(T, p[:, :, 0])[i, j], apply_T(Tij, p[i, j, 0]), rtol=0,
+                                       atol=BATCH_TOL * 1e3)
+            np.testing.assert_allclose(log_so3(R)[i, j], log_so3(R[i, j]), rtol=0, atol=BATCH_TOL)
+            np.testing.assert_allclose(log_se3(T)[i, j], log_se3(Tij), rtol=0, atol=BATCH_TOL)
+            np.testing.assert_allclose(exp_se3(log_se3(T))[i, j], Tij, rtol=0, atol=MM_TOL)
+            np.testing.assert_allclose(adjoint(T)[i, j], adjoint(Tij), rtol=0, atol=BATCH_TOL * 1e3)
+            np.testing.assert_allclose(skew(w)[i, j], skew(w[i, j]), rtol=0, atol=0)
+            np.testing.assert_allclose(left_jacobian_so3(w)[i, j], left_jacobian_so3(w[i, j]), rtol=0, atol=BATCH_TOL)
+            np.testing.assert_allclose(x6[i, j], vec6_from_T(Tij), rtol=0, atol=BATCH_TOL)
+            np.testing.assert_allclose(T_from_vec6(x6)[i, j], T_from_vec6(x6[i, j]), rtol=0, atol=BATCH_TOL)
+            np.testing.assert_allclose(q[i, j], R_to_quat(R[i, j]), rtol=0, atol=BATCH_TOL)
+            np.testing.assert_allclose(quat_to_R(q)[i, j], R[i, j], rtol=0, atol=R_TOL)
+            np.testing.assert_allclose(quat_multiply(q, q[::-1])[i, j], quat_multiply(q[i, j], q[::-1][i, j]),
+                                       rtol=0, atol=BATCH_TOL)
+            np.testing.assert_allclose(quat_conjugate(q)[i, j], quat_conjugate(q[i, j]), rtol=0, atol=0)
+            assert rotation_angle(R)[i, j] == pytest.approx(rotation_angle(R[i, j]), abs=BATCH_TOL)
+    # a batch broadcasts against a single transform
+    np.testing.assert_allclose(apply_T(T[0, 0], p[0]), np.stack([apply_T(T[0, 0], pk) for pk in p[0]]),
+                               rtol=0, atol=BATCH_TOL * 1e3)
+    assert isinstance(rotation_angle(R[0, 3]), float)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-5, 1e-3, 1.0, np.pi - 1e-6, np.pi])
+def test_exp_so3_batched_edge_angles_near_0_and_pi(angle):
+    axes = np.random.default_rng(51).normal(size=(6, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    R = exp_so3(angle * axes)
+    np.testing.assert_allclose(np.swapaxes(R, 1, 2) @ R, np.broadcast_to(np.eye(3), R.shape), rtol=0, atol=R_TOL)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, rtol=0, atol=R_TOL)
+    np.testing.assert_allclose(rotation_angle(R), angle, rtol=0, atol=1e-7)
+    # against scipy's exponential
+    from scipy.spatial.transform import Rotation
+
+    np.testing.assert_allclose(R, Rotation.from_rotvec(angle * axes).as_matrix(), rtol=0, atol=R_TOL)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-6, 1e-3, 0.7, 3.0])
+def test_left_jacobian_matches_finite_differences(angle):
+    w = angle * np.array([0.2, -0.6, 0.77]) / np.linalg.norm([0.2, -0.6, 0.77])
+    J = left_jacobian_so3(w)
+    R = exp_so3(w)
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = FD_STEP
+        # exp(w + d) R^T = exp(J_l d): the rotation vector of the left increment, by central differences
+        col = (log_so3(exp_so3(w + d) @ R.T) - log_so3(exp_so3(w - d) @ R.T)) / (2 * FD_STEP)
+        np.testing.assert_allclose(J[:, k], col, rtol=0, atol=FD_TOL)
+
+
+def test_quat_left_right_matrices():
+    rng = np.random.default_rng(52)
+    a, b = rng.normal(size=(2, 5, 4))
+    np.testing.assert_allclose(quat_left(a) @ b[..., None], quat_multiply(a, b)[..., None], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(quat_right(b) @ a[..., None], quat_multiply(a, b)[..., None], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(quat_left(a[0]) @ b[0], quat_multiply(a[0], b[0]), rtol=0, atol=1e-14)
+
+
+# --------------------------------------------------------------------------- Kabsch
+def test_kabsch_recovers_a_known_transform_weighted_and_batched():
+    rng = np.random.default_rng(53)
+    T = np.stack([random_T(rng) for _ in range(4)])
+    p_b = rng.uniform(-200, 200, (4, 12, 3))
+    p_a = apply_T(T, p_b)
+    R, t, s = kabsch(p_a, p_b)
+    np.testing.assert_allclose(R, T[:, :3, :3], rtol=0, atol=R_TOL)
+    np.testing.assert_allclose(t, T[:, :3, 3], rtol=0, atol=MM_TOL)
+    assert s.shape == (4, 3) and np.all(s[:, 2] > 0)
+    # weights: a corrupted point with zero weight changes nothing; batch == loop
+    p_bad = p_a.copy()
+    p_bad[:, 0] += 50.0
+    w = np.ones((4, 12))
+    w[:, 0] = 0.0
+    Rw, tw, _ = kabsch(p_bad, p_b, w)
+    np.testing.assert_allclose(Rw, T[:, :3, :3], rtol=0, atol=R_TOL)
+    np.testing.assert_allclose(tw, T[:, :3, 3], rtol=0, atol=MM_TOL)
+    for m in range(4):
+        Rm, tm, sm = kabsch(p_bad[m], p_b[m], w[m] * 3.0)  # only the ratios of the weights matter
+        np.testing.assert_allclose(Rm, Rw[m], rtol=0, atol=R_TOL)
+        np.testing.assert_allclose(tm, tw[m], rtol=0, atol=MM_TOL)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, np.pi - 1e-9, np.pi])
+def test_kabsch_edge_rotations_near_0_and_pi(angle):
+    rng = np.random.default_rng(54)
+    R_true = exp_so3(angle * np.array([0.6, 0.0, 0.8]))
+    p_b = rng.uniform(-100, 100, (10, 3))
+    p_a = p_b @ R_true.T + [5.0, -7.0, 2.0]
+    R, t, _ = kabsch(p_a, p_b)
+    np.testing.assert_allclose(R, R_true, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(t, [5.0, -7.0, 2.0], rtol=0, atol=1e-9)
+
+
+def test_kabsch_gives_a_rotation_not_a_reflection():
+    """Planar points mirrored by noise: the best orthogonal fit is a reflection; kabsch returns
+    the best proper rotation (det +1), which the plain SVD solution is not."""
+    rng = np.random.default_rng(55)
+    p_b = np.c_[rng.uniform(-100, 100, (8, 2)), np.zeros(8)]
+    p_a = p_b * [1.0, 1.0, -1.0] + rng.normal(0, 1e-3, (8, 3))  # a mirror image through the plane
+    R, _, s = kabsch(p_a, p_b)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(R.T @ R, np.eye(3), rtol=0, atol=R_TOL)
+    assert s[2] < 1e-2 * s[1]  # the plane: rank 2, still determined
+    # collinear points: rank 1, which the caller sees in the singular values
+    line = np.outer(np.linspace(-1, 1, 5), [1.0, 2.0, 3.0])
+    _, _, s = kabsch(line, line)
+    assert s[1] < 1e-12 * s[0]
