@@ -51,7 +51,7 @@ __all__ = [
     "CameraPoints",
     "camera_points",
     "measure_camera_points",
-    "self_calibrate",
+    "calibrate_depth_scale",
     "self_calibrate_area_law",
     "self_calibrate_radius",
     "default_area_std",
@@ -370,7 +370,8 @@ class CameraPoints:
 def _area_std(blobs: list) -> np.ndarray:
     q = [b.quality for b in blobs]
     A = np.array([b.area_px2 for b in blobs], dtype=float)
-    return default_area_std(A, [x.noise_std for x in q], [x.plateau for x in q], [x.edge_width_px for x in q])
+    with np.errstate(invalid="ignore"):  # a broken (negative) area is refused by camera_points itself
+        return default_area_std(A, [x.noise_std for x in q], [x.plateau for x in q], [x.edge_width_px for x in q])
 
 
 def measure_camera_points(model: CameraModel, blobs, *, pixel_std: float, depth: str = "silhouette") -> CameraPoints:
@@ -424,7 +425,7 @@ def measure_camera_points(model: CameraModel, blobs, *, pixel_std: float, depth:
     )
 
 
-def self_calibrate(model: CameraModel, blobs, encoder_points, planned_frames, depth: str) -> tuple[CameraModel, dict]:
+def calibrate_depth_scale(model: CameraModel, blobs, encoder_points, planned_frames, depth: str) -> tuple[CameraModel, dict]:
     """Calibrate the camera's depth scale on frames seen by both sensors.
 
     The area-law constant ``A0`` for ``depth="area-law"`` (:func:`self_calibrate_area_law`),
