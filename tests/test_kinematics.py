@@ -340,3 +340,49 @@ def test_robot_is_immutable(robot):
         robot.name = "other"  # type: ignore[misc]
     with pytest.raises(ValueError):
         robot.T_base_link0[0, 3] = 1.0
+
+
+# ----------------------------------------------------------------- the interface
+def test_single_configuration_path_equals_the_batch(robot, random_q):
+    """One configuration runs the DH chain on floats, a batch on arrays: the same numbers."""
+    mounted = DHRobot("mounted", robot.rows, T_base_link0=make_T(euler_zyx_to_R([0.1, 0.2, 0.3]), [1, 2, 3]),
+                      T_flange_tool=make_T(euler_zyx_to_R([0.3, -0.2, 0.1]), [10, 0, 40]))
+    for r in (robot, mounted):
+        T_b, J_b = r.fk_batch(random_q), r.jacobian_batch(random_q)
+        for k, q in enumerate(random_q):
+            T, J = r.fk_jacobian(q)
+            np.testing.assert_allclose(T, T_b[k], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(J, J_b[k], rtol=0, atol=1e-10)
+            np.testing.assert_allclose(r.fk(q), T, rtol=0, atol=0)
+            np.testing.assert_allclose(r.jacobian(q), J, rtol=0, atol=0)
+            np.testing.assert_allclose(r.position_jacobian(q), J[:3], rtol=0, atol=0)
+            np.testing.assert_allclose(r.fk_points(q), T[:3, 3], rtol=0, atol=0)
+
+
+def test_module_functions_are_the_methods(robot, random_q):
+    q = random_q[0]
+    assert np.array_equal(fk(robot, q), robot.fk(q)) and np.array_equal(jacobian(robot, q), robot.jacobian(q))
+    assert np.array_equal(fk_batch(robot, random_q), robot.fk_batch(random_q))
+    assert np.array_equal(position_jacobian_batch(robot, random_q), robot.position_jacobian_batch(random_q))
+    assert reach_mm(robot) == robot.reach_mm and robot.revolute.all() and robot.revolute.shape == (N,)
+
+
+def test_ik_with_partly_infinite_limits(robot):
+    """Limits of which some are infinite (a URDF's continuous joints): the IK draws its starts inside
+    the finite ones and in (-pi, pi] elsewhere, and keeps its solution inside them."""
+    from pipeline.robot.kinematics import SerialRobot
+
+    lim = np.array([[-2.9, 2.9], [-2.8, 2.8], [-2.7, 2.7], [-np.inf, np.inf], [-2.5, 2.5], [-2.4, 2.4]])
+
+    class Limited(SerialRobot):  # the DH arm's chain with URDF-style limits
+        n_joints, joint_limits, reach_mm, _revolute_flags = N, lim, robot.reach_mm, (True,) * N
+        T_base_link0, T_flange_tool = robot.T_base_link0, robot.T_flange_tool
+
+        def _chain(self, Q):
+            return robot._chain(Q)
+
+    r = Limited()
+    q_true = np.array([0.3, 0.9, -1.8, 2.5, 1.1, -0.6])
+    res = ik(r, fk(robot, q_true))
+    assert res.converged and np.all(res.q >= lim[:, 0]) and np.all(res.q <= lim[:, 1])
+    np.testing.assert_allclose(fk(robot, res.q), fk(robot, q_true), atol=1e-6)

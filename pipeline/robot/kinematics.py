@@ -1,4 +1,19 @@
-"""Forward kinematics, geometric Jacobians and numerical inverse kinematics of DH arms.
+"""The robot interface, and standard-DH arms: forward kinematics, geometric Jacobians, inverse kinematics.
+
+Every robot basecal handles, a DH arm (:class:`DHRobot`, here) or a URDF one
+(:class:`pipeline.robot.urdf.URDFRobot`), is a :class:`SerialRobot`: one
+interface that the encoders, the accuracy sweeps, the inverse kinematics and
+the replanning use without asking which kind it is:
+
+* ``fk(q)`` (4, 4), ``fk_batch(Q)`` (M, 4, 4): ``T_base_tool``;
+* ``fk_points(Q)``: tool origins, (M, 3) or (3,);
+* ``jacobian(q)`` (6, n), ``jacobian_batch(Q)`` (M, 6, n), ``position_jacobian(q)``,
+  ``position_jacobian_batch(Q)`` (M, 3, n), and ``fk_jacobian(q)`` (both at once);
+* ``n_joints``, ``joint_limits`` ((n, 2) or None), ``revolute`` ((n,) bool),
+  ``reach_mm``, ``T_base_link0``, ``T_flange_tool``.
+
+A subclass provides only its chain (:meth:`SerialRobot._chain`: the tool pose
+and each joint's axis and a point on it); the rest is shared.
 
 Conventions (see ``docs/conventions.md`` and the dataset format):
 
@@ -17,8 +32,11 @@ Conventions (see ``docs/conventions.md`` and the dataset format):
   coordinates.
 
 Everything is pure numpy on arrays; nothing here reads or writes files. The
-batched functions loop over the (few) joints only and are vectorised over
-the configurations, for Monte-Carlo use on thousands of draws.
+DH chain is one function over the joints' columns (:func:`_dh_chain`): on
+arrays of M configurations for the batched calls (vectorised over the
+configurations, for Monte-Carlo use on thousands of draws), on plain floats
+for one configuration (the 1 ms simulation loops and the IK, where numpy's
+per-call overhead would dominate).
 """
 
 from __future__ import annotations
@@ -32,6 +50,7 @@ import numpy as np
 from cameras.transforms import check_rigid, log_so3
 
 __all__ = [
+    "SerialRobot",
     "DHRow",
     "DHRobot",
     "IKResult",
@@ -63,6 +82,123 @@ _POLISH_STEPS = 2
 #: lowered the squared residual by less than ``_STALL_REL`` (relative).
 _STALL_STEPS = 8
 _STALL_REL = 1e-6
+
+
+# --------------------------------------------------------------------------- #
+# The robot interface
+# --------------------------------------------------------------------------- #
+class SerialRobot:
+    """The interface of a serial arm (see the module docstring); DH and URDF robots implement it.
+
+    Subclasses define ``n_joints``, ``joint_limits``, ``reach_mm``,
+    ``T_base_link0``, ``T_flange_tool``, the tuple ``_revolute_flags`` (one
+    bool a joint) and :meth:`_chain`; they may override :meth:`_chain_one`
+    with a faster single-configuration path.
+    """
+
+    n_joints: int
+    _revolute_flags: tuple
+
+    # -- what a subclass provides ------------------------------------------ #
+    def _chain(self, Q: np.ndarray) -> tuple[np.ndarray, list, list]:  # pragma: no cover - abstract
+        """The chain of M configurations Q (M, n).
+
+        Returns ``T_base_tool`` (M, 4, 4) and, for every joint j, its axis
+        ``zs[j]`` and a point on it ``os[j]`` in the base frame, each as three
+        components ((M,) arrays, or floats where constant).
+        """
+        raise NotImplementedError
+
+    def _chain_one(self, q: np.ndarray) -> tuple[np.ndarray, list, list]:
+        """:meth:`_chain` of one configuration q (n,): ``T_base_tool`` (4, 4), components as floats."""
+        T, zs, os_ = self._chain(q[None])
+        return T[0], [[float(np.ravel(c)[0]) for c in v] for v in zs], [[float(np.ravel(c)[0]) for c in v] for v in os_]
+
+    @property
+    def revolute(self) -> np.ndarray:
+        """(n,) bool: True for a rotating joint (rad), False for a prismatic one (mm)."""
+        return np.array(self._revolute_flags, dtype=bool)
+
+    # -- shared ---------------------------------------------------------------- #
+    def _batch(self, Q, name: str = "Q") -> tuple[np.ndarray, bool]:
+        Q = np.asarray(Q, dtype=float)
+        single = Q.ndim == 1
+        Q2 = Q[None, :] if single else Q
+        if Q2.ndim != 2 or Q2.shape[1] != self.n_joints:
+            raise ValueError(f"{name} must have shape ({self.n_joints},) or (M, {self.n_joints}), got {Q.shape}")
+        return Q2, single
+
+    def _one(self, q) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.n_joints,):
+            raise ValueError(f"q must have shape ({self.n_joints},), got {q.shape}")
+        return q
+
+    def _jacobian(self, zs: list, os_: list, p) -> list:
+        """The geometric Jacobian from the joint axes, as 6 x n components (floats or arrays, as given).
+
+        Column j is ``[z_j x (p - o_j); z_j]`` for a revolute joint and
+        ``[z_j; 0]`` for a prismatic one, with ``p`` the tool origin (3 components).
+        """
+        J: list = [[0.0] * len(zs) for _ in range(6)]
+        for j, (z, o, rev) in enumerate(zip(zs, os_, self._revolute_flags)):
+            if rev:
+                dx, dy, dz = p[0] - o[0], p[1] - o[1], p[2] - o[2]
+                J[0][j] = z[1] * dz - z[2] * dy
+                J[1][j] = z[2] * dx - z[0] * dz
+                J[2][j] = z[0] * dy - z[1] * dx
+                J[3][j], J[4][j], J[5][j] = z[0], z[1], z[2]
+            else:
+                J[0][j], J[1][j], J[2][j] = z[0], z[1], z[2]
+        return J
+
+    def fk_batch(self, Q) -> np.ndarray:
+        """Tool poses in the base frame: Q (M, n) -> ``T_base_tool`` (M, 4, 4), mm."""
+        Q, _ = self._batch(Q)
+        return self._chain(Q)[0]
+
+    def fk(self, q) -> np.ndarray:
+        """Forward kinematics: q (n,) -> ``T_base_tool`` (4, 4), mm."""
+        return self._chain_one(self._one(q))[0]
+
+    def fk_points(self, Q) -> np.ndarray:
+        """Tool-origin positions in the base frame: Q (M, n) -> (M, 3), or (n,) -> (3,), mm."""
+        Q2, single = self._batch(Q)
+        if single:
+            return self._chain_one(Q2[0])[0][:3, 3].copy()
+        return self._chain(Q2)[0][:, :3, 3]
+
+    def jacobian_batch(self, Q) -> np.ndarray:
+        """Geometric Jacobians ``[v; omega]`` of the tool in the base frame: Q (M, n) -> (M, 6, n).
+
+        ``v`` in mm/rad (mm/mm for a prismatic joint), ``omega`` in rad/rad (0
+        for a prismatic joint), base coordinates, per unit joint rate.
+        """
+        Q, _ = self._batch(Q)
+        T, zs, os_ = self._chain(Q)
+        J = self._jacobian(zs, os_, [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]])
+        out = np.empty((Q.shape[0], 6, self.n_joints))
+        for r in range(6):
+            for j in range(self.n_joints):
+                out[:, r, j] = J[r][j]
+        return out
+
+    def jacobian(self, q) -> np.ndarray:
+        """Geometric Jacobian ``[v; omega]`` (6, n) at one configuration q (n,)."""
+        return self.fk_jacobian(q)[1]
+
+    def fk_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """``T_base_tool`` (4, 4) and the geometric Jacobian (6, n) of one configuration, in one pass."""
+        T, zs, os_ = self._chain_one(self._one(q))
+        return T, np.array(self._jacobian(zs, os_, T[:3, 3].tolist()))
+
+    def position_jacobian_batch(self, Q) -> np.ndarray:
+        """``d p_base_tool / d q``: Q (M, n) -> (M, 3, n), mm/rad (e.g. for ``J Sigma_q J^T``)."""
+        return self.jacobian_batch(Q)[:, :3]
+
+    def position_jacobian(self, q) -> np.ndarray:
+        """``d p_base_tool / d q`` (3, n) at one configuration, mm/rad."""
+        return self.jacobian(q)[:3]
 
 
 # --------------------------------------------------------------------------- #
@@ -108,8 +244,8 @@ def _frozen_array(x: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class DHRobot:
-    """A serial arm of revolute joints in standard DH form.
+class DHRobot(SerialRobot):
+    """A serial arm of revolute joints in standard DH form (a :class:`SerialRobot`).
 
     Parameters
     ----------
@@ -155,12 +291,30 @@ class DHRobot:
             if not np.all(np.isfinite(lim)) or np.any(lim[:, 0] >= lim[:, 1]):
                 raise ValueError("joint_limits must be finite with lower < upper for every joint")
             object.__setattr__(self, "joint_limits", _frozen_array(lim))
+        # the chain's constants as plain floats (set once here; the instance stays immutable)
+        T0, Tft = self.T_base_link0, self.T_flange_tool
+        object.__setattr__(self, "_dh", tuple(
+            (r.a, math.cos(r.alpha), math.sin(r.alpha), r.d, r.offset) for r in rows))
+        object.__setattr__(self, "_base_columns", tuple(tuple(T0[:3, k].tolist()) for k in range(4)))
+        tool = None if np.array_equal(Tft, np.eye(4)) else tuple(tuple(Tft[:3, k].tolist()) for k in range(4))
+        object.__setattr__(self, "_tool_columns", tool)
+        object.__setattr__(self, "_revolute_flags", (True,) * len(rows))
 
     # -- derived quantities ------------------------------------------------ #
     @property
     def n_joints(self) -> int:
         """Number of joints n."""
         return len(self.rows)
+
+    @property
+    def reach_mm(self) -> float:
+        """Upper bound on the distance from the link0 origin to the tool origin, mm.
+
+        ``sum_i sqrt(a_i^2 + d_i^2) + |t_flange_tool|``: no configuration puts the
+        tool further from the link0 origin (for the Zebra-Zero-like arm, 568 mm,
+        reached at ``q = 0``).
+        """
+        return float(sum(math.hypot(r.a, r.d) for r in self.rows) + np.linalg.norm(self.T_flange_tool[:3, 3]))
 
     @property
     def dh_array(self) -> np.ndarray:
@@ -185,6 +339,41 @@ class DHRobot:
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays
 
+    # -- kinematics (the SerialRobot interface) ------------------------------ #
+    def _chain(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        X, Y, Z, P, zs, os_ = _dh_chain(self, list(Q.T), np.cos, np.sin)
+        M = Q.shape[0]
+        T = np.zeros((M, 4, 4))
+        for k, col in enumerate((X, Y, Z, P)):
+            for i in range(3):
+                T[:, i, k] = col[i]
+        T[:, 3, 3] = 1.0
+        return T, zs, os_
+
+    def _chain_one(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        X, Y, Z, P, zs, os_ = _dh_chain(self, q.tolist(), math.cos, math.sin)
+        T = np.array([[X[0], Y[0], Z[0], P[0]], [X[1], Y[1], Z[1], P[1]], [X[2], Y[2], Z[2], P[2]],
+                      [0.0, 0.0, 0.0, 1.0]])
+        return T, zs, os_
+
+    def frames_batch(self, Q) -> np.ndarray:
+        """All frames of the chain for M configurations, Q (M, n) -> (M, n + 2, 4, 4).
+
+        Index 0: ``T_base_link0``; index i (1..n): ``T_base_link{i}`` (the
+        frame after joint i; index n is the flange); index n + 1: ``T_base_tool``.
+        """
+        Q, _ = self._batch(Q)
+        M, n = Q.shape
+        cols: list = []
+        _dh_chain(self, list(Q.T), np.cos, np.sin, frames=cols)
+        out = np.zeros((M, n + 2, 4, 4))
+        for j, frame in enumerate(cols):
+            for k, col in enumerate(frame):
+                for i in range(3):
+                    out[:, j, i, k] = col[i]
+        out[:, :, 3, 3] = 1.0
+        return out
+
     # -- manifest I/O (dicts only, no files) ------------------------------- #
     @classmethod
     def from_manifest(cls, robot: Mapping[str, Any]) -> "DHRobot":
@@ -207,14 +396,16 @@ class DHRobot:
         ------
         ValueError
             Naming the offending field (``robot.dh[2].alpha``, ...) when the
-            object is malformed, or when it describes a URDF robot (not
-            supported: only ``robot.dh`` is).
+            object is malformed, or when it has no ``dh`` (a URDF robot is
+            built from its file by :func:`pipeline.robot.robot_from_dataset`
+            or :func:`pipeline.robot.urdf.load_urdf_robot`).
         """
         if not isinstance(robot, Mapping):
             raise ValueError(f"robot must be an object, got {type(robot).__name__}")
         if "dh" not in robot:
             if "urdf" in robot:
-                raise ValueError("robot.urdf: URDF robots are not supported; describe the arm with robot.dh")
+                raise ValueError("robot.dh is missing: this robot is a URDF file (robot.urdf), which "
+                                 "pipeline.robot.robot_from_dataset loads; DHRobot.from_manifest reads DH rows")
             raise ValueError("robot.dh is missing: a robot needs a list of standard DH rows")
         dh = robot["dh"]
         if not isinstance(dh, Sequence) or isinstance(dh, (str, bytes)) or len(dh) == 0:
@@ -316,14 +507,9 @@ def zebra_zero_like() -> DHRobot:
     return DHRobot(name="zebra-zero-like", rows=rows)
 
 
-def reach_mm(robot: DHRobot) -> float:
-    """Upper bound on the distance from the link0 origin to the tool origin, mm.
-
-    ``sum_i sqrt(a_i^2 + d_i^2) + |t_flange_tool|``: no configuration puts the
-    tool further from the link0 origin (for the Zebra-Zero-like arm, 568 mm,
-    reached at ``q = 0``).
-    """
-    return float(sum(math.hypot(r.a, r.d) for r in robot.rows) + np.linalg.norm(robot.T_flange_tool[:3, 3]))
+def reach_mm(robot: SerialRobot) -> float:
+    """``robot.reach_mm``: an upper bound on the distance from the link0 (root) origin to the tool, mm."""
+    return robot.reach_mm
 
 
 # --------------------------------------------------------------------------- #
@@ -338,7 +524,7 @@ def wrap_angles(q: np.ndarray) -> np.ndarray:
 
 
 def dh_transform(row: DHRow, q: np.ndarray) -> np.ndarray:
-    """Transform(s) ``T_link{i-1}_link{i}`` of one DH row.
+    """Transform(s) ``T_link{i-1}_link{i}`` of one DH row (the definition, as a matrix).
 
     Parameters
     ----------
@@ -370,185 +556,100 @@ def dh_transform(row: DHRow, q: np.ndarray) -> np.ndarray:
     return A
 
 
-def _as_batch(robot: DHRobot, Q: np.ndarray, name: str = "Q") -> tuple[np.ndarray, bool]:
-    Q = np.asarray(Q, dtype=float)
-    single = Q.ndim == 1
-    Q2 = Q[None, :] if single else Q
-    if Q2.ndim != 2 or Q2.shape[1] != robot.n_joints:
-        raise ValueError(f"{name} must have shape ({robot.n_joints},) or (M, {robot.n_joints}), got {Q.shape}")
-    return Q2, single
+def _dh_chain(robot: DHRobot, qs: list, cos, sin, frames: list | None = None):
+    """The DH chain (:func:`dh_transform` composed), column by column: the one FK of a DH arm.
 
-
-def frames_batch(robot: DHRobot, Q: np.ndarray) -> np.ndarray:
-    """All frames of the chain for M configurations.
-
-    Parameters
-    ----------
-    robot : DHRobot
-    Q : (M, n) float, rad
+    The current frame is kept as its columns ``X, Y, Z`` (axes) and ``P``
+    (origin), each a list of three components; a joint applies ``Rz(theta)``,
+    ``Tz(d) Tx(a)`` and ``Rx(alpha)`` to them. The components are floats
+    (``qs`` a list of floats, ``cos``/``sin`` from math: one configuration) or
+    (M,) arrays (``qs`` the columns of Q, numpy's ``cos``/``sin``: M at once);
+    the arithmetic is the same.
 
     Returns
     -------
-    T_base_frames : (M, n + 2, 4, 4) float64
-        Index 0: ``T_base_link0``; index i (1..n): ``T_base_link{i}`` (the
-        frame after joint i; index n is the flange); index n + 1: ``T_base_tool``.
+    X, Y, Z, P : lists of 3 components
+        The tool frame in the base frame (after ``T_flange_tool``).
+    zs, os : lists of n lists of 3 components
+        Joint i's axis (z of frame i-1) and origin of frame i-1, base frame.
+    With ``frames``, each frame's ``(X, Y, Z, P)`` (link0, ..., flange, tool) is appended to it.
     """
-    Q, _ = _as_batch(robot, Q)
-    M, n = Q.shape
-    out = np.empty((M, n + 2, 4, 4))
-    T = np.broadcast_to(robot.T_base_link0, (M, 4, 4))
-    out[:, 0] = T
-    for i, row in enumerate(robot.rows):
-        T = T @ dh_transform(row, Q[:, i])
-        out[:, i + 1] = T
-    out[:, n + 1] = T @ robot.T_flange_tool
-    return out
+    X, Y, Z, P = (list(c) for c in robot._base_columns)
+    zs, os_ = [], []
+    if frames is not None:
+        frames.append((X, Y, Z, P))
+    for (a, ca, sa, d, off), q in zip(robot._dh, qs):
+        zs.append(Z)
+        os_.append(P)
+        th = q + off
+        c, s = cos(th), sin(th)
+        X1 = [c * X[0] + s * Y[0], c * X[1] + s * Y[1], c * X[2] + s * Y[2]]  # Rz(theta)
+        Y1 = [c * Y[0] - s * X[0], c * Y[1] - s * X[1], c * Y[2] - s * X[2]]
+        P = [P[0] + d * Z[0] + a * X1[0], P[1] + d * Z[1] + a * X1[1], P[2] + d * Z[2] + a * X1[2]]  # Tz(d) Tx(a)
+        Y, Z = (
+            [ca * Y1[0] + sa * Z[0], ca * Y1[1] + sa * Z[1], ca * Y1[2] + sa * Z[2]],  # Rx(alpha)
+            [ca * Z[0] - sa * Y1[0], ca * Z[1] - sa * Y1[1], ca * Z[2] - sa * Y1[2]],
+        )
+        X = X1
+        if frames is not None:
+            frames.append((X, Y, Z, P))
+    tool = robot._tool_columns
+    if tool is not None:  # T_base_tool = T_base_flange @ T_flange_tool
+        cols = []
+        for k, f in enumerate(tool):
+            cols.append([X[i] * f[0] + Y[i] * f[1] + Z[i] * f[2] + (P[i] if k == 3 else 0.0) for i in range(3)])
+        X, Y, Z, P = cols
+    if frames is not None:
+        frames.append((X, Y, Z, P))
+    return X, Y, Z, P, zs, os_
+
+
+# Module-level forms of the interface (thin: ``fk(robot, q) == robot.fk(q)``), for any SerialRobot.
+def frames_batch(robot: DHRobot, Q: np.ndarray) -> np.ndarray:
+    """``robot.frames_batch(Q)``: every frame of a DH chain, (M, n + 2, 4, 4)."""
+    return robot.frames_batch(Q)
 
 
 def frames(robot: DHRobot, q: np.ndarray) -> np.ndarray:
-    """All frames of the chain for one configuration.
-
-    Parameters
-    ----------
-    robot : DHRobot
-    q : (n,) float, rad
-
-    Returns
-    -------
-    T_base_frames : (n + 2, 4, 4) float64
-        ``[T_base_link0, T_base_link1, ..., T_base_flange, T_base_tool]``.
-    """
-    q = np.asarray(q, dtype=float)
-    if q.shape != (robot.n_joints,):
-        raise ValueError(f"q must have shape ({robot.n_joints},), got {q.shape}")
-    return frames_batch(robot, q[None])[0]
+    """All frames of a DH chain for one configuration q (n,): (n + 2, 4, 4),
+    ``[T_base_link0, T_base_link1, ..., T_base_flange, T_base_tool]``."""
+    return robot.frames_batch(robot._one(q)[None])[0]
 
 
-def fk_batch(robot: DHRobot, Q: np.ndarray) -> np.ndarray:
-    """Forward kinematics of M configurations.
-
-    Parameters
-    ----------
-    robot : DHRobot
-    Q : (M, n) float, rad
-
-    Returns
-    -------
-    T_base_tool : (M, 4, 4) float64, mm
-    """
-    Q, _ = _as_batch(robot, Q)
-    M = Q.shape[0]
-    T = np.broadcast_to(robot.T_base_link0, (M, 4, 4))
-    for i, row in enumerate(robot.rows):
-        T = T @ dh_transform(row, Q[:, i])
-    return T @ robot.T_flange_tool
+def fk_batch(robot: SerialRobot, Q: np.ndarray) -> np.ndarray:
+    """``robot.fk_batch(Q)``: ``T_base_tool`` (M, 4, 4), mm, of Q (M, n)."""
+    return robot.fk_batch(Q)
 
 
-def fk(robot: DHRobot, q: np.ndarray) -> np.ndarray:
-    """Forward kinematics: the tool pose in the base frame.
-
-    Parameters
-    ----------
-    robot : DHRobot
-    q : (n,) float, rad
-
-    Returns
-    -------
-    T_base_tool : (4, 4) float64, mm
-    """
-    q = np.asarray(q, dtype=float)
-    if q.shape != (robot.n_joints,):
-        raise ValueError(f"q must have shape ({robot.n_joints},), got {q.shape}")
-    return fk_batch(robot, q[None])[0]
+def fk(robot: SerialRobot, q: np.ndarray) -> np.ndarray:
+    """``robot.fk(q)``: ``T_base_tool`` (4, 4), mm, of q (n,)."""
+    return robot.fk(q)
 
 
-def fk_points(robot: DHRobot, Q: np.ndarray) -> np.ndarray:
-    """Tool-origin positions in the base frame.
-
-    Parameters
-    ----------
-    robot : DHRobot
-    Q : (M, n) or (n,) float, rad
-
-    Returns
-    -------
-    p_base : (M, 3) or (3,) float64, mm
-    """
-    Q2, single = _as_batch(robot, Q)
-    p = fk_batch(robot, Q2)[:, :3, 3]
-    return p[0] if single else p
+def fk_points(robot: SerialRobot, Q: np.ndarray) -> np.ndarray:
+    """``robot.fk_points(Q)``: tool origins (M, 3) or (3,), mm."""
+    return robot.fk_points(Q)
 
 
-# --------------------------------------------------------------------------- #
-# Jacobians
-# --------------------------------------------------------------------------- #
-def jacobian_batch(robot: DHRobot, Q: np.ndarray) -> np.ndarray:
-    """Geometric Jacobians of the tool frame in the base frame, M configurations.
-
-    Parameters
-    ----------
-    robot : DHRobot
-    Q : (M, n) float, rad
-
-    Returns
-    -------
-    J : (M, 6, n) float64
-        Rows ``[v; omega]``: ``v`` (mm/rad) the velocity of the tool origin,
-        ``omega`` (rad/rad) the angular velocity of the tool, both in base
-        coordinates, per unit joint rate.
-    """
-    F = frames_batch(robot, Q)  # (M, n+2, 4, 4)
-    n = robot.n_joints
-    z = F[:, :n, :3, 2]  # joint i axis = z of frame i-1, (M, n, 3)
-    o = F[:, :n, :3, 3]  # (M, n, 3)
-    p = F[:, n + 1, :3, 3]  # tool origin, (M, 3)
-    Jv = np.cross(z, p[:, None, :] - o)  # (M, n, 3)
-    return np.concatenate([Jv, z], axis=2).transpose(0, 2, 1).copy()
+def jacobian_batch(robot: SerialRobot, Q: np.ndarray) -> np.ndarray:
+    """``robot.jacobian_batch(Q)``: geometric Jacobians ``[v; omega]`` (M, 6, n), base frame."""
+    return robot.jacobian_batch(Q)
 
 
-def jacobian(robot: DHRobot, q: np.ndarray) -> np.ndarray:
-    """Geometric Jacobian of the tool frame in the base frame.
-
-    Parameters
-    ----------
-    robot : DHRobot
-    q : (n,) float, rad
-
-    Returns
-    -------
-    J : (6, n) float64
-        ``[v; omega] = J @ q_dot``; ``v`` (mm/s) the velocity of the tool
-        origin, ``omega`` (rad/s) the tool's angular velocity, base coordinates.
-    """
-    q = np.asarray(q, dtype=float)
-    if q.shape != (robot.n_joints,):
-        raise ValueError(f"q must have shape ({robot.n_joints},), got {q.shape}")
-    return jacobian_batch(robot, q[None])[0]
+def jacobian(robot: SerialRobot, q: np.ndarray) -> np.ndarray:
+    """``robot.jacobian(q)``: the geometric Jacobian ``[v; omega]`` (6, n); ``v`` (mm/s) of the tool
+    origin and ``omega`` (rad/s) of the tool per unit joint rate, base coordinates."""
+    return robot.jacobian(q)
 
 
-def position_jacobian(robot: DHRobot, q: np.ndarray) -> np.ndarray:
-    """``d p_base_tool / d q``: the first 3 rows of :func:`jacobian`.
-
-    Returns
-    -------
-    J_p : (3, n) float64, mm/rad
-    """
-    return jacobian(robot, q)[:3]
+def position_jacobian(robot: SerialRobot, q: np.ndarray) -> np.ndarray:
+    """``robot.position_jacobian(q)``: ``d p_base_tool / d q`` (3, n), mm/rad."""
+    return robot.position_jacobian(q)
 
 
-def position_jacobian_batch(robot: DHRobot, Q: np.ndarray) -> np.ndarray:
-    """Batched :func:`position_jacobian`, e.g. for ``J @ Sigma_q @ J^T``.
-
-    Parameters
-    ----------
-    robot : DHRobot
-    Q : (M, n) float, rad
-
-    Returns
-    -------
-    J_p : (M, 3, n) float64, mm/rad
-    """
-    return jacobian_batch(robot, Q)[:, :3].copy()
+def position_jacobian_batch(robot: SerialRobot, Q: np.ndarray) -> np.ndarray:
+    """``robot.position_jacobian_batch(Q)``: (M, 3, n), mm/rad, e.g. for ``J @ Sigma_q @ J^T``."""
+    return robot.position_jacobian_batch(Q)
 
 
 # --------------------------------------------------------------------------- #
@@ -609,14 +710,27 @@ def pose_error(T_target: np.ndarray, T: np.ndarray) -> np.ndarray:
     return e
 
 
-def _joint_distance(q: np.ndarray, q0: np.ndarray) -> float:
-    return float(np.linalg.norm(wrap_angles(q - q0)))
-
-
-def _finish_angles(robot: DHRobot, q: np.ndarray) -> np.ndarray:
-    """Wrap into (-pi, pi]; where that leaves a joint's limits, try the 2pi shifts."""
-    qw = wrap_angles(q)
+def _limits(robot: SerialRobot) -> np.ndarray | None:
+    """The robot's joint limits for the IK: None when there are none (or none is finite)."""
     lim = robot.joint_limits
+    if lim is None or not np.any(np.isfinite(lim)):
+        return None
+    return np.asarray(lim, dtype=float)
+
+
+def _wrap_joints(robot: SerialRobot, q: np.ndarray) -> np.ndarray:
+    """Revolute joints wrapped into ``(-pi, pi]``; prismatic ones (mm) as they are."""
+    return np.where(robot.revolute, wrap_angles(q), q)
+
+
+def _joint_distance(robot: SerialRobot, q: np.ndarray, q0: np.ndarray) -> float:
+    return float(np.linalg.norm(_wrap_joints(robot, q - q0)))
+
+
+def _finish_angles(robot: SerialRobot, q: np.ndarray) -> np.ndarray:
+    """Wrap into (-pi, pi]; where that leaves a joint's limits, try the 2pi shifts."""
+    qw = _wrap_joints(robot, q)
+    lim = _limits(robot)
     if lim is None:
         return qw
     out = qw.copy()
@@ -628,9 +742,16 @@ def _finish_angles(robot: DHRobot, q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _within_limits(robot: DHRobot, q: np.ndarray) -> bool:
-    lim = robot.joint_limits
+def _within_limits(robot: SerialRobot, q: np.ndarray) -> bool:
+    lim = _limits(robot)
     return lim is None or bool(np.all((q >= lim[:, 0]) & (q <= lim[:, 1])))
+
+
+def _start_range(lim: np.ndarray | None, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where the IK draws its restarts: the joint limits, ``(-pi, pi)`` where a joint has none."""
+    if lim is None:
+        return np.full(n, -np.pi), np.full(n, np.pi)
+    return np.where(np.isfinite(lim[:, 0]), lim[:, 0], -np.pi), np.where(np.isfinite(lim[:, 1]), lim[:, 1], np.pi)
 
 
 def _damped_step(JtJ: np.ndarray, g: np.ndarray, damping: float, q: np.ndarray, lim: np.ndarray | None) -> np.ndarray:
@@ -655,7 +776,7 @@ def _damped_step(JtJ: np.ndarray, g: np.ndarray, damping: float, q: np.ndarray, 
 
 
 def _lm_solve(
-    robot: DHRobot,
+    robot: SerialRobot,
     T_target: np.ndarray,
     q_start: np.ndarray,
     use_rot: bool,
@@ -670,14 +791,14 @@ def _lm_solve(
     With ``use_limits`` the iterates are kept inside the joint limits (a
     projected, active-set descent); without, the limits are ignored.
     """
-    lim = robot.joint_limits if use_limits else None
+    lim = _limits(robot) if use_limits else None
     n = robot.n_joints
     rows = slice(0, 6) if use_rot else slice(0, 3)
     W = np.array([1.0, 1.0, 1.0, w_rot, w_rot, w_rot])[rows]
 
     def residual(q: np.ndarray) -> tuple[np.ndarray, float, float]:
-        e = pose_error(T_target, fk(robot, q)) if use_rot else np.concatenate(
-            [T_target[:3, 3] - fk_points(robot, q), np.zeros(3)]
+        e = pose_error(T_target, robot.fk(q)) if use_rot else np.concatenate(
+            [T_target[:3, 3] - robot.fk_points(q), np.zeros(3)]
         )
         pe = float(np.linalg.norm(e[:3]))
         re = float(np.linalg.norm(e[3:]))
@@ -697,7 +818,7 @@ def _lm_solve(
             polish += 1
         if slow >= _STALL_STEPS:
             break
-        J = jacobian(robot, q)[rows] * W[:, None]
+        J = robot.jacobian(q)[rows] * W[:, None]
         JtJ = J.T @ J
         g = J.T @ r
         scale = max(float(np.trace(JtJ)) / n, 1e-12)
@@ -725,7 +846,7 @@ def _lm_solve(
 
 
 def ik(
-    robot: DHRobot,
+    robot: SerialRobot,
     T_base_tool_target: np.ndarray,
     q0: np.ndarray | None = None,
     *,
@@ -755,7 +876,8 @@ def ik(
 
     Parameters
     ----------
-    robot : DHRobot
+    robot : SerialRobot
+        A DH or URDF robot.
     T_base_tool_target : (4, 4) float, mm
         The wanted tool pose in the robot's base frame.
     q0 : (n,) float, rad, optional
@@ -792,7 +914,7 @@ def ik(
 
 
 def _ik(
-    robot: DHRobot,
+    robot: SerialRobot,
     T_base_tool_target: np.ndarray,
     q0: np.ndarray | None,
     position_only: bool,
@@ -815,14 +937,15 @@ def _ik(
     if not isinstance(rng, np.random.Generator):
         rng = np.random.default_rng(0 if rng is None else rng)
     use_rot = not position_only
-    w_rot = max(0.5 * reach_mm(robot), 1.0)
-    lim = robot.joint_limits
+    w_rot = max(0.5 * robot.reach_mm, 1.0)
+    lim = _limits(robot)
+    lo, hi = _start_range(lim, n)
 
     def descend(q_start: np.ndarray, use_limits: bool) -> tuple[np.ndarray, float, float, int, bool]:
         q, pe, re, it = _lm_solve(robot, T_target, q_start, use_rot, w_rot, tol_mm, tol_rad, max_iter, use_limits)
         q = _finish_angles(robot, q)
         # re-measure after wrapping (a 2pi shift changes fk by rounding only)
-        T = fk(robot, q)
+        T = robot.fk(q)
         pe = float(np.linalg.norm(T_target[:3, 3] - T[:3, 3]))
         re = float(np.linalg.norm(log_so3(T_target[:3, :3] @ T[:3, :3].T))) if use_rot else 0.0
         ok = pe <= tol_mm and re <= tol_rad and _within_limits(robot, q)
@@ -839,17 +962,14 @@ def _ik(
         q, pe, re, it2, ok = descend(q_start, True)
         return q, pe, re, it + it2, ok
 
-    first = q0 if q0 is not None else (lim.mean(axis=1) if lim is not None else np.zeros(n))
+    first = q0 if q0 is not None else 0.5 * (lo + hi)
     q, pe, re, total, ok = attempt(first)
     if ok:
         return IKResult(q, pe, re, total, True)
     best = (q, pe, re)
     solutions = []
     for _ in range(restarts):
-        if lim is not None:
-            start = rng.uniform(lim[:, 0], lim[:, 1])
-        else:
-            start = rng.uniform(-np.pi, np.pi, size=n)
+        start = rng.uniform(lo, hi) if lim is not None else rng.uniform(-np.pi, np.pi, size=n)
         q, pe, re, it, ok = attempt(start)
         total += it
         if ok:
@@ -860,7 +980,7 @@ def _ik(
             best = (q, pe, re)
     if solutions:
         ref = q0 if q0 is not None else np.zeros(n)
-        q, pe, re = min(solutions, key=lambda s: _joint_distance(s[0], ref))
+        q, pe, re = min(solutions, key=lambda s: _joint_distance(robot, s[0], ref))
         return IKResult(q, pe, re, total, True)
     q, pe, re = best
     result = IKResult(q, pe, re, total, False)
@@ -870,14 +990,14 @@ def _ik(
             f"IK did not reach the target {what} at p_base = {np.round(T_target[:3, 3], 3).tolist()} mm: "
             f"best attempt stayed {pe:.6g} mm and {re:.3g} rad away "
             f"(tolerances {tol_mm:g} mm, {tol_rad:g} rad) after {1 + restarts} starts and {total} iterations "
-            f"(the arm reaches at most {reach_mm(robot):.1f} mm from its link0 origin)",
+            f"(the arm reaches at most {robot.reach_mm:.1f} mm from its link0 origin)",
             result,
         )
     return result
 
 
 def ik_position(
-    robot: DHRobot,
+    robot: SerialRobot,
     p_base: np.ndarray,
     q0: np.ndarray | None = None,
     R_base_tool: np.ndarray | None = None,
@@ -893,7 +1013,8 @@ def ik_position(
 
     Parameters
     ----------
-    robot : DHRobot
+    robot : SerialRobot
+        A DH or URDF robot.
     p_base : (3,) float, mm
         Wanted tool origin in the base frame.
     q0 : (n,) float, rad, optional

@@ -35,8 +35,13 @@ conventions (see ``docs/conventions.md``):
   coordinates) the column is ``[z_j x (p - o_j); z_j]``; for a prismatic one
   ``[z_j; 0]``.
 * **Limits.** The URDF's ``<limit lower upper>`` are recorded
-  (:attr:`URDFRobot.joint_limits`), not enforced.
+  (:attr:`URDFRobot.joint_limits`); the kinematics do not enforce them (the
+  inverse kinematics keeps its solutions inside the finite ones).
 
+:class:`URDFRobot` is a :class:`pipeline.robot.kinematics.SerialRobot`: the
+same ``fk``, ``fk_batch``, ``fk_points``, ``jacobian``, ``jacobian_batch``,
+``position_jacobian_batch``, ``fk_jacobian`` as a DH arm, so the encoders,
+the inverse kinematics, the replanning and the accuracy sweeps take either.
 yourdfpy parses the file (imported only when a URDF is loaded; no meshes are
 loaded and no scene graph is built); the kinematics are plain numpy,
 vectorised over configurations.
@@ -51,8 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cameras.transforms import check_rigid
-from pipeline.robot.kinematics import _frozen_array
+from cameras.transforms import check_rigid, exp_so3
+from pipeline.robot.kinematics import SerialRobot, _frozen_array
 
 __all__ = [
     "URDFError",
@@ -60,13 +65,6 @@ __all__ = [
     "URDFRobot",
     "ACTUATED_TYPES",
     "load_urdf_robot",
-    "fk",
-    "fk_batch",
-    "fk_points",
-    "jacobian",
-    "jacobian_batch",
-    "position_jacobian",
-    "position_jacobian_batch",
 ]
 
 #: Joint types that move (one value a joint in ``frames[].joints``).
@@ -139,8 +137,8 @@ class URDFJoint:
 
 
 @dataclass(frozen=True, eq=False)
-class URDFRobot:
-    """A serial arm from a URDF file, root link to ``tip`` (see the module doc).
+class URDFRobot(SerialRobot):
+    """A serial arm from a URDF file, root link to ``tip`` (see the module doc); a :class:`SerialRobot`.
 
     Build it with :func:`load_urdf_robot` or :meth:`from_dataset`.
 
@@ -189,7 +187,7 @@ class URDFRobot:
         # precomputed stacks for the batched kinematics
         object.__setattr__(self, "_pre", np.stack([j.T_prev_joint for j in self.joints]))
         object.__setattr__(self, "_axes", np.stack([j.axis for j in self.joints]))
-        object.__setattr__(self, "_rev", np.array([j.revolute for j in self.joints]))
+        object.__setattr__(self, "_revolute_flags", tuple(j.revolute for j in self.joints))
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays
 
@@ -212,6 +210,20 @@ class URDFRobot:
     def joint_limits(self) -> np.ndarray:
         """(n, 2) float: ``[lower, upper]`` per joint (rad or mm), ``±inf`` where the URDF gives none."""
         return np.array([j.limits for j in self.joints])
+
+    @property
+    def reach_mm(self) -> float:
+        """Upper bound on the distance from the root link's origin to the tool origin, mm.
+
+        The sum of every fixed offset along the chain (joint origins,
+        ``T_tip_after``, ``T_flange_tool``) and of the prismatic joints' largest
+        finite travel; for a URDF made from DH rows it equals the DH robot's.
+        """
+        fixed = sum(float(np.linalg.norm(j.T_prev_joint[:3, 3])) for j in self.joints)
+        fixed += float(np.linalg.norm(self.T_tip_after[:3, 3])) + float(np.linalg.norm(self.T_flange_tool[:3, 3]))
+        travel = sum(float(np.max(np.abs(j.limits[np.isfinite(j.limits)]), initial=0.0))
+                     for j in self.joints if not j.revolute)
+        return fixed + travel
 
     @classmethod
     def from_dataset(cls, ds, *, urdf_unit_mm: float = URDF_UNIT_MM) -> "URDFRobot":
@@ -256,120 +268,31 @@ class URDFRobot:
                 )
         return robot
 
-    # -- kinematics ------------------------------------------------------------ #
-    def _batch(self, Q, name: str = "Q") -> tuple[np.ndarray, bool]:
-        Q = np.asarray(Q, dtype=float)
-        single = Q.ndim == 1
-        Q2 = Q[None, :] if single else Q
-        if Q2.ndim != 2 or Q2.shape[1] != self.n_joints:
-            raise ValueError(f"{name} must have shape ({self.n_joints},) or (M, {self.n_joints}), got {Q.shape}")
-        return Q2, single
-
+    # -- kinematics (the SerialRobot interface) ------------------------------------ #
     def _motion(self, i: int, q: np.ndarray) -> np.ndarray:
         """(M, 4, 4) motion of joint i by q (M,): rotation about / translation along its axis."""
         a = self._axes[i]
         M = np.zeros(q.shape + (4, 4))
         M[:, 3, 3] = 1.0
-        if self._rev[i]:
-            c, s = np.cos(q), np.sin(q)
-            K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-            aa = np.outer(a, a)
-            # R = c I + s K + (1 - c) a a^T (exact for a coordinate axis)
-            M[:, :3, :3] = c[:, None, None] * np.eye(3) + s[:, None, None] * K + (1.0 - c)[:, None, None] * aa
+        if self._revolute_flags[i]:
+            M[:, :3, :3] = exp_so3(q[:, None] * a)
         else:
             M[:, 0, 0] = M[:, 1, 1] = M[:, 2, 2] = 1.0
             M[:, :3, 3] = q[:, None] * a
         return M
 
-    def _chain(self, Q: np.ndarray, keep_joint_frames: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """T_base_tool (M, 4, 4) and, optionally, the joint frames (M, n, 4, 4) before their motion."""
+    def _chain(self, Q: np.ndarray) -> tuple[np.ndarray, list, list]:
+        """``T_base_tool`` (M, 4, 4) and each joint's axis and origin (base frame) as components."""
         M = Q.shape[0]
         T = np.broadcast_to(self.T_base_link0, (M, 4, 4))
-        F = np.empty((M, self.n_joints, 4, 4)) if keep_joint_frames else None
+        zs, os_ = [], []
         for i in range(self.n_joints):
-            T = T @ self._pre[i]
-            if F is not None:
-                F[:, i] = T
+            T = T @ self._pre[i]  # the joint's frame before its motion
+            z = T[:, :3, :3] @ self._axes[i]
+            zs.append([z[:, 0], z[:, 1], z[:, 2]])
+            os_.append([T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]])
             T = T @ self._motion(i, Q[:, i])
-        return T @ (self.T_tip_after @ self.T_flange_tool), F
-
-    def fk_batch(self, Q) -> np.ndarray:
-        """Tool poses in the base frame: Q (M, n) -> T_base_tool (M, 4, 4), mm."""
-        Q, _ = self._batch(Q)
-        return self._chain(Q, False)[0]
-
-    def fk(self, q) -> np.ndarray:
-        """Forward kinematics: q (n,) -> T_base_tool (4, 4), mm."""
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.n_joints,):
-            raise ValueError(f"q must have shape ({self.n_joints},), got {q.shape}")
-        return self.fk_batch(q[None])[0]
-
-    def fk_points(self, Q) -> np.ndarray:
-        """Tool-origin positions in the base frame: Q (M, n) -> (M, 3) (or (n,) -> (3,)), mm."""
-        Q2, single = self._batch(Q)
-        p = self._chain(Q2, False)[0][:, :3, 3]
-        return p[0] if single else p
-
-    def jacobian_batch(self, Q) -> np.ndarray:
-        """Geometric Jacobians ``[v; omega]`` of the tool in the base frame: Q (M, n) -> (M, 6, n).
-
-        ``v`` in mm/rad (revolute) or mm/mm (prismatic), ``omega`` in rad/rad
-        (0 for prismatic columns), base coordinates.
-        """
-        Q, _ = self._batch(Q)
-        T, F = self._chain(Q, True)
-        z = np.einsum("mnij,nj->mni", F[:, :, :3, :3], self._axes)  # joint axes in base, (M, n, 3)
-        o = F[:, :, :3, 3]  # points on the axes, (M, n, 3)
-        p = T[:, :3, 3]
-        rev = self._rev[None, :, None]
-        Jv = np.where(rev, np.cross(z, p[:, None, :] - o), z)
-        Jw = np.where(rev, z, 0.0)
-        return np.concatenate([Jv, Jw], axis=2).transpose(0, 2, 1).copy()
-
-    def jacobian(self, q) -> np.ndarray:
-        """Geometric Jacobian ``[v; omega]`` (6, n) at one configuration q (n,)."""
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.n_joints,):
-            raise ValueError(f"q must have shape ({self.n_joints},), got {q.shape}")
-        return self.jacobian_batch(q[None])[0]
-
-    def position_jacobian_batch(self, Q) -> np.ndarray:
-        """``d p_base_tool / d q``: Q (M, n) -> (M, 3, n), mm/rad (mm/mm for prismatic)."""
-        return self.jacobian_batch(Q)[:, :3].copy()
-
-    def position_jacobian(self, q) -> np.ndarray:
-        """``d p_base_tool / d q`` (3, n) at one configuration."""
-        return self.jacobian(q)[:3]
-
-
-# module-level aliases, mirroring pipeline.robot.kinematics' function style
-def fk(robot: URDFRobot, q) -> np.ndarray:
-    return robot.fk(q)
-
-
-def fk_batch(robot: URDFRobot, Q) -> np.ndarray:
-    return robot.fk_batch(Q)
-
-
-def fk_points(robot: URDFRobot, Q) -> np.ndarray:
-    return robot.fk_points(Q)
-
-
-def jacobian(robot: URDFRobot, q) -> np.ndarray:
-    return robot.jacobian(q)
-
-
-def jacobian_batch(robot: URDFRobot, Q) -> np.ndarray:
-    return robot.jacobian_batch(Q)
-
-
-def position_jacobian(robot: URDFRobot, q) -> np.ndarray:
-    return robot.position_jacobian(q)
-
-
-def position_jacobian_batch(robot: URDFRobot, Q) -> np.ndarray:
-    return robot.position_jacobian_batch(Q)
+        return T @ (self.T_tip_after @ self.T_flange_tool), zs, os_
 
 
 # --------------------------------------------------------------------------- #
