@@ -37,10 +37,12 @@ DH = [
     {"a": 0.0, "alpha": 0.0, "d": 60.0, "offset": 0.0},
 ]
 EYE4 = [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
-URDF = b"""<?xml version="1.0"?>
-<robot name="r"><link name="base"/><link name="tool"/>
-<joint name="j1" type="revolute"><parent link="base"/><child link="tool"/></joint></robot>
-"""
+URDF = ("""<?xml version="1.0"?>
+<robot name="r"><link name="base"/>""" + "".join(
+    f'<link name="l{i}"/><joint name="j{i}" type="revolute"><parent link="{"base" if i == 1 else f"l{i - 1}"}"/>'
+    f'<child link="l{i}"/><origin xyz="0 0 0.1"/><axis xyz="0 0 1"/></joint>' for i in range(1, 7))
+    + """<link name="tool"/><joint name="jt" type="fixed"><parent link="l6"/><child link="tool"/></joint></robot>
+""").encode()
 
 
 def make_manifest() -> dict:
@@ -66,7 +68,7 @@ def make_manifest() -> dict:
             "dist": [0.0, 0.0, 0.0, 0.0, 0.0],
             "T_base_camera": [[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 900], [0, 0, 0, 1]],
         },
-        "target": {"shape": "sphere", "radius": 12.0, "area_law": {"A0": 1131.0, "z0": 400.0}},
+        "target": {"shape": "sphere", "radius": 12.0, "area_law": {"A0": 18.1, "z0": 400.0}},
         "robot": {"name": "zebra-zero-like", "T_base_link0": EYE4, "dh": copy.deepcopy(DH), "T_flange_tool": EYE4},
         "grid": [[350.0, -100.0, 150.0], [350.0, 0.0, 150.0], [350.0, 100.0, 150.0]],
         "noise": {"pixel_std": 0.5, "joint_std": 0.0005},
@@ -151,7 +153,7 @@ def test_valid_dataset_loads(valid):
     assert ds.camera.dist.shape == (5,)
     assert ds.camera.T_base_camera[2, 3] == 900.0
     assert ds.target.shape == "sphere" and ds.target.radius == 12.0
-    assert ds.target.area_law.A0 == 1131.0 and ds.target.area_law.z0 == 400.0
+    assert ds.target.area_law.A0 == 18.1 and ds.target.area_law.z0 == 400.0
     assert len(ds.robot.dh) == 6 and ds.robot.dh_table.shape == (6, 4)
     assert ds.robot.urdf is None and ds.n_joints == 6
     np.testing.assert_array_equal(ds.robot.T_base_link0, np.eye(4))
@@ -632,8 +634,8 @@ def test_loading_does_not_modify_the_folder(valid):
 def test_write_then_load_round_trip(tmp_path):
     m = make_manifest()
     m["camera"]["K"] = np.array(m["camera"]["K"])  # numpy arrays are accepted
-    m["frames"][0]["joints"] = np.array([0.1, 1 / 3, np.pi, -2e-17, 123456.789, 0.0])
-    m["frames"][0]["exposure_ms"] = 4  # unknown keys are kept
+    m["frames"][0]["joints"] = np.array([0.1, 1 / 3, np.pi, -2e-17, 1.2345678901234567, 0.0])
+    m["frames"][0]["x-exposure_ms"] = 4  # extension keys are kept
     images = make_images(make_manifest())
     truth = {
         "T_planned_actual": np.array([[0.0, -1, 0, -10], [1, 0, 0, -60], [0, 0, 1, 0], [0, 0, 0, 1]]),
@@ -646,7 +648,7 @@ def test_write_then_load_round_trip(tmp_path):
     np.testing.assert_array_equal(ds.camera.K, np.asarray(m["camera"]["K"]))
     np.testing.assert_array_equal(ds.frames[0].joints, m["frames"][0]["joints"])  # floats round-trip exactly
     np.testing.assert_array_equal(ds.grid, np.array(m["grid"]))
-    assert ds.manifest["frames"][0]["exposure_ms"] == 4
+    assert ds.manifest["frames"][0]["x-exposure_ms"] == 4
     assert list(ds.manifest) == list(m)  # key order kept
     for f in ds.frames:
         np.testing.assert_array_equal(read_image(ds, f), images[f.image])

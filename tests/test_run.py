@@ -474,7 +474,7 @@ def test_wrong_image_early_is_left_out_of_the_fusion(ds, truth):
 def test_dh_rows_with_extra_keys_and_null_offset(ds, truth):
     m = _manifest(ds)
     for k, row in enumerate(m["robot"]["dh"]):
-        row["joint"] = f"j{k + 1}"
+        row["name"] = f"j{k + 1}"  # robot.dh[].name: the optional joint label
     m["robot"]["dh"][0]["offset"] = None
     _save_manifest(ds, m)
     r = run_pipeline(ds)

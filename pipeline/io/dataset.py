@@ -30,7 +30,10 @@ Nothing here modifies an input folder.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import ctypes
+import difflib
 import errno
 import io
 import json
@@ -38,6 +41,7 @@ import os
 import posixpath
 import secrets
 import shutil
+import struct
 import sys
 import warnings
 import xml.etree.ElementTree as ET
@@ -49,6 +53,7 @@ import cv2
 import numpy as np
 
 from cameras.transforms import check_rigid
+from pipeline.io import limits
 
 try:  # PIL reads headers and checks PNG chunk CRCs without decoding pixels.
     from PIL import Image as _PILImage
@@ -66,6 +71,9 @@ __all__ = [
     "DatasetError",
     "BadFrameError",
     "DatasetWarning",
+    "EXTENSION_PREFIX",
+    "MANIFEST_KEYS",
+    "frame_cap",
     "CameraSpec",
     "AreaLaw",
     "TargetSpec",
@@ -95,6 +103,49 @@ TRUTH_NAME = "truth.json"
 DIST_COUNTS = (4, 5, 8, 12, 14)
 #: Image file extensions that may be written (any case).
 IMAGE_EXTENSIONS = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
+
+#: Keys a user may add anywhere for their own notes start with this; basecal
+#: keeps them and reads nothing from them. Any other unknown key is refused.
+EXTENSION_PREFIX = "x-"
+
+#: The keys of each object of the manifest (format version 1); ``[]`` marks
+#: the elements of a list. Version 1 only grows by optional keys, each
+#: documented in ``docs/dataset-format.md`` with its frame and units.
+MANIFEST_KEYS: dict[str, tuple[str, ...]] = {
+    "": ("format", "version", "name", "camera", "target", "robot", "grid", "noise", "frames"),
+    "camera": ("image_size", "K", "dist", "T_base_camera"),
+    "target": ("shape", "radius", "area_law"),
+    "target.area_law": ("A0", "z0"),
+    "robot": ("name", "T_base_link0", "dh", "urdf", "tip", "T_flange_tool", "joint_limits"),
+    "robot.dh[]": ("a", "alpha", "d", "offset", "name"),
+    "noise": ("pixel_std", "joint_std"),
+    "frames[]": ("session", "point", "image", "joints"),
+}
+
+_FRAME_CAP: contextvars.ContextVar[int] = contextvars.ContextVar("basecal_frame_cap", default=limits.MAX_FRAMES)
+
+
+@contextlib.contextmanager
+def frame_cap(n: int):
+    """Raise (or lower) the largest number of frames a dataset may hold, within a ``with`` block.
+
+    Every :func:`load_dataset` in the block that is not given ``max_frames``
+    uses ``n`` instead of :data:`pipeline.io.limits.MAX_FRAMES` (what
+    ``--max-frames`` of the commands sets).
+
+    Parameters
+    ----------
+    n : int
+        At least 1.
+    """
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"the frame cap must be an integer >= 1, got {n!r}")
+    token = _FRAME_CAP.set(n)
+    try:
+        yield
+    finally:
+        _FRAME_CAP.reset(token)
+
 
 # Fixed encoder settings: the same array always gives the same bytes.
 _PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
@@ -542,6 +593,23 @@ class _Checker:
         return cls(file or self.file, reason, frame=self.frame, field=field, context=self.context)
 
     # -- fields
+    def keys(self, obj: dict, schema: str, path: str) -> None:
+        """Refuse a key of ``obj`` that the format does not define (``x-`` keys excepted)."""
+        allowed = MANIFEST_KEYS[schema]
+        for k in obj:
+            if k in allowed or k.startswith(EXTENSION_PREFIX):
+                continue
+            near = difflib.get_close_matches(k, allowed, n=1, cutoff=0.6)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise self.error(f"{path}.{k}" if path else k,
+                             f"unknown key {k!r}{hint} (accepted here: {', '.join(allowed)}; "
+                             f"or a key starting with {EXTENSION_PREFIX!r} for your own notes)")
+
+    def bounded(self, problem: str | None, path: str) -> None:
+        """Refuse a value that :mod:`pipeline.io.limits` found implausible."""
+        if problem is not None:
+            raise self.error(path, problem)
+
     def require(self, obj: dict, key: str, path: str) -> Any:
         if key not in obj:
             raise self.error(path, "required field is missing")
@@ -691,6 +759,22 @@ def _find_nonfinite(x: Any, path: str, idx: str = "") -> tuple[str, str] | None:
 # --------------------------------------------------------------------------- file access (disk or memory)
 
 
+def _read_capped(p: Path, image_size: tuple[int, int] | None) -> bytes:
+    """The bytes of a referenced image file, refusing one too large to be an image of ``image_size``."""
+    if not p.exists():
+        raise _ImageProblem("no such file")
+    if not p.is_file():
+        raise _ImageProblem("not a regular file")
+    try:
+        size = p.stat().st_size
+        if image_size is not None and size > limits.image_file_max_bytes(image_size):
+            raise _ImageProblem(f"file of {size} bytes is larger than any {image_size[0]}x{image_size[1]} image "
+                                f"(at most {limits.image_file_max_bytes(image_size)} bytes); not read")
+        return p.read_bytes()
+    except OSError as e:
+        raise _ImageProblem(f"cannot be read ({e.strerror or e})") from None
+
+
 class _DiskSource:
     """Referenced files on disk, under ``root``; read-only."""
 
@@ -706,47 +790,49 @@ class _DiskSource:
         except (ValueError, OSError, RuntimeError):  # outside, or a symlink loop
             return False
 
-    def image_size(self, rel: str) -> tuple[int, int]:
+    def image_size(self, rel: str, expected: tuple[int, int]) -> tuple[int, int]:
         """(width, height) of a referenced image; raises ``_ImageProblem``."""
-        p = self.root / rel
-        if not p.exists():
-            raise _ImageProblem("no such file")
-        if not p.is_file():
-            raise _ImageProblem("not a regular file")
-        try:
-            data = p.read_bytes()
-        except OSError as e:
-            raise _ImageProblem(f"cannot be read ({e.strerror or e})") from None
-        return _probe_image_bytes(data)
+        return _probe_image_bytes(_read_capped(self.root / rel, expected), expected)
 
     def urdf_text(self, rel: str) -> bytes:
         p = self.root / rel
         if not p.is_file():
             raise _ImageProblem("no such file" if not p.exists() else "not a regular file")
         try:
+            if p.stat().st_size > limits.MAX_MANIFEST_BYTES:
+                raise _ImageProblem(f"larger than {limits.MAX_MANIFEST_BYTES} bytes; not read")
             return p.read_bytes()
         except OSError as e:
             raise _ImageProblem(f"cannot be read ({e.strerror or e})") from None
 
 
 class _MemorySource:
-    """Referenced files given to :func:`write_dataset` (arrays and bytes), by normalised path."""
+    """Referenced files given to :func:`write_dataset`: arrays and bytes, and files on disk
+    to copy or link (``sources``), by normalised path."""
 
     check_images = True
 
-    def __init__(self, image_size_of: Mapping[str, tuple[int, int]], files: Mapping[str, bytes]) -> None:
+    def __init__(self, image_size_of: Mapping[str, tuple[int, int]], files: Mapping[str, bytes],
+                 sources: Mapping[str, Path] | None = None) -> None:
         self.sizes = image_size_of
         self.files = files
+        self.sources = sources or {}
 
     def contained(self, rel: str) -> bool:
         return True
 
-    def image_size(self, rel: str) -> tuple[int, int]:
+    def image_size(self, rel: str, expected: tuple[int, int]) -> tuple[int, int]:
+        if rel in self.sources:
+            return _probe_image_bytes(_read_capped(self.sources[rel], expected), expected)
+        if rel in self.files:
+            return _probe_image_bytes(self.files[rel], expected)
         if rel not in self.sizes:
             raise _ImageProblem("no image for this path in `images`")
         return self.sizes[rel]
 
     def urdf_text(self, rel: str) -> bytes:
+        if rel in self.sources:
+            return Path(self.sources[rel]).read_bytes()
         if rel not in self.files:
             raise _ImageProblem("no such file (give it in `files`)")
         return self.files[rel]
@@ -756,30 +842,69 @@ class _ImageProblem(Exception):
     pass
 
 
-def _probe_image_bytes(data: bytes) -> tuple[int, int]:
-    """(width, height) of an encoded PNG/TIFF/JPEG, checking it is complete.
+#: PIL image modes of more than 16 bits a channel (refused: basecal reads 8- and 16-bit images).
+_DEEP_MODES = ("F", "I", "I;32", "I;32B", "I;32L", "I;32S", "F;32", "F;32B", "F;64")
 
-    PNG: header and every chunk's CRC (catches truncation and corruption)
-    without decoding. JPEG: header and the end-of-image marker. TIFF: decoded.
-    """
+
+def _image_header(data: bytes) -> tuple[str, int, int]:
+    """``(kind, width, height)`` of an encoded PNG/TIFF/JPEG from its header alone
+    (no pixel is decoded); refuses images deeper than 16 bits a channel."""
     if len(data) == 0:
         raise _ImageProblem("empty file")
     kind = _sniff(data)
     if kind is None:
         raise _ImageProblem("not a PNG, TIFF or JPEG file")
-    if kind == "tiff" or _PILImage is None:
+    if kind == "png":
+        if len(data) < 33 or data[12:16] != b"IHDR":
+            raise _ImageProblem("truncated or corrupt PNG (no IHDR header)")
+        w, h = struct.unpack(">II", data[16:24])
+        if data[24] not in (1, 2, 4, 8, 16):
+            raise _ImageProblem(f"PNG of bit depth {data[24]}; expected 8 or 16 bit")
+        return kind, int(w), int(h)
+    if _PILImage is None:  # pragma: no cover - PIL is a dependency of scikit-image
         img = _decode(data, kind)
-        return int(img.shape[1]), int(img.shape[0])
+        return kind, int(img.shape[1]), int(img.shape[0])
     try:
-        with _PILImage.open(io.BytesIO(data)) as im:
-            size = im.size
-            if kind == "png":
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # PIL's DecompressionBombWarning: the caller checks the size
+            with _PILImage.open(io.BytesIO(data)) as im:
+                size, mode = im.size, im.mode
+    except _PILImage.DecompressionBombError:
+        raise _ImageProblem(f"the {kind.upper()} header declares an image beyond "
+                            f"{2 * _PILImage.MAX_IMAGE_PIXELS} pixels; not decoded") from None
+    except Exception as e:  # PIL raises SyntaxError, OSError, struct.error, ...
+        raise _ImageProblem(f"unreadable or corrupt {kind.upper()} header ({e})") from None
+    if mode in _DEEP_MODES:
+        raise _ImageProblem(f"{kind.upper()} of mode {mode!r} (32-bit or floating point); expected 8 or 16 bit")
+    return kind, int(size[0]), int(size[1])
+
+
+def _probe_image_bytes(data: bytes, expected: tuple[int, int] | None = None) -> tuple[int, int]:
+    """(width, height) of an encoded PNG/TIFF/JPEG, checking it is complete.
+
+    The header is read first; an image whose header gives another size than
+    ``expected`` is refused before anything is decoded. Then PNG: every
+    chunk's CRC (catches truncation and corruption) without decoding; JPEG: the
+    end-of-image marker; TIFF: decoded.
+    """
+    kind, w, h = _image_header(data)
+    if expected is not None and (w, h) != tuple(expected):
+        return w, h  # the caller refuses the size; nothing decoded
+    if kind == "tiff" or _PILImage is None:
+        _decode(data, kind)
+        return w, h
+    if kind == "jpeg":
+        if not _jpeg_complete(data):
+            raise _ImageProblem("truncated JPEG (no end-of-image marker)")
+        return w, h
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with _PILImage.open(io.BytesIO(data)) as im:
                 im.verify()
     except Exception as e:  # PIL raises SyntaxError, OSError, struct.error, ...
         raise _ImageProblem(f"unreadable or corrupt image ({e})") from None
-    if kind == "jpeg" and not _jpeg_complete(data):
-        raise _ImageProblem("truncated JPEG (no end-of-image marker)")
-    return int(size[0]), int(size[1])
+    return w, h
 
 
 def _sniff(data: bytes) -> str | None:
@@ -819,6 +944,7 @@ def _build_dataset(
     source: _DiskSource | _MemorySource,
     on_bad_frame: str,
     file: str = MANIFEST_NAME,
+    max_frames: int | None = None,
 ) -> tuple[Dataset, list[str]]:
     """Validate a parsed manifest; return the Dataset and its warnings."""
     if on_bad_frame not in ("raise", "drop"):
@@ -835,6 +961,7 @@ def _build_dataset(
     ver = c.require(m, "version", "version")
     if not (isinstance(ver, int) and not isinstance(ver, bool) and ver == VERSION):
         raise c.error("version", f"unsupported version {ver!r}; this basecal reads version {VERSION}")
+    c.keys(m, "", "")
 
     # NaN / infinity anywhere outside frames[] (frames are checked one by one)
     bad = _find_nonfinite({k: v for k, v in m.items() if k != "frames"}, "")
@@ -847,88 +974,9 @@ def _build_dataset(
     else:
         name = root.name
 
-    # camera
-    cam = c.obj(c.require(m, "camera", "camera"), "camera")
-    size_raw = c.require(cam, "image_size", "camera.image_size")
-    if not (isinstance(size_raw, list) and len(size_raw) == 2):
-        raise c.error("camera.image_size", f"expected [width, height], got {size_raw!r}")
-    image_size = tuple(c.integer(v, "camera.image_size", minimum=1) for v in size_raw)
-    K = c.matrix(c.require(cam, "K", "camera.K"), "camera.K", (3, 3))
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise c.error("camera.K", f"not a camera matrix: fx = {float(K[0, 0])!r} and fy = {float(K[1, 1])!r} must be > 0")
-    if not (np.allclose(K[2], [0.0, 0.0, 1.0], rtol=0, atol=1e-9) and abs(K[1, 0]) <= 1e-9):
-        raise c.error(
-            "camera.K", f"not a camera matrix: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}"
-        )
-    if cam.get("dist") is None:
-        dist = np.zeros(5)
-    else:
-        dist = c.array(cam["dist"], "camera.dist", "a list of numbers")
-        if dist.ndim != 1 or dist.shape[0] not in DIST_COUNTS:
-            raise c.error(
-                "camera.dist", f"expected 4, 5, 8, 12 or 14 distortion coefficients, got {_shape_str(dist)}"
-            )
-    T_base_camera = c.rigid(c.require(cam, "T_base_camera", "camera.T_base_camera"), "camera.T_base_camera")
-    camera = CameraSpec(image_size=image_size, K=K, dist=dist, T_base_camera=T_base_camera)
-
-    # target
-    tgt = c.obj(c.require(m, "target", "target"), "target")
-    shape = c.require(tgt, "shape", "target.shape")
-    if shape not in ("sphere", "disc"):
-        raise c.error("target.shape", f"unknown shape {shape!r}; expected 'sphere' or 'disc'")
-    radius = c.number(c.require(tgt, "radius", "target.radius"), "target.radius", positive=True)
-    area_law = None
-    if tgt.get("area_law") is not None:
-        al = c.obj(tgt["area_law"], "target.area_law")
-        A0 = c.number(c.require(al, "A0", "target.area_law.A0"), "target.area_law.A0", positive=True)
-        z0 = c.number(c.require(al, "z0", "target.area_law.z0"), "target.area_law.z0", positive=True)
-        area_law = AreaLaw(A0=A0, z0=z0)
-    target = TargetSpec(shape=shape, radius=radius, area_law=area_law)
-
-    # robot
-    rob = c.obj(c.require(m, "robot", "robot"), "robot")
-    rname = rob.get("name")
-    if rname is not None:
-        rname = c.string(rname, "robot.name")
-    if rob.get("dh") is None and rob.get("urdf") is None:
-        raise c.error("robot.dh", "required field is missing: the robot needs 'dh' rows or a 'urdf' file")
-    dh = None
-    if rob.get("dh") is not None:
-        rows = rob["dh"]
-        if not isinstance(rows, list) or not rows:
-            raise c.error("robot.dh", f"expected a non-empty list of DH rows, got {_typename(rows) if not isinstance(rows, list) else 'an empty list'}")
-        dh = []
-        for j, row in enumerate(rows):
-            p = f"robot.dh[{j}]"
-            c.obj(row, p)
-            out = {k: c.number(c.require(row, k, f"{p}.{k}"), f"{p}.{k}") for k in ("a", "alpha", "d")}
-            out["offset"] = 0.0 if row.get("offset") is None else c.number(row["offset"], f"{p}.offset")
-            out.update({k: v for k, v in row.items() if k not in out})
-            dh.append(out)
-    urdf = tip = None
-    if rob.get("urdf") is not None:
-        urdf_norm = c.relpath(rob["urdf"], "robot.urdf")
-        urdf = rob["urdf"]
-        if not source.contained(urdf_norm):
-            raise c.error("robot.urdf", f"path {urdf!r} resolves outside the dataset folder (a symlink?)")
-        tip = c.string(c.require(rob, "tip", "robot.tip"), "robot.tip")
-        if not tip:
-            raise c.error("robot.tip", "empty link name")
-        try:
-            text = source.urdf_text(urdf_norm)
-        except _ImageProblem as e:
-            raise c.error("robot.urdf", f"URDF file {urdf!r}: {e}") from None
-        _check_urdf(c, urdf, text, tip)
-    elif rob.get("tip") is not None:
-        c.string(rob["tip"], "robot.tip")
-        tip = rob["tip"]
-    T_base_link0 = np.eye(4) if rob.get("T_base_link0") is None else c.rigid(rob["T_base_link0"], "robot.T_base_link0")
-    T_flange_tool = (
-        np.eye(4) if rob.get("T_flange_tool") is None else c.rigid(rob["T_flange_tool"], "robot.T_flange_tool")
-    )
-    robot = RobotSpec(
-        name=rname, dh=dh, urdf=urdf, tip=tip, T_base_link0=T_base_link0, T_flange_tool=T_flange_tool, raw=rob
-    )
+    camera = _camera(c, c.obj(c.require(m, "camera", "camera"), "camera"))
+    target = _target(c, c.obj(c.require(m, "target", "target"), "target"), camera)
+    robot, joint_bounds, joints_from, bounds_from = _robot(c, c.obj(c.require(m, "robot", "robot"), "robot"), source)
 
     # grid
     grid = None
@@ -936,30 +984,22 @@ def _build_dataset(
         grid = c.array(m["grid"], "grid", "an (M, 3) list of points")
         if grid.ndim != 2 or grid.shape[1] != 3 or grid.shape[0] == 0:
             raise c.error("grid", f"expected an (M, 3) list of points, got {_shape_str(grid)}")
+        far = np.flatnonzero(~(np.linalg.norm(grid, axis=1) <= limits.WORKSPACE_MM))
+        if far.size:
+            c.bounded(f"point {int(far[0])}: " + limits.translation_problem(grid[far[0]]), "grid")
 
-    # noise
-    noise: dict = {"pixel_std": None, "joint_std": None}
-    if m.get("noise") is not None:
-        nz = c.obj(m["noise"], "noise")
-        noise.update({k: v for k, v in nz.items() if k not in noise})
-        if nz.get("pixel_std") is not None:
-            noise["pixel_std"] = c.number(nz["pixel_std"], "noise.pixel_std", nonneg=True)
-        js = nz.get("joint_std")
-        if js is not None:
-            if isinstance(js, list):
-                arr = c.array(js, "noise.joint_std", "a number or a list of numbers, one a joint")
-                if arr.ndim != 1 or (arr < 0).any():
-                    raise c.error("noise.joint_std", "expected a list of numbers >= 0, one a joint")
-                noise["joint_std"] = _frozen_array(arr)
-            else:
-                noise["joint_std"] = c.number(js, "noise.joint_std", nonneg=True)
+    noise = _noise(c, m.get("noise"))
 
     # frames
     frames_raw = c.require(m, "frames", "frames")
     if not isinstance(frames_raw, list):
         raise c.error("frames", f"expected a list of frames, got {_typename(frames_raw)}")
-    n_joints = len(dh) if dh is not None else None
-    joints_from = "one per robot.dh row" if dh is not None else None
+    cap = _FRAME_CAP.get() if max_frames is None else max_frames
+    if len(frames_raw) > cap:
+        raise c.error("frames", f"{len(frames_raw)} frames exceed the cap of {cap} (a guard against runaway "
+                                "input; raise it with --max-frames N)")
+    # a URDF's joint count is checked when its robot is built (pipeline.robot.urdf names the chain)
+    n_joints = len(robot.dh) if robot.dh is not None else None
     seen: dict[tuple[str, int], int] = {}
     frames: list[Frame] = []
     rejected: list[tuple[int, str]] = []
@@ -973,10 +1013,13 @@ def _build_dataset(
         fc = c.for_frame(i, _frame_context(raw_session, raw_point))
         if not isinstance(fr, dict):
             raise fc.error(fp, f"expected an object, got {_typename(fr)}")
+        fc.keys(fr, "frames[]", fp)
         session = fc.require(fr, "session", f"{fp}.session")
         if session not in SESSIONS:
             raise fc.error(f"{fp}.session", f"unknown session {session!r}; expected 'planned' or 'actual'")
         point = fc.integer(fc.require(fr, "point", f"{fp}.point"), f"{fp}.point", minimum=0)
+        if point > limits.MAX_POINT_INDEX:
+            raise fc.error(f"{fp}.point", f"point {point} is beyond the largest index {limits.MAX_POINT_INDEX}")
         if grid is not None and point >= grid.shape[0]:
             raise fc.error(f"{fp}.point", f"point {point} is beyond the grid ({grid.shape[0]} points: 0..{grid.shape[0] - 1})")
         if (session, point) in seen:
@@ -1014,13 +1057,13 @@ def _build_dataset(
                 raise fc.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""), BadFrameError)
             if image_norm is not None and source.check_images:
                 try:
-                    w, h = source.image_size(image_norm)
+                    w, h = source.image_size(image_norm, camera.image_size)
                 except _ImageProblem as e:
                     raise fc.error(f"{fp}.image", str(e), BadFrameError, file=image_norm) from None
                 if (w, h) != camera.image_size:
                     raise fc.error(
                         f"{fp}.image",
-                        f"image is {w}x{h}, expected {image_size[0]}x{image_size[1]} (camera.image_size)",
+                        f"image is {w}x{h}, expected {camera.image_size[0]}x{camera.image_size[1]} (camera.image_size)",
                         BadFrameError,
                         file=image_norm,
                     )
@@ -1034,6 +1077,13 @@ def _build_dataset(
             joints = None if joints_raw is None else np.array(joints_raw, dtype=float)
         except OverflowError:
             raise fc.error(f"{fp}.joints", "number too large") from None
+        if joints is not None:
+            bounds = joint_bounds
+            if bounds is None or len(bounds) != len(joints):
+                bounds = limits.joint_bounds(["revolute"] * len(joints), None)
+            out = limits.joint_problem(joints, bounds, bounds_from or "no limits stated: |q| <= 2 pi rad")
+            if out is not None:
+                raise fc.error(f"{fp}.joints", out[1])
         frames.append(Frame(index=i, session=session, point=point, image=image, joints=joints))
 
     js = noise["joint_std"]
@@ -1067,7 +1117,166 @@ def _build_dataset(
     return ds, notes
 
 
-def _check_urdf(c: _Checker, urdf: str, text: bytes, tip: str) -> None:
+def _camera(c: _Checker, cam: dict) -> CameraSpec:
+    c.keys(cam, "camera", "camera")
+    size_raw = c.require(cam, "image_size", "camera.image_size")
+    if not (isinstance(size_raw, list) and len(size_raw) == 2):
+        raise c.error("camera.image_size", f"expected [width, height], got {size_raw!r}")
+    image_size = tuple(c.integer(v, "camera.image_size", minimum=1) for v in size_raw)
+    c.bounded(limits.image_size_problem(*image_size), "camera.image_size")
+    K = c.matrix(c.require(cam, "K", "camera.K"), "camera.K", (3, 3))
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise c.error("camera.K", f"not a camera matrix: fx = {float(K[0, 0])!r} and fy = {float(K[1, 1])!r} must be > 0")
+    if not (np.allclose(K[2], [0.0, 0.0, 1.0], rtol=0, atol=1e-9) and abs(K[1, 0]) <= 1e-9):
+        raise c.error(
+            "camera.K", f"not a camera matrix: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}"
+        )
+    c.bounded(limits.intrinsics_problem(K, image_size), "camera.K")
+    if cam.get("dist") is None:
+        dist = np.zeros(5)
+    else:
+        dist = c.array(cam["dist"], "camera.dist", "a list of numbers")
+        if dist.ndim != 1 or dist.shape[0] not in DIST_COUNTS:
+            raise c.error(
+                "camera.dist", f"expected 4, 5, 8, 12 or 14 distortion coefficients, got {_shape_str(dist)}"
+            )
+        c.bounded(limits.distortion_problem(K, dist, image_size), "camera.dist")
+    T_base_camera = c.rigid(c.require(cam, "T_base_camera", "camera.T_base_camera"), "camera.T_base_camera")
+    c.bounded(limits.translation_problem(T_base_camera[:3, 3]), "camera.T_base_camera")
+    return CameraSpec(image_size=image_size, K=K, dist=dist, T_base_camera=T_base_camera)
+
+
+def _target(c: _Checker, tgt: dict, camera: CameraSpec) -> TargetSpec:
+    c.keys(tgt, "target", "target")
+    shape = c.require(tgt, "shape", "target.shape")
+    if shape not in ("sphere", "disc"):
+        raise c.error("target.shape", f"unknown shape {shape!r}; expected 'sphere' or 'disc'")
+    radius = c.number(c.require(tgt, "radius", "target.radius"), "target.radius", positive=True)
+    c.bounded(limits.length_problem(radius, limits.TARGET_RADIUS_MAX_MM), "target.radius")
+    area_law = None
+    if tgt.get("area_law") is not None:
+        al = c.obj(tgt["area_law"], "target.area_law")
+        c.keys(al, "target.area_law", "target.area_law")
+        A0 = c.number(c.require(al, "A0", "target.area_law.A0"), "target.area_law.A0", positive=True)
+        z0 = c.number(c.require(al, "z0", "target.area_law.z0"), "target.area_law.z0", positive=True)
+        c.bounded(limits.length_problem(z0), "target.area_law.z0")
+        if shape == "sphere" and not z0 > radius:
+            raise c.error("target.area_law.z0", f"z0 = {z0:g} mm must exceed the sphere's radius {radius:g} mm")
+        c.bounded(limits.area_law_problem(camera.K, shape, radius, A0, z0), "target.area_law.A0")
+        area_law = AreaLaw(A0=A0, z0=z0)
+    return TargetSpec(shape=shape, radius=radius, area_law=area_law)
+
+
+def _robot(c: _Checker, rob: dict, source) -> tuple[RobotSpec, np.ndarray | None, str | None, str | None]:
+    """The robot, the accepted range of each joint's reading (None: joint count not known
+    from the robot), where the joint count and where that range come from."""
+    c.keys(rob, "robot", "robot")
+    rname = rob.get("name")
+    if rname is not None:
+        rname = c.string(rname, "robot.name")
+    if rob.get("dh") is None and rob.get("urdf") is None:
+        raise c.error("robot.dh", "required field is missing: the robot needs 'dh' rows or a 'urdf' file")
+    dh = None
+    bounds = None
+    count_from = bounds_from = None
+    if rob.get("dh") is not None:
+        rows = rob["dh"]
+        if not isinstance(rows, list) or not rows:
+            raise c.error("robot.dh", f"expected a non-empty list of DH rows, got {_typename(rows) if not isinstance(rows, list) else 'an empty list'}")
+        dh = []
+        for j, row in enumerate(rows):
+            p = f"robot.dh[{j}]"
+            c.obj(row, p)
+            c.keys(row, "robot.dh[]", p)
+            out = {k: c.number(c.require(row, k, f"{p}.{k}"), f"{p}.{k}") for k in ("a", "alpha", "d")}
+            out["offset"] = 0.0 if row.get("offset") is None else c.number(row["offset"], f"{p}.offset")
+            for k in ("a", "d"):
+                c.bounded(limits.length_problem(out[k]), f"{p}.{k}")
+            for k in ("alpha", "offset"):
+                if abs(out[k]) > limits.JOINT_MAX_RAD:
+                    raise c.error(f"{p}.{k}", f"{out[k]:.6g} rad is beyond +-2 pi (angles are radians: degrees?)")
+            if row.get("name") is not None:
+                out["name"] = c.string(row["name"], f"{p}.name")
+            dh.append(out)
+        bounds = limits.joint_bounds(["revolute"] * len(dh), None)
+        count_from = "one per robot.dh row"
+        bounds_from = "no robot.joint_limits: |q| <= 2 pi rad"
+    urdf = tip = None
+    if rob.get("urdf") is not None:
+        urdf_norm = c.relpath(rob["urdf"], "robot.urdf")
+        urdf = rob["urdf"]
+        if not source.contained(urdf_norm):
+            raise c.error("robot.urdf", f"path {urdf!r} resolves outside the dataset folder (a symlink?)")
+        tip = c.string(c.require(rob, "tip", "robot.tip"), "robot.tip")
+        if not tip:
+            raise c.error("robot.tip", "empty link name")
+        try:
+            text = source.urdf_text(urdf_norm)
+        except _ImageProblem as e:
+            raise c.error("robot.urdf", f"URDF file {urdf!r}: {e}") from None
+        chain = _check_urdf(c, urdf, text, tip)
+        if dh is None and chain is not None:
+            types = [t for t, _ in chain]
+            bounds = limits.joint_bounds(types, np.array([lim for _, lim in chain]).reshape(-1, 2))
+            count_from = f"one per actuated joint of {urdf!r} from its root link to {tip!r}"
+            bounds_from = f"the limits of {urdf!r}; 2 pi rad where it states none"
+    elif rob.get("tip") is not None:
+        c.string(rob["tip"], "robot.tip")
+        tip = rob["tip"]
+    if rob.get("joint_limits") is not None:
+        lim = c.array(rob["joint_limits"], "robot.joint_limits", "an (n, 2) list of [lower, upper], rad")
+        if lim.ndim != 2 or lim.shape[1] != 2 or not np.all(lim[:, 0] < lim[:, 1]):
+            raise c.error("robot.joint_limits", "expected an (n, 2) list of [lower, upper] with lower < upper, rad")
+        if dh is None:
+            raise c.error("robot.joint_limits", "applies to robot.dh only (a URDF states its own limits)")
+        if lim.shape[0] != len(dh):
+            raise c.error("robot.joint_limits", f"expected {len(dh)} rows (one per robot.dh row), got {lim.shape[0]}")
+        if np.abs(lim).max() > limits.JOINT_MAX_RAD * 4:
+            raise c.error("robot.joint_limits", "limits beyond +-8 pi rad (radians expected: degrees?)")
+        bounds = limits.joint_bounds(["revolute"] * len(dh), lim)
+        bounds_from = "robot.joint_limits"
+    T_base_link0 = np.eye(4) if rob.get("T_base_link0") is None else c.rigid(rob["T_base_link0"], "robot.T_base_link0")
+    T_flange_tool = (
+        np.eye(4) if rob.get("T_flange_tool") is None else c.rigid(rob["T_flange_tool"], "robot.T_flange_tool")
+    )
+    c.bounded(limits.translation_problem(T_base_link0[:3, 3]), "robot.T_base_link0")
+    c.bounded(limits.translation_problem(T_flange_tool[:3, 3]), "robot.T_flange_tool")
+    spec = RobotSpec(
+        name=rname, dh=dh, urdf=urdf, tip=tip, T_base_link0=T_base_link0, T_flange_tool=T_flange_tool, raw=rob
+    )
+    return spec, bounds, count_from, bounds_from
+
+
+def _noise(c: _Checker, nz: Any) -> dict:
+    noise: dict = {"pixel_std": None, "joint_std": None}
+    if nz is None:
+        return noise
+    nz = c.obj(nz, "noise")
+    c.keys(nz, "noise", "noise")
+    if nz.get("pixel_std") is not None:
+        noise["pixel_std"] = c.number(nz["pixel_std"], "noise.pixel_std", nonneg=True)
+        if noise["pixel_std"] > limits.PIXEL_STD_MAX_PX:
+            raise c.error("noise.pixel_std", f"{noise['pixel_std']:g} px is beyond {limits.PIXEL_STD_MAX_PX:g} px "
+                                             "(the one-sigma of a target centroid)")
+    js = nz.get("joint_std")
+    if js is not None:
+        if isinstance(js, list):
+            arr = c.array(js, "noise.joint_std", "a number or a list of numbers, one a joint")
+            if arr.ndim != 1 or (arr < 0).any():
+                raise c.error("noise.joint_std", "expected a list of numbers >= 0, one a joint")
+            noise["joint_std"] = _frozen_array(arr)
+        else:
+            noise["joint_std"] = c.number(js, "noise.joint_std", nonneg=True)
+        if np.max(noise["joint_std"]) > limits.JOINT_STD_MAX_RAD:
+            raise c.error("noise.joint_std", f"{float(np.max(noise['joint_std'])):g} is beyond "
+                                             f"{limits.JOINT_STD_MAX_RAD:g} rad (an encoder's one-sigma; radians: degrees?)")
+    return noise
+
+
+def _check_urdf(c: _Checker, urdf: str, text: bytes, tip: str) -> list[tuple[str, list[float]]] | None:
+    """Check the URDF's XML and tip; return the actuated joints from its root to ``tip``
+    as ``(type, [lower, upper])`` (mm for prismatic joints), or None when the chain is
+    not a plain one (``pipeline.robot.urdf`` then says why when the robot is built)."""
     try:
         root = ET.fromstring(text)
     except ET.ParseError as e:
@@ -1077,6 +1286,38 @@ def _check_urdf(c: _Checker, urdf: str, text: bytes, tip: str) -> None:
     links = {el.get("name") for el in root.iter("link")}
     if tip not in links:
         raise c.error("robot.tip", f"{tip!r} is not a link of {urdf!r}")
+    parent_of: dict[str, ET.Element] = {}
+    for j in root.findall("joint"):
+        child = j.find("child")
+        if child is None or child.get("link") in parent_of:
+            return None
+        parent_of[child.get("link")] = j
+    chain: list[tuple[str, list[float]]] = []
+    link, seen = tip, {tip}
+    while link in parent_of:
+        j = parent_of[link]
+        kind = j.get("type")
+        if kind in ("revolute", "continuous", "prismatic"):
+            scale = 1000.0 if kind == "prismatic" else 1.0  # URDF lengths are metres (REP 103)
+            lim = j.find("limit")
+            bounds = [-np.inf, np.inf]
+            for k, attr in enumerate(("lower", "upper")):
+                try:
+                    v = float(lim.get(attr)) * scale if lim is not None and lim.get(attr) is not None else None
+                except ValueError:
+                    v = None
+                if v is not None and np.isfinite(v):
+                    bounds[k] = v
+            chain.append((kind, bounds))
+        elif kind != "fixed":
+            return None
+        parent = j.find("parent")
+        link = parent.get("link") if parent is not None else None
+        if link is None or link in seen:
+            return None
+        seen.add(link)
+    chain.reverse()
+    return chain or None
 
 
 def _parse_json(data: bytes, file: str) -> Any:
@@ -1119,7 +1360,8 @@ def _locate(path: str | os.PathLike) -> tuple[Path, Path]:
 
 
 def load_dataset(
-    path: str | os.PathLike, *, check_images: bool = True, on_bad_frame: str = "raise"
+    path: str | os.PathLike, *, check_images: bool = True, on_bad_frame: str = "raise",
+    max_frames: int | None = None,
 ) -> Dataset:
     """Load and validate a dataset folder.
 
@@ -1138,6 +1380,10 @@ def load_dataset(
         :class:`BadFrameError` (default), or leave the frame out, record
         ``(index, reason)`` in :attr:`Dataset.rejected_frames` and a line in
         :attr:`Dataset.warnings`, and go on.
+    max_frames : int, optional
+        Refuse a manifest of more frames (default
+        :data:`pipeline.io.limits.MAX_FRAMES`, or what an enclosing
+        :func:`frame_cap` says).
 
     Returns
     -------
@@ -1146,8 +1392,9 @@ def load_dataset(
     Raises
     ------
     DatasetError
-        When the folder or manifest is missing or breaks the format; the
-        message names the file, the frame and the field.
+        When the folder or manifest is missing or breaks the format, or a
+        value is beyond the plausibility bounds of :mod:`pipeline.io.limits`;
+        the message names the file, the frame and the field.
 
     Warns
     -----
@@ -1161,11 +1408,15 @@ def load_dataset(
     """
     root, mpath = _locate(path)
     try:
+        n_bytes = mpath.stat().st_size
+        if n_bytes > limits.MAX_MANIFEST_BYTES:
+            raise DatasetError(MANIFEST_NAME, f"{n_bytes} bytes is beyond the largest manifest read "
+                                              f"({limits.MAX_MANIFEST_BYTES} bytes)")
         data = mpath.read_bytes()
     except OSError as e:
         raise DatasetError(MANIFEST_NAME, f"cannot be read ({e.strerror or e})") from None
     manifest = _parse_json(data, MANIFEST_NAME)
-    ds, notes = _build_dataset(manifest, root, _DiskSource(root, check_images), on_bad_frame)
+    ds, notes = _build_dataset(manifest, root, _DiskSource(root, check_images), on_bad_frame, max_frames=max_frames)
     for note in notes:
         warnings.warn(note, DatasetWarning, stacklevel=2)
     return ds
@@ -1229,22 +1480,17 @@ def read_image(dataset: Dataset, frame: Frame) -> np.ndarray:
     def err(reason: str) -> DatasetError:
         return BadFrameError(rel, reason, frame=frame.index, field=fp, context=ctx)
 
-    path = dataset.image_path(frame)
-    if not path.exists():
-        raise err("no such file")
-    if not path.is_file():
-        raise err("not a regular file")
+    w, h = dataset.camera.image_size
     try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise err(f"cannot be read ({e.strerror or e})") from None
-    try:
-        img = _decode(data)
+        data = _read_capped(dataset.image_path(frame), (w, h))
+        kind, iw, ih = _image_header(data)  # the header first: nothing is decoded at a wrong size
+        if (iw, ih) != (w, h):
+            raise _ImageProblem(f"image is {iw}x{ih}, expected {w}x{h} (camera.image_size); not decoded")
+        img = _decode(data, kind)
     except _ImageProblem as e:
         raise err(str(e)) from None
     if img.dtype not in (np.uint8, np.uint16):
         raise err(f"expected an 8- or 16-bit image, got {img.dtype}")
-    w, h = dataset.camera.image_size
     if img.shape[:2] != (h, w):
         raise err(f"image is {img.shape[1]}x{img.shape[0]}, expected {w}x{h} (camera.image_size)")
     return img
@@ -1400,6 +1646,9 @@ def write_dataset(
     *,
     overwrite: bool = False,
     files: Mapping[str, bytes | str] | None = None,
+    sources: Mapping[str, str | os.PathLike] | None = None,
+    link: bool = False,
+    progress=None,
 ) -> Path:
     """Write a dataset folder atomically and deterministically.
 
@@ -1430,6 +1679,17 @@ def write_dataset(
         Linux the swap is a single atomic ``renameat2``; elsewhere two renames.
     files : dict of str to bytes or str, optional
         Other files by relative path, e.g. the URDF named by ``robot.urdf``.
+    sources : dict of str to path-like, optional
+        Files to copy as they are (images already encoded, a URDF) by relative
+        path in the new folder: the path of each source file. Images among
+        them are checked like any other (header, size, integrity). The
+        sources are only read.
+    link : bool
+        Hard-link the ``sources`` instead of copying them (the same file
+        system is needed; a dataset then shares those files with their
+        source, so that editing one edits the other).
+    progress : callable, optional
+        Called with the number of files written so far, after each file.
 
     Returns
     -------
@@ -1474,11 +1734,18 @@ def write_dataset(
         if norm in blobs or norm in others:
             raise DatasetError(norm, "given twice in `images`/`files`", field="files")
         others[norm] = content.encode("utf-8") if isinstance(content, str) else bytes(content)
+    copies: dict[str, Path] = {}
+    for rel, src in (sources or {}).items():
+        rel_s = Path(rel).as_posix() if isinstance(rel, os.PathLike) else rel
+        norm = c.relpath(rel_s, "sources")
+        if norm in blobs or norm in others or norm in copies:
+            raise DatasetError(norm, "given twice in `images`/`files`/`sources`", field="sources")
+        copies[norm] = Path(src)
     for reserved in (MANIFEST_NAME, TRUTH_NAME):
-        if reserved in blobs or reserved in others:
+        if reserved in blobs or reserved in others or reserved in copies:
             raise DatasetError(reserved, "is written by write_dataset itself; not allowed in `images`/`files`")
 
-    ds, notes = _build_dataset(m, path, _MemorySource(sizes, others), "raise")
+    ds, notes = _build_dataset(m, path, _MemorySource(sizes, others, copies), "raise")
     for note in notes:
         warnings.warn(note, DatasetWarning, stacklevel=2)
     out_files = {MANIFEST_NAME: _json_bytes(m)}
@@ -1494,14 +1761,22 @@ def write_dataset(
     tmp = _sibling(path, "tmp")
     os.mkdir(tmp)
     try:
-        for rel in sorted(out_files):
+        for k, rel in enumerate(sorted(out_files)):
             target = tmp / rel
             target.parent.mkdir(parents=True, exist_ok=True)
             with open(target, "wb") as fh:
                 fh.write(out_files[rel])
                 fh.flush()
                 os.fsync(fh.fileno())
-        for d in sorted({str((tmp / rel).parent) for rel in out_files}, key=len, reverse=True):
+            if progress is not None:
+                progress(k + 1)
+        for k, rel in enumerate(sorted(copies)):
+            target = tmp / rel
+            target.parent.mkdir(parents=True, exist_ok=True)
+            _copy_or_link(copies[rel], target, link)
+            if progress is not None:
+                progress(len(out_files) + k + 1)
+        for d in sorted({str((tmp / rel).parent) for rel in (*out_files, *copies)}, key=len, reverse=True):
             _fsync_dir(Path(d))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DatasetWarning)
@@ -1512,6 +1787,21 @@ def write_dataset(
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def _copy_or_link(src: Path, target: Path, link: bool) -> None:
+    """Copy (contents only, then fsync) or hard-link one source file; the source is only read."""
+    if link:
+        try:
+            os.link(src, target)
+            return
+        except OSError as e:
+            raise DatasetError(str(src), f"cannot be hard-linked into {target.parent} ({e.strerror or e}); "
+                                         "links need the same file system: copy instead") from None
+    with open(src, "rb") as fin, open(target, "wb") as fout:
+        shutil.copyfileobj(fin, fout, 1 << 20)
+        fout.flush()
+        os.fsync(fout.fileno())
 
 
 def _rename_into_place(tmp: Path, path: Path, overwrite: bool) -> None:
