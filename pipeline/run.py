@@ -13,6 +13,7 @@ stage  function                                         record
 3b     :func:`pipeline.robot.encoders.measure_encoder_points`  ``EncoderPoints``
 4      :func:`pipeline.estimation.pairs.pair_points`     ``PointPairs``
 5      :func:`pipeline.estimation.stages.estimate_sensor`  ``SensorEstimate``
+5b     :func:`pipeline.estimation.consistency.check_consistency`  ``Consistency``
 6      :func:`pipeline.estimation.stages.fuse_sensors`   ``Fusion``
 =====  ===============================================  ======================
 
@@ -32,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import defaults
+from pipeline.estimation.consistency import Consistency, check_consistency
 from pipeline.estimation.estimators import DegenerateGeometryError
 from pipeline.estimation.pairs import PointPairs, pair_points
 from pipeline.estimation.stages import Fusion, SensorEstimate, estimate_sensor, fuse_sensors
@@ -127,6 +129,8 @@ class RunResult:
     pairs: dict = field(default_factory=dict)
     estimates: dict = field(default_factory=dict)
     fusion: Fusion | None = None
+    consistency: Consistency | None = None
+    requested: tuple = SENSORS
     errors: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
     timing_s: dict = field(default_factory=dict)
@@ -134,7 +138,7 @@ class RunResult:
     @property
     def sensors(self) -> dict:
         """``result.json``'s ``sensors``: every estimate as JSON, by sensor."""
-        out = {s: sensor_json(e) for s, e in self.estimates.items()}
+        out = {s: sensor_json(e) for s, e in self.estimates.items() if s in self.requested}
         if self.fusion is not None:
             out["fused"] = fusion_json(self.fusion)
         return out
@@ -148,11 +152,16 @@ class RunResult:
         """The filter's estimate after every update."""
         return [] if self.fusion is None else [st.to_json() for st in self.fusion.result.steps]
 
+    @property
+    def trusted(self) -> bool:
+        """False when the camera and the encoders disagree (then the fused estimate is a fallback)."""
+        return self.consistency is None or self.consistency.consistent
+
     def best(self) -> dict:
         """The fused estimate, else the first sensor that ran."""
         sensors = self.sensors
         for key in ("fused", "encoders", "camera"):
-            if key in sensors:
+            if key in sensors and key in self.requested:
                 return sensors[key]
         raise RunError("no estimate")
 
@@ -219,22 +228,30 @@ def _check_options(sensors, depth) -> None:
 
 
 def _estimates(run: RunResult, sensors, reference: bool) -> None:
-    """Stages 4-6: pairs, one estimate a sensor, the fused estimate (errors kept by sensor)."""
+    """Stages 4-6: pairs, one estimate a sensor, their consistency, the fused estimate (errors kept by sensor).
+
+    Fusing needs both single-sensor fits (their outlier decisions, and the
+    consistency test); they are computed then even when not asked for.
+    """
     for pts in (run.camera, run.encoders):
         if pts is not None:
             run.pairs[pts.sensor] = pair_points(run.ds, pts)
     for sensor in ("camera", "encoders"):
-        if sensor in sensors:
+        if sensor in sensors or ("fused" in sensors and sensor in run.pairs):
             try:
-                run.estimates[sensor] = estimate_sensor(run.pairs[sensor], reference=reference)
+                run.estimates[sensor] = estimate_sensor(run.pairs[sensor], reference=reference and sensor in sensors)
             except (DegenerateGeometryError, ValueError) as exc:
                 run.errors[sensor] = f"{sensor}: {exc}"
+    if "camera" in run.estimates and "encoders" in run.estimates:
+        run.consistency = check_consistency(run.estimates["camera"], run.estimates["encoders"], run.camera,
+                                            run.encoders)
     if "fused" in sensors:
         try:
-            run.fusion = fuse_sensors(run.pairs)
+            run.fusion = fuse_sensors(run.pairs, run.estimates, run.consistency)
             run.warnings.extend(run.fusion.warnings)
         except ValueError as exc:
             run.errors["fused"] = f"fused: {exc}"
+    run.errors = {s: e for s, e in run.errors.items() if s in sensors}
 
 
 def run_pipeline(
@@ -282,7 +299,8 @@ def run_pipeline(
     noise = noise_from_dataset(ds)
     model = CameraModel.from_dataset(ds)
     run = RunResult(dataset=str(Path(path).resolve()), name=ds.name or Path(path).name, ds=ds, depth_model=depth,
-                    noise=noise, area_law=_area_law_info(ds, model), warnings=list(ds.warnings))
+                    noise=noise, area_law=_area_law_info(ds, model), warnings=list(ds.warnings),
+                    requested=tuple(sensors))
     want_camera = "camera" in sensors or "fused" in sensors
     want_encoders = "encoders" in sensors or "fused" in sensors or self_calibrate
     clock.lap("load")
@@ -303,7 +321,7 @@ def run_pipeline(
     _estimates(run, sensors, reference)
     clock.lap("estimation")
     run.timing_s = clock.total()
-    if not run.estimates and run.fusion is None:
+    if not any(s in run.requested for s in run.estimates) and run.fusion is None:
         n_rej = len(run.frames_rejected)
         raise RunError("; ".join(run.errors.values()) + (f"; {n_rej} frame(s) rejected" if n_rej else ""))
     run.warnings.extend(run.errors.values())

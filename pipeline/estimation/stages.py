@@ -15,18 +15,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cameras.transforms import invert_T, log_se3
+from cameras.transforms import invert_T, log_se3, skew
+from pipeline.estimation.consistency import CONSISTENCY_LEVEL, Consistency
 from pipeline.estimation.estimators import EstimateResult, estimate_paper_gauss_newton, estimate_weighted
-from pipeline.estimation.fusion import FusionResult, Measurement, kalman_fuse
+from pipeline.estimation.fusion import FusionResult, KalmanFusion, Measurement
 from pipeline.estimation.pairs import PointPairs, check_observable, combine_pairs
 
-__all__ = ["SensorEstimate", "Fusion", "estimate_sensor", "fuse_sensors", "BATCH_DISAGREEMENT_SIGMA", "SENSOR_ORDER"]
+__all__ = ["SensorEstimate", "Fusion", "estimate_sensor", "fuse_sensors", "BATCH_DISAGREEMENT_SIGMA", "SENSOR_ORDER",
+           "FALLBACK_RULE"]
 
 #: Filter-vs-batch difference (sigma) above which a run warns.
 BATCH_DISAGREEMENT_SIGMA = 3.0
 
 #: Order in which one frame's measurements enter the filter.
 SENSOR_ORDER = ("camera", "encoders")
+
+#: When the sensors disagree, which one the fused estimate falls back to.
+FALLBACK_RULE = ("the sensor whose own residuals are consistent with its stated noise; when both or neither "
+                 "are, the more precise one (smaller translation covariance)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,14 +59,18 @@ class SensorEstimate:
 
 @dataclass(frozen=True, eq=False)
 class Fusion:
-    """The fused estimate.
+    """The fused estimate, and how it was decided.
 
     Attributes
     ----------
     result : FusionResult
-        The filter's final estimate, covariance and online steps.
+        The Kalman filter over both sensors' measurements in arrival order (the
+        online estimate after every update), with the measurements that the
+        single-sensor robust fits flagged as outliers left out.
     measurements : tuple of Measurement
         In arrival order.
+    excluded : tuple of (Measurement, str)
+        The measurements left out, with why.
     combined : PointPairs
         Both sensors' pairs combined point by point (its geometry was checked).
     batch : EstimateResult
@@ -68,21 +78,29 @@ class Fusion:
         filter kept: the filter's own objective, solved in one batch.
     batch_difference_sigma : (6,) float
         ``|log(T_filter T_batch^-1)|`` over the filter's one-sigma, per axis.
+    consistency : Consistency or None
+        Camera against encoders (None when one sensor has no estimate).
+    decision : str
+        ``"kalman"`` (the filter's estimate), or ``"fallback"`` when the
+        sensors disagree: then the estimate is ``fallback_sensor``'s, its
+        covariance inflated by the disagreement (``docs/conventions.md``).
+    fallback_sensor : str or None
+    T_planned_actual : (4, 4) float
+    covariance : (6, 6) float
+        Of ``xi`` at ``T_planned_actual``.
     """
 
     result: FusionResult
     measurements: tuple
+    excluded: tuple
     combined: PointPairs
     batch: EstimateResult
     batch_difference_sigma: np.ndarray
-
-    @property
-    def T_planned_actual(self) -> np.ndarray:
-        return self.result.T_planned_actual
-
-    @property
-    def covariance(self) -> np.ndarray:
-        return self.result.covariance
+    consistency: Consistency | None
+    decision: str
+    fallback_sensor: str | None
+    T_planned_actual: np.ndarray
+    covariance: np.ndarray
 
     @property
     def gated(self) -> list[Measurement]:
@@ -90,14 +108,21 @@ class Fusion:
         return [st.measurement for st in self.result.steps if st.gated]
 
     @property
+    def trusted(self) -> bool:
+        """The sensors agree (or only one was there to fuse)."""
+        return self.decision == "kalman"
+
+    @property
     def warnings(self) -> list[str]:
         """What a user should know about the fusion, one line each."""
-        out = [f"fused: the {m.sensor} measurement of point {m.point} is an outlier against the "
-               "others (innovation beyond the filter's gate) and was left out" for m in self.gated]
+        out = [f"fused: the {m.sensor} measurement of point {m.point} was left out: {why}" for m, why in self.excluded]
         worst = float(np.max(self.batch_difference_sigma))
         if worst > BATCH_DISAGREEMENT_SIGMA:
             out.append(f"fused: the filter's estimate is {worst:.1f} sigma from "
                        "the batch estimate on the same data; inspect the online steps")
+        if self.decision == "fallback":
+            out.append(f"fused: {self.consistency.summary()}; the fused estimate is the {self.fallback_sensor}' "
+                       f"alone ({FALLBACK_RULE}), its covariance inflated by the disagreement")
         return out
 
 
@@ -142,13 +167,54 @@ def _measurements(pairs: dict[str, PointPairs]) -> list[Measurement]:
     return [m for _, m in rows]
 
 
-def fuse_sensors(pairs: dict[str, PointPairs]) -> Fusion:
-    """The Kalman filter over both sensors' pairs, in arrival order.
+def _left_out(estimates: dict) -> dict[tuple[str, int], str]:
+    """``{(sensor, point): why}`` of the pairs a single-sensor robust fit flagged as outliers."""
+    out = {}
+    for sensor, est in estimates.items():
+        res = est.result
+        for k, pt in enumerate(est.pairs.points):
+            if not res.inliers[k]:
+                d = "" if res.mahalanobis is None else f" (Mahalanobis {res.mahalanobis[k]:.1f})"
+                out[(sensor, int(pt))] = f"an outlier in the {sensor}-only robust fit{d}"
+    return out
+
+
+def _fallback(estimates: dict, consistency: Consistency) -> tuple[str, np.ndarray, np.ndarray]:
+    """The sensor to trust when the two disagree, its estimate and its inflated covariance."""
+    ok = {s: consistency.residual_p[s] >= 1.0 - CONSISTENCY_LEVEL for s in SENSOR_ORDER}
+
+    def precision(s):  # trace of the translation covariance of the estimate itself
+        res = estimates[s].result
+        G = np.hstack([np.eye(3), -skew(res.T_planned_actual[:3, 3])])
+        return float(np.trace(G @ res.covariance @ G.T))
+
+    if ok["camera"] != ok["encoders"]:
+        chosen = "camera" if ok["camera"] else "encoders"
+    else:
+        chosen = min(SENSOR_ORDER, key=precision)
+    other = "encoders" if chosen == "camera" else "camera"
+    T = estimates[chosen].result.T_planned_actual
+    d = log_se3(estimates[other].result.T_planned_actual @ invert_T(T))  # the other estimate as a perturbation of T
+    return chosen, T, estimates[chosen].result.covariance + np.outer(d, d)
+
+
+def fuse_sensors(pairs: dict[str, PointPairs], estimates: dict | None = None,
+                 consistency: Consistency | None = None) -> Fusion:
+    """The fused estimate of both sensors.
 
     Parameters
     ----------
     pairs : dict of str to PointPairs
         ``{"camera": ..., "encoders": ...}`` (either may be empty).
+    estimates : dict of str to SensorEstimate, optional
+        The single-sensor robust fits: the pairs they flag as outliers are
+        left out of the filter (the filter has no gate of its own, so the
+        result does not depend on the order of the frames).
+    consistency : Consistency, optional
+        :func:`pipeline.estimation.consistency.check_consistency` of the two
+        estimates. When the sensors disagree, the fused estimate falls back
+        to one sensor (:data:`FALLBACK_RULE`) with its covariance inflated by
+        the disagreement, and says so.
 
     Returns
     -------
@@ -161,17 +227,33 @@ def fuse_sensors(pairs: dict[str, PointPairs]) -> Fusion:
     ValueError
         The filter cannot reach an observable state.
     """
+    estimates = estimates or {}
     combined = combine_pairs(*pairs.values())
     if len(combined) < 3:
         raise ValueError(f"only {len(combined)} grid point(s) with a usable pair of planned/actual frames; "
                          "need at least 3")
     check_observable(combined)
     ms = _measurements(pairs)
-    fres = kalman_fuse(ms)
+    left_out = _left_out(estimates)
+    kf = KalmanFusion(gate=np.inf)
+    excluded = []
+    for m in ms:
+        why = left_out.get((m.sensor, m.point))
+        if why is None:
+            kf.update(m)
+        else:
+            kf.refuse(m)
+            excluded.append((m, why))
+    fres = kf.result()
     kept = [st.measurement for st in fres.steps if not st.gated]
     # the same objective as the filter: plain weighted least squares, no robust loss
     batch = estimate_weighted(np.array([m.p_planned for m in kept]), np.array([m.p_actual for m in kept]),
                               np.array([m.cov_planned for m in kept]), np.array([m.cov_actual for m in kept]),
                               T0=fres.T_planned_actual, loss="linear", outlier_threshold=None)
     d = log_se3(fres.T_planned_actual @ invert_T(batch.T_planned_actual))
-    return Fusion(fres, tuple(ms), combined, batch, np.abs(d) / np.sqrt(np.diag(fres.covariance)))
+    decision, chosen, T, C = "kalman", None, fres.T_planned_actual, fres.covariance
+    if consistency is not None and not consistency.consistent:
+        decision = "fallback"
+        chosen, T, C = _fallback(estimates, consistency)
+    return Fusion(fres, tuple(ms), tuple(excluded), combined, batch, np.abs(d) / np.sqrt(np.diag(fres.covariance)),
+                  consistency, decision, chosen, T, C)

@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from cameras.transforms import R_to_quat, skew, vec6_from_T
+from pipeline.estimation.consistency import CONSISTENCY_LEVEL, PARAMETERS
 
 __all__ = ["RESULT_FORMAT", "RESULT_VERSION", "COVARIANCE_DOC", "pose_json", "estimate_json", "sensor_json",
-           "fusion_json", "result_to_json", "write_result"]
+           "fusion_json", "consistency_json", "result_to_json", "write_result"]
 
 RESULT_FORMAT = "basecal-result"
 RESULT_VERSION = 1
@@ -85,14 +86,48 @@ def sensor_json(est) -> dict:
 
 
 def fusion_json(fusion) -> dict:
-    """A :class:`~pipeline.estimation.stages.Fusion`: the filter's estimate, what it left out, the batch check."""
+    """A :class:`~pipeline.estimation.stages.Fusion`: the decided estimate, what was left out, the batch check."""
     entry = pose_json(fusion.T_planned_actual, fusion.covariance)
-    entry.update({"source": "fused", "method": "kalman", "n_updates": fusion.result.n_updates,
-                  "gated": [{"sensor": m.sensor, "point": int(m.point), "frame": int(m.frame)} for m in fusion.gated]})
+    entry.update({"source": "fused", "method": fusion.decision, "trusted": fusion.trusted,
+                  "fallback_sensor": fusion.fallback_sensor, "n_updates": fusion.result.n_updates,
+                  "gated": [{"sensor": m.sensor, "point": int(m.point), "frame": int(m.frame), "reason": why}
+                            for m, why in fusion.excluded]})
+    if fusion.decision != "kalman":
+        entry["filter"] = pose_json(fusion.result.T_planned_actual, fusion.result.covariance)
     kept = [st.measurement for st in fusion.result.steps if not st.gated]
     entry["batch"] = estimate_json(fusion.batch, [m.point for m in kept], "batch weighted, both sensors")
     entry["batch_difference_sigma"] = np.asarray(fusion.batch_difference_sigma, float).tolist()
     return entry
+
+
+def consistency_json(c) -> dict | None:
+    """A :class:`~pipeline.estimation.consistency.Consistency` (None when one sensor has no estimate)."""
+    if c is None:
+        return None
+    p = c.points
+    return {
+        "consistent": c.consistent,
+        "level": CONSISTENCY_LEVEL,
+        "mahalanobis": c.sigma,
+        "chi2": c.mahalanobis2,
+        "dof": 6,
+        "p_value": c.p_value,
+        "threshold_chi2": c.threshold,
+        "parameters": list(PARAMETERS),
+        "difference": np.asarray(c.difference).tolist(),
+        "difference_units": ["mm", "mm", "mm", "rad", "rad", "rad"],
+        "covariance": np.asarray(c.covariance).tolist(),
+        "z_scores": np.asarray(c.z_scores).tolist(),
+        "contributions": np.asarray(c.contributions).tolist(),
+        "carried_by": c.carried_by,
+        "residual_p": {k: float(v) for k, v in c.residual_p.items()},
+        "points": {
+            "threshold_chi2": p.threshold, "dof": 3, "n": int(len(p.frames)), "n_beyond": p.n_beyond,
+            "frames": [{"frame": int(f), "difference_mm": np.asarray(p.difference_mm[k]).tolist(),
+                        "chi2": float(p.mahalanobis2[k])} for k, f in enumerate(p.frames)],
+        },
+        "summary": c.summary(),
+    }
 
 
 def result_to_json(run) -> dict:
@@ -116,7 +151,9 @@ def result_to_json(run) -> dict:
         "covariance": best["covariance"],
         "covariance_parameterisation": COVARIANCE_DOC,
         "std": best["std"],
+        "trusted": run.trusted,
         "sensors": sensors,
+        "consistency": consistency_json(run.consistency),
         "frames": {"used": run.frames_used, "rejected": run.frames_rejected},
         "depth_model": run.depth_model,
         "area_law": run.area_law,

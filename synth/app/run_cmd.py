@@ -12,7 +12,11 @@ from pipeline.io.dataset import DatasetError, DatasetWarning
 from pipeline.run import RunError, run_pipeline, write_result
 from synth.app.common import CLIError, dataset_root, refuse_inside
 
-__all__ = ["add_run_parser", "cmd_run", "format_summary"]
+__all__ = ["add_run_parser", "cmd_run", "format_summary", "EXIT_INCONSISTENT"]
+
+#: Exit status of ``basecal run`` when result.json was written but the camera and the
+#: encoders disagree (``result.json``: ``"trusted": false``); 2 is a failure, 0 success.
+EXIT_INCONSISTENT = 3
 
 
 def format_summary(result) -> str:
@@ -36,6 +40,8 @@ def format_summary(result) -> str:
         it = e.get("iterations", e.get("n_updates", ""))
         lines.append(f"{key:<10} {t[0]:9.3f} {t[1]:9.3f} {t[2]:9.3f} {a[0]:9.4f} {a[1]:9.4f} {a[2]:9.4f}  "
                      f"{s[0]:6.3f} {s[1]:6.3f} {s[2]:6.3f}  {it}")
+    if result.consistency is not None:
+        lines.append(("" if result.trusted else "WARNING: ") + result.consistency.summary())
     for w in result.warnings:
         lines.append(f"warning: {w}")
     return "\n".join(lines)
@@ -57,12 +63,17 @@ def cmd_run(args) -> int:
     path = write_result(result, out)
     print(format_summary(result))
     print(f"result written to {path}")
-    return 0
+    return 0 if result.trusted else EXIT_INCONSISTENT
 
 
 def add_run_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``run`` sub-command to an ``argparse`` sub-parsers object."""
-    r = subparsers.add_parser("run", help="estimate T_planned_actual from a dataset folder")
+    r = subparsers.add_parser(
+        "run", help="estimate T_planned_actual from a dataset folder",
+        description="Estimate T_planned_actual from a dataset folder and write result.json. Exit status: 0 done; "
+                    f"{EXIT_INCONSISTENT} done, but the camera and the encoders disagree (result.json has "
+                    '"trusted": false and the fused estimate falls back to one sensor; see basecal diagnose); '
+                    "2 no estimate (the one-line reason on stderr).")
     r.add_argument("dataset", help="dataset folder (dataset.json inside)")
     r.add_argument("--out", help="output folder for result.json (default out/<dataset name>)")
     r.add_argument("--sensors", default="camera,encoders,fused", help="comma-separated: camera, encoders, fused")
