@@ -14,6 +14,19 @@ holds, and the radial distance reached at depth ``z`` is::
 
 which is increasing and convex in ``q``: projection is a 1-D root in ``q``
 (safeguarded Newton, vectorised).
+
+Near the axis (``q -> 0``) the port acts as a pinhole in the water whose focal
+lengths are ``n_water / n_air`` times the air camera's and whose centre lies on
+the optical axis at ``z_virtual = d + t - n_water (d / n_air + t / n_glass)``
+(a few mm behind the air camera's centre for usual ports):
+:func:`paraxial_pinhole` and its inverse :func:`air_camera_from_paraxial`.
+That is the pinhole a user who calibrated in water near the axis would have.
+
+For rendering and for ground truth: :func:`refracted_pixels_to_pinhole` maps
+pixels of a flat-port camera to the pixels of an ideal pinhole at the same
+centre that see the same point at a given depth (a remap table), and
+:func:`sphere_coverage_flat_port` ray-traces a sphere's silhouette through the
+port by brute force (supersampled coverage).
 """
 
 from __future__ import annotations
@@ -33,6 +46,11 @@ __all__ = [
     "unproject_flat_port",
     "project_flat_port",
     "point_at_depth",
+    "paraxial_pinhole",
+    "air_camera_from_paraxial",
+    "refracted_pixels_to_pinhole",
+    "ray_hits_sphere",
+    "sphere_coverage_flat_port",
 ]
 
 N_AIR = 1.0
@@ -257,3 +275,190 @@ def project_flat_port(K: np.ndarray, port: FlatPort, p_camera: np.ndarray) -> np
         radial_dir = np.where(rho[:, None] > 0, p[:, :2] / rho[:, None], 0.0)
     ray = np.column_stack([radial_dir * tan_air[:, None], np.ones(len(p))])
     return _out(project(K, ray), single)
+
+
+# --------------------------------------------------------------------------- paraxial pinhole
+def _paraxial_terms(port: FlatPort) -> tuple[float, float]:
+    """Focal scale ``n_water / n_air`` and the virtual centre's depth ``z_virtual`` (mm)."""
+    scale = port.n_water / port.n_air
+    z_virtual = port.d + port.t - port.n_water * (port.d / port.n_air + port.t / port.n_glass)
+    return scale, z_virtual
+
+
+def _scale_focal(K: np.ndarray, s: float) -> np.ndarray:
+    K = np.array(K, dtype=float)
+    K[0, :2] *= s  # fx and the skew
+    K[1, 1] *= s
+    return K
+
+
+def paraxial_pinhole(K_air: np.ndarray, port: FlatPort) -> tuple[np.ndarray, float]:
+    """The in-water pinhole that agrees with a flat-port camera to first order near the axis.
+
+    For a ray at air angle ``theta`` the port gives ``u - cx = fx tan(theta)``
+    with ``tan(theta) ~ n_water x / (n_air (z - z_virtual))`` as ``theta -> 0``;
+    so a pinhole with focal lengths (and skew) scaled by ``n_water / n_air``,
+    the same principal point, and its centre at ``(0, 0, z_virtual)`` of the
+    air camera's frame sees every point near the axis where the port camera
+    does, up to ``O(theta^3)``.
+
+    Parameters
+    ----------
+    K_air : (3, 3) float, px
+        Camera matrix of the pinhole camera in air behind the port.
+    port : FlatPort
+
+    Returns
+    -------
+    K_water : (3, 3) float, px
+        Camera matrix of the paraxial in-water pinhole.
+    z_virtual : float, mm
+        Depth of its centre in the air camera's frame,
+        ``d + t - n_water (d / n_air + t / n_glass)`` (negative: behind the air
+        camera's centre, when the water is denser than the air and the glass).
+    """
+    scale, z_virtual = _paraxial_terms(port)
+    return _scale_focal(check_K(K_air), scale), float(z_virtual)
+
+
+def air_camera_from_paraxial(K_water: np.ndarray, port: FlatPort) -> tuple[np.ndarray, float]:
+    """Inverse of :func:`paraxial_pinhole`: the air camera behind ``port`` whose paraxial pinhole is ``K_water``.
+
+    Parameters
+    ----------
+    K_water : (3, 3) float, px
+        Camera matrix of the in-water pinhole (an in-water calibration near the axis).
+    port : FlatPort
+
+    Returns
+    -------
+    K_air : (3, 3) float, px
+        Focal lengths and skew of ``K_water`` divided by ``n_water / n_air``.
+    z_virtual : float, mm
+        Depth of the in-water pinhole's centre in the air camera's frame: the
+        air camera sits ``-z_virtual`` mm along the in-water pinhole's optical
+        axis, ``T_base_camera_air = T_base_camera_water @ make_T(I, [0, 0, -z_virtual])``.
+    """
+    scale, z_virtual = _paraxial_terms(port)
+    return _scale_focal(check_K(K_water), 1.0 / scale), float(z_virtual)
+
+
+# --------------------------------------------------------------------------- rendering and ground truth
+def refracted_pixels_to_pinhole(
+    K_air: np.ndarray, port: FlatPort, uv: np.ndarray, z: np.ndarray | float, K_pinhole: np.ndarray
+) -> np.ndarray:
+    """Pixels of an ideal pinhole that see where flat-port pixels' refracted rays cross depth ``z``.
+
+    The pinhole has the air camera's centre and axes and matrix ``K_pinhole``
+    and no port. For a point ``p`` at depth ``z``,
+    ``refracted_pixels_to_pinhole(K_air, port, project_flat_port(K_air, port, p), z, K_pinhole)``
+    equals ``project(K_pinhole, p)``. As a remap table it turns a pinhole
+    rendering of an object at depth ``z`` into the flat-port camera's image of
+    it, exactly for points at that depth and to first order in the object's
+    depth extent elsewhere.
+
+    Parameters
+    ----------
+    K_air : (3, 3) float, px
+        Air camera behind the port.
+    port : FlatPort
+    uv : (N, 2) or (2,) float, px
+        Pixels of the flat-port camera.
+    z : float or (N,) float, mm, camera frame
+        Depth of the crossing, beyond the port (``z > d + t``).
+    K_pinhole : (3, 3) float, px
+
+    Returns
+    -------
+    uv_pinhole : (N, 2) or (2,) float, px
+    """
+    uv2, single = _points(uv, 2, "uv")
+    z = np.asarray(z, dtype=float)
+    if np.any(~(z > port.z_water)):
+        raise ValueError(f"refracted_pixels_to_pinhole: depth z must lie beyond the port (z > d + t = {port.z_water} mm)")
+    o, w = unproject_flat_port(K_air, port, uv2)
+    return _out(project(K_pinhole, point_at_depth(o, w, z)), single)
+
+
+def ray_hits_sphere(origin: np.ndarray, direction: np.ndarray, c: np.ndarray, radius: float) -> np.ndarray:
+    """Whether rays meet a sphere in front of their origin.
+
+    Parameters
+    ----------
+    origin : (N, 3) float, mm
+    direction : (N, 3) float, unit
+    c : (3,) float, mm
+        Sphere centre, same frame.
+    radius : float, mm
+
+    Returns
+    -------
+    hit : (N,) bool
+    """
+    oc = np.asarray(origin, dtype=float) - np.asarray(c, dtype=float)
+    w = np.asarray(direction, dtype=float)
+    b = np.sum(w * oc, axis=-1)
+    disc = b * b - (np.sum(oc * oc, axis=-1) - radius * radius)
+    with np.errstate(invalid="ignore"):
+        far = -b + np.sqrt(np.maximum(disc, 0.0))
+    return (disc >= 0) & (far > 0)
+
+
+def sphere_coverage_flat_port(
+    K_air: np.ndarray,
+    port: FlatPort,
+    c_camera: np.ndarray,
+    radius: float,
+    image_size: tuple[int, int],
+    supersample: int = 16,
+) -> np.ndarray:
+    """Silhouette coverage of a sphere seen through a flat port, by brute-force ray tracing.
+
+    Every pixel of a window around the sphere is split into ``supersample``²
+    sub-pixels (the sub-pixel ``j`` of pixel ``u`` at ``u - 0.5 + (j + 0.5) / supersample``);
+    the exact refracted ray of each is traced (:func:`unproject_flat_port`)
+    and tested against the sphere. The coverage's sum is the silhouette's
+    area (px²) and its first moments the centroid; the discretisation error
+    of the area falls as ``1 / supersample``² for a smooth outline.
+
+    Parameters
+    ----------
+    K_air : (3, 3) float, px
+    port : FlatPort
+    c_camera : (3,) float, mm, camera frame
+        Sphere centre; the whole sphere must lie in the water.
+    radius : float, mm
+    image_size : (int, int)
+        ``(width, height)``, px.
+    supersample : int
+
+    Returns
+    -------
+    coverage : (H, W) float in [0, 1]
+    """
+    c = np.asarray(c_camera, dtype=float).reshape(3)
+    if not radius > 0:
+        raise ValueError(f"sphere radius must be > 0 mm, got {radius}")
+    if not c[2] - radius > port.z_water:
+        raise ValueError(f"the sphere (centre depth {c[2]} mm, radius {radius} mm) is not wholly beyond the port "
+                         f"(z > d + t = {port.z_water} mm)")
+    w_img, h_img = int(image_size[0]), int(image_size[1])
+    corners = c + radius * np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+    uv = project_flat_port(K_air, port, corners)
+    u0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
+    v0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
+    u1 = min(int(np.ceil(uv[:, 0].max())) + 2, w_img - 1)
+    v1 = min(int(np.ceil(uv[:, 1].max())) + 2, h_img - 1)
+    coverage = np.zeros((h_img, w_img))
+    if u1 < u0 or v1 < v0:
+        return coverage
+    ss = int(supersample)
+    sub = (np.arange(ss) + 0.5) / ss - 0.5
+    us = (np.arange(u0, u1 + 1)[:, None] + sub[None, :]).ravel()
+    vs = (np.arange(v0, v1 + 1)[:, None] + sub[None, :]).ravel()
+    vv, uu = np.meshgrid(vs, us, indexing="ij")
+    o, d = unproject_flat_port(K_air, port, np.column_stack([uu.ravel(), vv.ravel()]))
+    hit = ray_hits_sphere(o, d, c, radius).astype(float)
+    h, w = v1 - v0 + 1, u1 - u0 + 1
+    coverage[v0 : v1 + 1, u0 : u1 + 1] = hit.reshape(h, ss, w, ss).mean(axis=(1, 3))
+    return coverage

@@ -1,27 +1,33 @@
 """The synthetic dataset generator (``basecal generate``).
 
 From a configuration (grid, displacement, noise figures, target, camera,
-effects) it makes a dataset folder in the contract format of
-``../shared/dataset-format.md``:
+effects) it makes a dataset folder in the format of ``docs/dataset-format.md``:
 
 1. the calibration grid ``p_planned`` and the tool orientation at each point;
-2. inverse kinematics of the *true* robot for every grid point from the
-   planned base and from the actual base (``T_actual_tool =
-   T_actual_planned @ T_planned_tool``);
-3. encoder readings: true joints, plus any joint-offset effect, plus
+2. inverse kinematics of the *true* robot (after any robot effect) for every
+   grid point from the planned base and from the actual base
+   (``T_actual_tool = T_actual_planned @ T_planned_tool``);
+3. encoder readings: true joints, plus any encoder offset, plus
    ``N(0, joint_std)``;
-4. images from the *true* camera fixed to each base: the target is rendered
-   with pyrender, displaced on the image by ``N(0, pixel_std)`` px (the
-   centroid noise that ``noise.pixel_std`` states), passed through the
-   camera effects (lens distortion by remapping) and image effects, with
-   sensor noise ``N(0, image_noise_std)`` and quantisation to 8 or 16 bit;
-5. ``dataset.json`` with the *nominal* camera and robot (what a user would
-   believe), and ``truth.json`` with the true transform, true joints, seed,
-   every noise figure, every effect, and per frame the exact silhouette's
-   area and centroid.
+4. images from the *true* camera (after any camera effect) fixed to each
+   base: the *true* target (after any target effect) is rendered with
+   pyrender, displaced on the image by ``N(0, pixel_std)`` px (the centroid
+   noise that ``noise.pixel_std`` states); a camera that is not an ideal
+   pinhole (skew, lens distortion, flat port) is made by remapping the pinhole
+   render (:class:`synth.render.CameraWarp`); then the image effects, sensor
+   noise ``N(0, image_noise_std)`` and quantisation to 8 or 16 bit;
+5. ``dataset.json`` with the *nominal* camera, target and robot (what a user
+   would believe; it never names an effect), and ``truth.json`` with the true
+   transform, true joints, seed, every noise figure, every effect with its
+   parameters, the true camera (``camera_true``, with ``port`` behind a flat
+   port), the true target (``target_true``, when a target effect is on), the
+   true robot, and per frame the exact silhouette's area and centroid in the
+   image as rendered. ``docs/effects.md`` says what each effect changes.
 
 Randomness comes from one ``np.random.Generator`` seeded by ``seed``, drawn
-in a fixed order, so the same configuration gives the same bytes.
+in a fixed order, so the same configuration gives the same bytes; effects
+draw no random numbers, so a dataset with effects has the same noise as the
+one without.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ import numpy as np
 from cameras.transforms import invert_T, make_T
 from pipeline import defaults
 from synth.effects import Effect, FrameContext, TrueCamera
+from synth.render import CameraWarp
 
 __all__ = ["GeneratorConfig", "GeneratedDataset", "generate", "generate_to_folder", "GENERATOR_VERSION"]
 
@@ -67,6 +74,7 @@ class GeneratorConfig:
     T_base_camera : (4, 4) float
     bit_depth : {8, 16}
     effects : tuple of Effect
+        Applied in this order at each stage; each effect at most once.
     grid : (N, 3) float or None
         Grid points in the planned frame, mm; None: ``defaults.default_grid(n_points)``.
     write_area_law : bool
@@ -110,9 +118,13 @@ class GeneratorConfig:
         w, h = self.image_size
         if w < 16 or h < 16:
             raise ValueError(f"image size must be at least 16 x 16 px, got {w} x {h}")
+        names = []
         for e in self.effects:
             if not isinstance(e, Effect):
                 raise ValueError(f"effects must be Effect objects, got {e!r}")
+            if e.name in names:
+                raise ValueError(f"effect {e.name} is given twice")
+            names.append(e.name)
 
 
 @dataclass
@@ -135,17 +147,6 @@ class GeneratedDataset:
     images: dict
     truth: dict
     masks: dict
-
-
-def _distortion_maps(K: np.ndarray, dist: np.ndarray, image_size: tuple[int, int]):
-    """For every pixel of the distorted image, the ideal-pinhole pixel it sees."""
-    from cameras.distortion import undistort_pixels
-
-    w, h = image_size
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    uv = np.stack([u.ravel(), v.ravel()], axis=1)
-    ideal = undistort_pixels(K, dist, uv)
-    return ideal[:, 0].reshape(h, w).astype(np.float32), ideal[:, 1].reshape(h, w).astype(np.float32)
 
 
 def _quantise(radiance: np.ndarray, bit_depth: int) -> np.ndarray:
@@ -178,8 +179,6 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
     synth.render.RenderError
         No headless EGL rendering here.
     """
-    import cv2
-
     from cameras.silhouette import area_law_constant
     from pipeline.robot.kinematics import DHRobot, IKError, fk, ik, zebra_zero_like
     from synth.render import TargetRenderer, coverage_centroid
@@ -206,9 +205,10 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
     for e in cfg.effects:
         cam_true = e.camera(cam_true)
     T_camera_base_true = invert_T(cam_true.T_base_camera)
-    distorted = bool(np.any(cam_true.dist != 0))
-    if distorted:
-        map_u, map_v = _distortion_maps(cam_true.K, cam_true.dist, cfg.image_size)
+    warp = CameraWarp(cam_true.K, cam_true.dist, cam_true.port, cfg.image_size)
+    radius_true = float(cfg.radius)
+    for e in cfg.effects:
+        radius_true = e.target_radius(radius_true)
     image_effects = [e for e in cfg.effects if e.stage == "image"]
 
     p_planned = np.asarray(cfg.grid, dtype=float) if cfg.grid is not None else defaults.default_grid(cfg.n_points)
@@ -238,7 +238,8 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
     images, masks, frames, frame_truth = {}, {}, [], []
     w, h = cfg.image_size
     bg_level = 0.1
-    renderer = TargetRenderer(cfg.image_size, cfg.shape, cfg.radius, background_level=bg_level)
+    renderer = TargetRenderer(cfg.image_size, cfg.shape, radius_true, background_level=bg_level)
+    K_render = warp.K_render
     total = 2 * n
     bar = None
     if progress:
@@ -254,15 +255,11 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
                 T_camera_tool = T_camera_base_true @ T_base_tool[session][i]
                 z = T_camera_tool[2, 3]
                 T_render = T_camera_tool.copy()
-                T_render[0, 3] += z * duv[0] / cam_true.K[0, 0]
-                T_render[1, 3] += z * duv[1] / cam_true.K[1, 1]
-                out = renderer.render(cam_true.K, T_render)
+                T_render[0, 3] += z * duv[0] / K_render[0, 0]
+                T_render[1, 3] += z * duv[1] / K_render[1, 1]
+                normal = T_render[:3, 2] if cfg.shape == "disc" else None
+                out = warp.apply(renderer.render(K_render, T_render), T_render[:3, 3], bg_level, normal)
                 radiance, coverage = out.radiance, out.coverage
-                if distorted:
-                    radiance = cv2.remap(
-                        radiance, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg_level
-                    )
-                    coverage = cv2.remap(coverage, map_u, map_v, cv2.INTER_LINEAR, borderValue=0.0)
                 ctx = FrameContext(depth_mm=float(z), K=cam_true.K)
                 for e in image_effects:
                     radiance = e.image(radiance, ctx)
@@ -311,6 +308,15 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
         "noise": {"pixel_std": float(cfg.pixel_std), "joint_std": float(cfg.joint_std)},
         "frames": frames,
     }
+    camera_true = {
+        "K": _to_list(cam_true.K),
+        "dist": _to_list(cam_true.dist),
+        "T_base_camera": _to_list(cam_true.T_base_camera),
+    }
+    if cam_true.port is not None:
+        p = cam_true.port
+        camera_true["port"] = {"distance_mm": p.d, "glass_mm": p.t, "n_air": p.n_air, "n_glass": p.n_glass,
+                               "n_water": p.n_water}
     truth = {
         "T_planned_actual": _to_list(T_planned_actual),
         "joints_true": {s: _to_list(joints_true[s]) for s in ("planned", "actual")},
@@ -322,16 +328,14 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
             "image_noise_std": float(cfg.image_noise_std),
             "bit_depth": int(cfg.bit_depth),
         },
-        "effects": [e.to_json() for e in cfg.effects],
-        "camera_true": {
-            "K": _to_list(cam_true.K),
-            "dist": _to_list(cam_true.dist),
-            "T_base_camera": _to_list(cam_true.T_base_camera),
-        },
+        "effects": [{**e.to_json(), "stage": e.stage, "in_vocabulary": e.in_vocabulary} for e in cfg.effects],
+        "camera_true": camera_true,
         "robot_true": {**manifest_robot, "dh": rows_true},
         "encoder_bias": _to_list(encoder_bias),
         "frames": frame_truth,
     }
+    if any(e.stage == "target" for e in cfg.effects):
+        truth["target_true"] = {"shape": cfg.shape, "radius": radius_true}
     return GeneratedDataset(manifest=manifest, images=images, truth=truth, masks=masks)
 
 

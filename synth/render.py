@@ -16,6 +16,11 @@ axis) seen by an ideal pinhole camera, in the OpenCV camera frame of
   pixel-centre mask alone is off by up to 2 % in area for a 13 px radius);
   ``mask`` is ``coverage >= 0.5``.
 
+A camera that is not an ideal pinhole (skewed pixels, lens distortion, a
+flat refractive port) is rendered by remapping a pinhole render:
+:class:`CameraWarp` gives the pinhole matrix to render with and, for each
+output pixel, where to sample that render (radiance and coverage alike).
+
 pyrender is imported inside :class:`TargetRenderer` so that importing this
 module is cheap. Rendering needs EGL (``PYOPENGL_PLATFORM=egl``; Mesa's
 software EGL on a CPU-only machine). :func:`egl_available` says whether it
@@ -29,8 +34,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RenderOutput", "TargetRenderer", "egl_available", "RenderError", "coverage_centroid", "SPHERE_SUBDIVISIONS",
-           "MASK_SUPERSAMPLE"]
+from cameras.distortion import is_ideal, undistort_pixels
+from cameras.refraction import FlatPort, paraxial_pinhole, unproject_flat_port
+
+__all__ = ["RenderOutput", "TargetRenderer", "CameraWarp", "egl_available", "RenderError", "coverage_centroid",
+           "SPHERE_SUBDIVISIONS", "MASK_SUPERSAMPLE"]
 
 #: Icosphere subdivisions of the sphere mesh: 5 gives 20480 faces, whose
 #: silhouette area is within 0.02 % of the true sphere's.
@@ -58,10 +66,17 @@ class RenderOutput:
     ----------
     radiance : (H, W) float64 in [0, 1]
     coverage : (H, W) float64 in [0, 1], exact silhouette coverage of each pixel
+    silhouette : (h * MASK_SUPERSAMPLE, w * MASK_SUPERSAMPLE) bool or None
+        The supersampled silhouette over the window the coverage came from:
+        its sample ``k`` along u sits at ``u = u0 - 0.5 + (k + 0.5) / MASK_SUPERSAMPLE``.
+    silhouette_origin : (int, int) or None
+        ``(u0, v0)``, the window's first pixel.
     """
 
     radiance: np.ndarray
     coverage: np.ndarray
+    silhouette: np.ndarray | None = None
+    silhouette_origin: tuple[int, int] | None = None
 
     @property
     def mask(self) -> np.ndarray:
@@ -219,11 +234,11 @@ class TargetRenderer:
         self._scene.set_pose(self._node, np.asarray(T_camera_tool, dtype=float))
         color, _ = self._renderer.render(self._scene)
         radiance = color[..., 0].astype(np.float64) / 255.0
-        coverage = self._coverage(K, np.asarray(T_camera_tool, dtype=float))
-        return RenderOutput(radiance=radiance, coverage=coverage)
+        coverage, silhouette, origin = self._coverage(K, np.asarray(T_camera_tool, dtype=float))
+        return RenderOutput(radiance=radiance, coverage=coverage, silhouette=silhouette, silhouette_origin=origin)
 
-    def _coverage(self, K: np.ndarray, T_camera_tool: np.ndarray) -> np.ndarray:
-        """Supersampled silhouette coverage over a window around the target."""
+    def _coverage(self, K: np.ndarray, T_camera_tool: np.ndarray):
+        """Supersampled silhouette coverage over a window around the target; the binary samples; the window's origin."""
         pyrender = self._pyrender
         ss = MASK_SUPERSAMPLE
         c = T_camera_tool[:3, 3]
@@ -240,7 +255,7 @@ class TargetRenderer:
         u0, v0 = max(u0, 0), max(v0, 0)
         u1, v1 = min(u1, self.width - 1), min(v1, self.height - 1)
         if u1 < u0 or v1 < v0:
-            return coverage  # entirely outside the image
+            return coverage, None, None  # entirely outside the image
         w, h = u1 - u0 + 1, v1 - v0 + 1
         # sub-pixel j of window pixel i sits at u = u0 + i - 0.5 + (j + 0.5) / ss
         Kw = np.array(K, dtype=float)
@@ -258,6 +273,163 @@ class TargetRenderer:
             seg, _ = r.render(self._scene, flags=pyrender.RenderFlags.SEG, seg_node_map={self._node: (255, 255, 255)})
         finally:
             r.viewport_width, r.viewport_height = self.width, self.height
-        sub = (seg[..., 0] > 127).astype(np.float64)
-        coverage[v0 : v1 + 1, u0 : u1 + 1] = sub.reshape(h, ss, w, ss).mean(axis=(1, 3))
+        silhouette = seg[..., 0] > 127
+        coverage[v0 : v1 + 1, u0 : u1 + 1] = silhouette.reshape(h, ss, w, ss).mean(axis=(1, 3))
+        return coverage, silhouette, (u0, v0)
+
+
+class CameraWarp:
+    """Images of a real camera (skew, lens distortion, flat port) from renders of an ideal pinhole.
+
+    Render the target with the pinhole :attr:`K_render` at the camera's centre
+    (the air camera's, behind a port), then :meth:`apply` the warp: every
+    output pixel samples the render where its ray goes. Its ray is found by
+    removing the skew (``uv -> K0 K^-1 uv``, ``K0`` the matrix without skew)
+    and undistorting with ``K0``; behind a port the exact refracted ray in the
+    water (:func:`cameras.refraction.unproject_flat_port`) is followed to the
+    point nearest the sphere's centre (for a disc: to the disc's plane), and
+    the pinhole render is sampled where it sees that point. Near the outline
+    that point is the tangent point (on the disc's plane, the outline itself),
+    so the silhouette through the port is exact up to second order in the
+    angle between the refracted ray and the pinhole ray through the same
+    point: within 0.005 px in centroid and 0.1 % in area of a brute-force ray
+    trace (``tests/test_effects.py``).
+
+    Parameters
+    ----------
+    K : (3, 3) float, px
+        The true camera matrix (skew allowed); behind a port, the air camera's.
+    dist : (n,) float or None
+        OpenCV distortion coefficients of the lens.
+    port : FlatPort or None
+    image_size : (int, int)
+        ``(width, height)``, px.
+
+    Attributes
+    ----------
+    K_render : (3, 3) float, px
+        The pinhole to render with: ``K0``, or behind a port its paraxial
+        in-water pinhole (so that the render's scale is close to the output's).
+    identity : bool
+        True when the camera is an ideal pinhole: render with ``K``, no warp.
+    """
+
+    def __init__(self, K: np.ndarray, dist: np.ndarray | None, port: FlatPort | None, image_size: tuple[int, int]):
+        K = np.asarray(K, dtype=float)
+        self.width, self.height = int(image_size[0]), int(image_size[1])
+        self.port = port
+        skew = float(K[0, 1])
+        K0 = K.copy()
+        K0[0, 1] = 0.0
+        self.identity = skew == 0.0 and is_ideal(dist) and port is None
+        self.K_render = K0 if port is None else paraxial_pinhole(K0, port)[0]
+        self._static = None
+        self._rays = None
+        if self.identity:
+            return
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
+        uv = np.stack([u.ravel(), v.ravel()], axis=1)
+        if skew != 0.0:
+            uv = np.column_stack([uv[:, 0] - skew * (uv[:, 1] - K[1, 2]) / K[1, 1], uv[:, 1]])
+        if not is_ideal(dist):
+            uv = undistort_pixels(K0, dist, uv)
+        if port is None:
+            self._static = self._as_maps(uv)
+        else:
+            # in the water, ray k is the line X(z) = (A_k + z tan_k, z): A = o_xy - o_z tan, tan = w_xy / w_z
+            o, w = unproject_flat_port(K0, port, uv)
+            tan = w[:, :2] / w[:, 2:3]
+            self._rays = (o[:, :2] - o[:, 2:3] * tan, tan)
+
+    def _as_maps(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        shape = (self.height, self.width)
+        return uv[:, 0].reshape(shape), uv[:, 1].reshape(shape)
+
+    def maps(self, c_camera: np.ndarray, normal_camera: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Where each output pixel samples the pinhole render.
+
+        Parameters
+        ----------
+        c_camera : (3,) float, mm, camera frame
+            Target centre (as rendered).
+        normal_camera : (3,) float or None
+            A disc's normal; None for a sphere.
+
+        Returns
+        -------
+        map_u, map_v : (H, W) float64, px of the render
+        """
+        if self.identity:
+            raise ValueError("CameraWarp.maps: an ideal pinhole needs no warp")
+        if self._static is not None:
+            return self._static
+        c = np.asarray(c_camera, dtype=float)
+        if not c[2] > self.port.z_water:
+            raise ValueError(f"the target at depth {c[2]} mm is not beyond the port (z > {self.port.z_water} mm)")
+        A, tan = self._rays
+        if normal_camera is None:  # the ray's point nearest the centre
+            z = (c[2] + np.sum((c[:2] - A) * tan, axis=1)) / (1.0 + np.sum(tan * tan, axis=1))
+        else:  # the ray's crossing with the disc's plane
+            n = np.asarray(normal_camera, dtype=float)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = (n @ c - A @ n[:2]) / (tan @ n[:2] + n[2])
+        z = np.where(np.isfinite(z) & (z > self.port.z_water), z, c[2])[:, None]
+        f, pp = self.K_render[[0, 1], [0, 1]], self.K_render[:2, 2]
+        return self._as_maps(f * (A / z + tan) + pp)
+
+    def apply(
+        self, out: RenderOutput, c_camera: np.ndarray, background_level: float, normal_camera: np.ndarray | None = None
+    ) -> RenderOutput:
+        """The real camera's radiance and coverage from a pinhole render at :attr:`K_render` (see :meth:`maps`).
+
+        The radiance is resampled bilinearly. The coverage is made as the
+        renderer makes its own: each output pixel's ``MASK_SUPERSAMPLE``²
+        sub-pixels are mapped into the render and look up its supersampled
+        silhouette (resampling the render's coverage bilinearly instead would
+        bias the centroid by up to 0.02 px where the warp's scale departs from 1).
+        """
+        import cv2
+
+        if self.identity:
+            return out
+        map_u, map_v = self.maps(c_camera, normal_camera)
+        radiance = cv2.remap(
+            out.radiance,
+            map_u.astype(np.float32),
+            map_v.astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=background_level,
+        )
+        coverage = self._warp_silhouette(out, map_u, map_v)
+        return RenderOutput(radiance=radiance, coverage=coverage)
+
+    def _warp_silhouette(self, out: RenderOutput, map_u: np.ndarray, map_v: np.ndarray) -> np.ndarray:
+        from scipy.ndimage import map_coordinates
+
+        coverage = np.zeros((self.height, self.width))
+        if out.silhouette is None:
+            return coverage
+        ss = MASK_SUPERSAMPLE
+        sil = out.silhouette
+        u0, v0 = out.silhouette_origin
+        u1, v1 = u0 + sil.shape[1] // ss - 1, v0 + sil.shape[0] // ss - 1
+        near = (map_u > u0 - 2) & (map_u < u1 + 2) & (map_v > v0 - 2) & (map_v < v1 + 2)
+        if not near.any():
+            return coverage
+        rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
+        a0, a1 = max(cols[0] - 1, 0), min(cols[-1] + 1, self.width - 1)
+        b0, b1 = max(rows[0] - 1, 0), min(rows[-1] + 1, self.height - 1)
+        sub = (np.arange(ss) + 0.5) / ss - 0.5
+        us = (np.arange(a0, a1 + 1)[:, None] + sub).ravel()
+        vs = (np.arange(b0, b1 + 1)[:, None] + sub).ravel()
+        vv, uu = np.meshgrid(vs, us, indexing="ij")
+        # the warp is smooth: its bilinear interpolation at 1/ss px is exact to ~1e-6 px
+        mu = map_coordinates(map_u, [vv, uu], order=1, mode="nearest")
+        mv = map_coordinates(map_v, [vv, uu], order=1, mode="nearest")
+        ku = (mu - u0 + 0.5) * ss - 0.5
+        kv = (mv - v0 + 0.5) * ss - 0.5
+        hit = map_coordinates(sil.astype(np.float64), [kv, ku], order=1, mode="constant", cval=0.0)
+        h, w = b1 - b0 + 1, a1 - a0 + 1
+        coverage[b0 : b1 + 1, a0 : a1 + 1] = hit.reshape(h, ss, w, ss).mean(axis=(1, 3))
         return coverage

@@ -1,4 +1,4 @@
-"""The synthetic generator: determinism, the demo dataset, silhouettes, effects."""
+"""The synthetic generator: determinism, the demo dataset, silhouettes (effects: tests/test_effects.py)."""
 
 import json
 from pathlib import Path
@@ -6,12 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cameras.distortion import distort_pixels
 from cameras.silhouette import disc_ellipse, sphere_ellipse
-from cameras.transforms import apply_T, invert_T, make_T
+from cameras.transforms import make_T
 from pipeline.io.dataset import load_dataset, load_truth
 from pipeline import defaults
-from synth.effects import EFFECTS, CameraTilt, JointOffsets, LensDistortion, effect_from_json, parse_effect
+from synth.effects import RadialDistortion
 from synth.generate import GeneratorConfig, generate, generate_to_folder
 
 DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
@@ -19,8 +18,6 @@ DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
 AREA_REL_TOL = 0.01
 #: Rendered silhouette centroid vs the exact ellipse centre, px.
 CENTROID_TOL_PX = 0.05
-#: Image-centroid shift predicted by the distortion model, px.
-DISTORTION_TOL_PX = 0.1
 
 pytestmark = pytest.mark.render
 
@@ -102,71 +99,11 @@ def test_disc_mask_matches_exact_ellipse():
     assert np.all(np.abs(out.mask_centroid_uv - e.centre_uv[0]) < CENTROID_TOL_PX)
 
 
-def test_lens_distortion_effect_moves_the_image_as_modelled():
-    k1 = -0.5
-    plain = generate(GeneratorConfig(seed=4, pixel_std=0.0, **SMALL))
-    dist = generate(GeneratorConfig(seed=4, pixel_std=0.0, effects=(LensDistortion(k1=k1),), **SMALL))
-    assert dist.truth["effects"][0]["name"] == "lens_distortion"
-    assert dist.truth["camera_true"]["dist"][0] == k1
-    assert dist.manifest["camera"]["dist"] == [0.0] * 5  # unmodelled: the manifest does not know
-    moves = []
-    for rel in plain.masks:
-        uv0 = np.array(plain.truth["frames"][list(plain.masks).index(rel)]["mask_centroid_uv"])
-        uv1 = np.array(dist.truth["frames"][list(dist.masks).index(rel)]["mask_centroid_uv"])
-        predicted = distort_pixels(defaults.DEFAULT_K, np.array([k1, 0, 0, 0, 0]), uv0[None])[0]
-        assert np.linalg.norm(uv1 - predicted) < DISTORTION_TOL_PX, rel
-        moves.append(np.linalg.norm(uv1 - uv0))
-    assert max(moves) > 10 * DISTORTION_TOL_PX  # it did move the off-axis points
-
-
-def test_camera_tilt_effect():
-    tilt = CameraTilt(rx=0.01)
-    ds = generate(GeneratorConfig(seed=4, pixel_std=0.0, effects=(tilt,), **SMALL))
-    T_true = np.array(ds.truth["camera_true"]["T_base_camera"])
-    assert not np.allclose(T_true, defaults.DEFAULT_T_BASE_CAMERA)
-    assert np.allclose(np.array(ds.manifest["camera"]["T_base_camera"]), defaults.DEFAULT_T_BASE_CAMERA)
-    # the true camera sees the target where the tilted projection puts it
-    f0 = ds.truth["frames"][0]
-    p_base = np.array(ds.manifest["grid"][0])
-    p_cam = apply_T(invert_T(T_true), p_base)
-    uv = defaults.DEFAULT_K @ (p_cam / p_cam[2])
-    e = sphere_ellipse(defaults.DEFAULT_K, p_cam[None], defaults.DEFAULT_TARGET_RADIUS)
-    assert np.linalg.norm(np.array(f0["mask_centroid_uv"]) - e.centre_uv[0]) < 0.1
-    assert np.linalg.norm(uv[:2] - np.array(ds.truth["frames"][0]["mask_centroid_uv"])) < 2.0
-
-
-def test_joint_offsets_effect_biases_readings():
-    off = JointOffsets(q2=0.01, q3=-0.005)
-    ds = generate(GeneratorConfig(seed=4, joint_std=0.0, effects=(off,), **SMALL))
-    q_read = np.array([f["joints"] for f in ds.manifest["frames"] if f["session"] == "planned"])
-    q_true = np.array(ds.truth["joints_true"]["planned"])
-    assert np.allclose(q_read - q_true, [0, 0.01, -0.005, 0, 0, 0], atol=1e-12)
-
-
-def test_parse_effect():
-    e = parse_effect("camera_tilt:rx_deg=0.5,rz=0.01")
-    assert isinstance(e, CameraTilt) and np.isclose(e.rx, np.radians(0.5)) and e.rz == 0.01
-    assert effect_from_json(e.to_json()) == e
-    assert parse_effect("blur").sigma == 1.0
-    for bad, msg in (("nonsense", "unknown effect"), ("blur:radius=2", "no parameter"), ("blur:sigma=abc", "number"),
-                     ("blur:sigma", "key=value")):
-        with pytest.raises(ValueError, match=msg):
-            parse_effect(bad)
-    for name in ("lens_distortion", "camera_tilt", "joint_offsets", "focal_error", "link_length_error", "blur",
-                 "vignetting", "turbidity"):
-        assert name in EFFECTS
-
-
-def test_image_effects_run():
-    ds = generate(GeneratorConfig(seed=5, effects=(parse_effect("blur:sigma=1.5"), parse_effect("vignetting"),
-                                                   parse_effect("turbidity:c_per_m=0.3")), **SMALL))
-    assert [e["name"] for e in ds.truth["effects"]] == ["blur", "vignetting", "turbidity"]
-    assert ds.images["planned/000.png"].max() > 100
-
-
 def test_config_refusals():
     for kwargs, msg in ((dict(n_points=2), "points"), (dict(pixel_std=-1), "pixel_std"), (dict(shape="cube"), "shape"),
-                        (dict(radius=0), "radius"), (dict(bit_depth=12), "bit depth")):
+                        (dict(radius=0), "radius"), (dict(bit_depth=12), "bit depth"),
+                        (dict(effects=(RadialDistortion(), RadialDistortion(k1=0.1))), "given twice"),
+                        (dict(effects=("radial_distortion",)), "Effect objects")):
         with pytest.raises(ValueError, match=msg):
             GeneratorConfig(**kwargs).validate()
 

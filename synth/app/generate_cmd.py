@@ -16,7 +16,7 @@ __all__ = ["add_generate_parser", "cmd_generate"]
 
 def cmd_generate(args) -> int:
     from cameras.transforms import T_from_vec6
-    from synth.effects import parse_effect
+    from synth.effects import EffectError, load_effects_file, parse_effect
     from synth.generate import GeneratorConfig, generate_to_folder
 
     kwargs = {}
@@ -33,10 +33,17 @@ def cmd_generate(args) -> int:
         kwargs["K"] = K
     if args.image_size is not None:
         kwargs["image_size"] = tuple(args.image_size)
-    try:
-        effects = tuple(parse_effect(s) for s in args.effect)
-    except ValueError as exc:
-        raise CLIError(f"--effect: {exc}") from None
+    effects = ()
+    if args.effects is not None:
+        try:
+            effects = load_effects_file(args.effects)
+        except EffectError as exc:
+            raise CLIError(f"--effects {exc}") from None
+    for spec in args.effect:
+        try:
+            effects += (parse_effect(spec),)
+        except EffectError as exc:
+            raise CLIError(f"--effect {spec}: {exc}") from None
     cfg = GeneratorConfig(
         n_points=args.points,
         seed=args.seed,
@@ -61,8 +68,8 @@ def cmd_generate(args) -> int:
     ds, seconds = generate_to_folder(out, cfg, overwrite=args.overwrite, progress=sys.stderr.isatty())
     n = len(ds.manifest["frames"])
     print(f"wrote {out}: {n} frames ({n // 2} points x 2 sessions) in {seconds:.2f} s")
-    if effects:
-        print("effects: " + ", ".join(e.name for e in effects))
+    for e in effects:
+        print(f"effect {e.name}: " + ", ".join(f"{k}={v:g}" for k, v in e.values().items()))
     return 0
 
 
@@ -85,7 +92,11 @@ def add_generate_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--intrinsics", help="fx,fy,cx,cy in px (OpenCV convention)")
     g.add_argument("--bit-depth", type=int, choices=[8, 16], default=8)
     g.add_argument("--effect", action="append", default=[], metavar="NAME:key=value,...",
-                   help="turn an unmodelled effect on (repeatable), e.g. lens_distortion:k1=-0.2")
+                   help="turn an unmodelled effect on (repeatable), e.g. radial_distortion:k1=-0.2 or "
+                        "camera_tilt:rx_deg=0.5; names and parameters: docs/effects.md")
+    g.add_argument("--effects", metavar="FILE",
+                   help='effects from a JSON file {"effects": [{"effect": NAME, "params": {...}}, ...]} '
+                        "(what basecal diagnose writes); applied before any --effect")
     g.add_argument("--no-area-law", action="store_true", help="leave target.area_law out of the manifest")
     g.add_argument("--name", help="dataset name (default: the folder name)")
     g.add_argument("--overwrite", action="store_true")
