@@ -219,6 +219,30 @@ def test_turbidity_attenuates_and_veils_with_depth():
     np.testing.assert_allclose(far, 0.15, atol=1e-12)  # nothing but veiling light far away
 
 
+def test_camera_warp_samples_the_point_of_each_refracted_ray_on_the_target():
+    from cameras.refraction import air_camera_from_paraxial, unproject_flat_port
+
+    port = FlatPort(d=20.0, t=10.0)
+    K_air, _ = air_camera_from_paraxial(defaults.DEFAULT_K, port)
+    warp = CameraWarp(K_air, None, port, (64, 48))
+    c = np.array([20.0, -10.0, 700.0])
+    n = np.array([0.2, 0.1, -1.0]) / np.linalg.norm([0.2, 0.1, -1.0])
+    uv = np.array([[3.0, 5.0], [40.0, 30.0], [63.0, 47.0]])
+    o, w = unproject_flat_port(K_air, port, uv)
+    for normal in (None, n):
+        mu, mv = warp.maps(c, normal)
+        if normal is None:  # the ray's point nearest the centre
+            s = np.sum((c - o) * w, axis=1)
+        else:  # the ray's crossing with the disc's plane
+            s = ((c - o) @ n) / (w @ n)
+        expected = project(warp.K_render, o + s[:, None] * w)
+        got = np.column_stack([mu[uv[:, 1].astype(int), uv[:, 0].astype(int)], mv[uv[:, 1].astype(int), uv[:, 0].astype(int)]])
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="beyond the port"):
+        warp.maps([0.0, 0.0, 25.0])
+    assert CameraWarp(defaults.DEFAULT_K, np.zeros(5), None, (64, 48)).identity
+
+
 # =========================================================================== text and files
 def test_parse_effect():
     e = parse_effect("camera_tilt:rx_deg=0.5,ry=0.01")
