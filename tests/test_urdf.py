@@ -17,6 +17,7 @@ from pipeline.robot import kinematics as kin
 from pipeline.io.dataset import DatasetError, load_dataset
 from pipeline.robot.encoders import encoder_points
 from pipeline.robot.urdf import URDFError, URDFRobot, load_urdf_robot
+from rig_helpers import dh_to_urdf  # shared with the import tests
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "datasets" / "demo"
@@ -42,62 +43,6 @@ RUN_TOL_FUSED_ROT = 1e-7
 
 
 # --------------------------------------------------------------------------- helpers
-def _f(x: float) -> str:
-    return repr(float(x))
-
-
-def _origin(xyz_m, rpy=(0.0, 0.0, 0.0)) -> str:
-    return f'<origin xyz="{" ".join(map(_f, xyz_m))}" rpy="{" ".join(map(_f, rpy))}"/>'
-
-
-def dh_to_urdf(robot: kin.DHRobot, *, split: bool = False, branches: bool = False, tip: str = "flange",
-               unit_mm: float = 1000.0) -> str:
-    """A URDF (metres) of a DH arm: ``A_i = Rz(q_i) C_i`` with ``C_i = Rz(offset) Tz(d) Tx(a) Rx(alpha)``.
-
-    Joint i turns about z of link{i-1}; its origin is ``C_{i-1}`` (identity for
-    the first); a fixed joint carries ``C_n`` to ``tip``. ``split`` puts the
-    translation of each ``C`` in a fixed joint of its own before the revolute
-    one; ``branches`` adds links off the chain (a mimic finger, a floating
-    body) that must be ignored. Lengths in units of ``unit_mm`` mm (metres).
-    """
-    n = robot.n_joints
-
-    def C(row):  # (xyz in metres, rpy) of Rz(offset) Tz(d) Tx(a) Rx(alpha)
-        xyz = (row.a * np.cos(row.offset) / unit_mm, row.a * np.sin(row.offset) / unit_mm, row.d / unit_mm)
-        return xyz, (row.alpha, 0.0, row.offset)
-
-    parts = ['<?xml version="1.0"?>', '<robot name="dh-arm">', '<link name="link0"/>']
-    for i in range(1, n + 1):
-        parent = f"link{i - 1}"
-        xyz, rpy = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)) if i == 1 else C(robot.rows[i - 2])
-        if split and i > 1:
-            parts.append(f'<link name="pre{i}"/>')
-            parts.append(f'<joint name="fix{i}" type="fixed"><parent link="{parent}"/><child link="pre{i}"/>'
-                         f'{_origin(xyz)}</joint>')
-            parent, xyz = f"pre{i}", (0.0, 0.0, 0.0)
-        parts.append(f'<link name="link{i}"/>')
-        kind = "continuous" if i == 4 else "revolute"
-        limit = '' if kind == "continuous" else f'<limit lower="{-3.0 + 0.1 * i}" upper="{3.0 - 0.1 * i}" effort="1" velocity="1"/>'
-        parts.append(f'<joint name="joint{i}" type="{kind}"><parent link="{parent}"/><child link="link{i}"/>'
-                     f'{_origin(xyz, rpy)}<axis xyz="0 0 1"/>{limit}</joint>')
-    xyz, rpy = C(robot.rows[-1])
-    parts.append(f'<link name="{tip}"/>')
-    parts.append(f'<joint name="flange_fixed" type="fixed"><parent link="link{n}"/><child link="{tip}"/>'
-                 f'{_origin(xyz, rpy)}</joint>')
-    if branches:
-        parts += [
-            '<link name="finger_a"/><link name="finger_b"/><link name="probe"/>',
-            f'<joint name="finger_a" type="prismatic"><parent link="{tip}"/><child link="finger_a"/>'
-            '<axis xyz="0 1 0"/><limit lower="0" upper="0.04" effort="1" velocity="1"/></joint>',
-            f'<joint name="finger_b" type="prismatic"><parent link="{tip}"/><child link="finger_b"/>'
-            '<axis xyz="0 -1 0"/><limit lower="0" upper="0.04" effort="1" velocity="1"/>'
-            '<mimic joint="finger_a" multiplier="1" offset="0"/></joint>',
-            '<joint name="probe" type="floating"><parent link="link2"/><child link="probe"/></joint>',
-        ]
-    parts.append("</robot>")
-    return "\n".join(parts)
-
-
 def write(tmp_path: Path, text: str, name: str = "robot.urdf") -> Path:
     p = tmp_path / name
     p.write_text(text)

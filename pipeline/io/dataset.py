@@ -897,13 +897,7 @@ def _probe_image_bytes(data: bytes, expected: tuple[int, int] | None = None) -> 
         if not _jpeg_complete(data):
             raise _ImageProblem("truncated JPEG (no end-of-image marker)")
         return w, h
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            with _PILImage.open(io.BytesIO(data)) as im:
-                im.verify()
-    except Exception as e:  # PIL raises SyntaxError, OSError, struct.error, ...
-        raise _ImageProblem(f"unreadable or corrupt image ({e})") from None
+    _verify_png(data)
     return w, h
 
 
@@ -929,10 +923,58 @@ def _decode(data: bytes, kind: str | None = None) -> np.ndarray:
         raise _ImageProblem("not a PNG, TIFF or JPEG file")
     if kind == "jpeg" and not _jpeg_complete(data):
         raise _ImageProblem("truncated JPEG (no end-of-image marker)")
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if kind == "png":
+        _verify_png(data)  # CRCs first: libpng would print its complaints on the terminal
+    with _c_stderr_captured() as said:
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    why = f" ({said[0]})" if said and said[0] else ""
     if img is None or img.size == 0:
-        raise _ImageProblem(f"unreadable, corrupt or truncated {kind.upper()} image")
+        raise _ImageProblem(f"unreadable, corrupt or truncated {kind.upper()} image{why}")
+    if why:  # decoded, but the codec reported damage: refused rather than used half-decoded
+        raise _ImageProblem(f"corrupt {kind.upper()} image{why}")
     return img
+
+
+def _verify_png(data: bytes) -> None:
+    """Every chunk's CRC of a PNG (no decoding), by PIL."""
+    if _PILImage is None:  # pragma: no cover
+        return
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with _PILImage.open(io.BytesIO(data)) as im:
+                im.verify()
+    except Exception as e:  # PIL raises SyntaxError, OSError, struct.error, ...
+        raise _ImageProblem(f"unreadable or corrupt image ({e})") from None
+
+
+@contextlib.contextmanager
+def _c_stderr_captured():
+    """Capture what C libraries (libpng, libjpeg, libtiff) write on file descriptor 2;
+    yields a list that holds the first line afterwards."""
+    said: list[str] = []
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr at all
+        yield said
+        return
+    import tempfile
+
+    with tempfile.TemporaryFile() as tmp:
+        try:
+            sys.stderr.flush()
+        except (AttributeError, ValueError, OSError):
+            pass
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read(4096).decode("utf-8", "replace").strip()
+            if text:
+                said.append(text.splitlines()[0].strip())
 
 
 # --------------------------------------------------------------------------- the validator
@@ -984,7 +1026,8 @@ def _build_dataset(
         grid = c.array(m["grid"], "grid", "an (M, 3) list of points")
         if grid.ndim != 2 or grid.shape[1] != 3 or grid.shape[0] == 0:
             raise c.error("grid", f"expected an (M, 3) list of points, got {_shape_str(grid)}")
-        far = np.flatnonzero(~(np.linalg.norm(grid, axis=1) <= limits.WORKSPACE_MM))
+        with np.errstate(over="ignore"):
+            far = np.flatnonzero(~(np.linalg.norm(grid, axis=1) <= limits.WORKSPACE_MM))
         if far.size:
             c.bounded(f"point {int(far[0])}: " + limits.translation_problem(grid[far[0]]), "grid")
 

@@ -211,10 +211,13 @@ def distortion_problem(K: np.ndarray, dist: np.ndarray, image_size: tuple[int, i
 
 def translation_problem(t: np.ndarray) -> str | None:
     """Why a translation (mm) is implausible (beyond ``WORKSPACE_MM`` from the origin), or None."""
-    n = float(np.linalg.norm(np.asarray(t, float)))
+    t = np.asarray(t, float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        n = float(np.linalg.norm(t))
     if not n <= WORKSPACE_MM:
-        return (f"translation of {n:.6g} mm is beyond the workspace bound of {WORKSPACE_MM:g} mm "
-                "(lengths are mm: a value in metres or a typing mistake?)")
+        size = f"{n:.6g} mm" if np.isfinite(n) else f"a component of {float(np.abs(t).max()):.6g} mm"
+        return (f"translation of {size} is beyond the workspace bound of {WORKSPACE_MM:g} mm from the base "
+                "(lengths are mm: a value in metres, or a typing mistake?)")
     return None
 
 

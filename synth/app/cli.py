@@ -14,12 +14,16 @@ unless ``BASECAL_DEBUG=1`` is set.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
 from synth.app.common import DEMO_DATASET, CLIError
 from synth.app.demo import add_demo_parser
+from synth.app.export_cmd import add_export_parser
 from synth.app.generate_cmd import add_generate_parser
+from synth.app.import_cmd import add_import_parser
+from synth.app.validate_cmd import add_validate_parser
 from synth.app.replan_cmd import add_replan_parser
 from synth.app.report_cmd import add_report_parser
 from synth.app.run_cmd import add_run_parser
@@ -27,12 +31,21 @@ from synth.app.run_cmd import add_run_parser
 __all__ = ["main", "build_parser", "DEMO_DATASET", "CLIError", "COMMANDS"]
 
 #: The sub-commands, in the order ``basecal --help`` lists them.
-COMMANDS = (add_generate_parser, add_run_parser, add_replan_parser, add_report_parser, add_demo_parser)
+COMMANDS = (add_generate_parser, add_run_parser, add_replan_parser, add_report_parser, add_demo_parser,
+            add_import_parser, add_validate_parser, add_export_parser)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``basecal: error: run: ...``), exit status 2."""
+
+    def error(self, message: str):
+        cmd = self.prog.split(" ", 1)[1] + ": " if " " in self.prog else ""
+        self.exit(2, f"basecal: error: {cmd}{message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``basecal``."""
-    p = argparse.ArgumentParser(prog="basecal", description="Calibrate a manipulator's base displacement T_planned_actual.")
+    p = _Parser(prog="basecal", description="Calibrate a manipulator's base displacement T_planned_actual.")
     sub = p.add_subparsers(dest="command", required=True)
     for add in COMMANDS:
         add(sub)
@@ -53,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"basecal: error: {msg}", file=sys.stderr)
+        if getattr(args, "json", False):  # scripts get an object on stdout too
+            print(json.dumps({"ok": False, "error": msg}))
         return 2
 
 

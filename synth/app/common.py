@@ -1,13 +1,18 @@
-"""What every ``basecal`` command shares: the one-line user error and the
-refusal to write into an input folder."""
+"""What every ``basecal`` command shares: the one-line user error, the refusal to
+write into an input, output paths, machine-readable output and progress bars."""
 
 from __future__ import annotations
 
+import json
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CLIError", "DEMO_DATASET", "parse_vec", "dataset_root", "refuse_inside"]
+__all__ = ["CLIError", "DEMO_DATASET", "parse_vec", "dataset_root", "refuse_inside", "refuse_overlap",
+           "output_path", "input_path", "emit_json", "progress_enabled", "progress_bar", "add_output_flags",
+           "add_max_frames_flag", "frame_cap_of"]
 
 #: The embedded default dataset.
 DEMO_DATASET = Path(__file__).resolve().parents[2] / "datasets" / "demo"
@@ -18,13 +23,15 @@ class CLIError(Exception):
 
 
 def parse_vec(text: str, n: int, what: str) -> np.ndarray:
-    """``n`` comma-separated numbers from a flag's text, or a :class:`CLIError` naming the flag."""
+    """``n`` comma-separated finite numbers from a flag's text, or a :class:`CLIError` naming the flag."""
     try:
         v = np.array([float(x) for x in text.split(",")], dtype=float)
     except ValueError:
         raise CLIError(f"{what} must be {n} comma-separated numbers, got {text!r}") from None
     if v.shape != (n,):
         raise CLIError(f"{what} must be {n} comma-separated numbers, got {len(v)}")
+    if not np.all(np.isfinite(v)):
+        raise CLIError(f"{what} must be {n} finite numbers, got {text!r}")
     return v
 
 
@@ -34,8 +41,106 @@ def dataset_root(path: Path) -> Path:
     return p.parent if p.is_file() or p.name == "dataset.json" else p
 
 
-def refuse_inside(out: Path, root: Path, flag: str = "--out") -> None:
-    """The input folder is never written to: refuse an output inside it."""
-    o, r = Path(out).resolve(), Path(root).resolve()
-    if o == r or r in o.parents:
-        raise CLIError(f"{flag} {out} lies inside the input dataset {root}; the input folder is never written to")
+def _inside(a: Path, b: Path) -> bool:
+    """``a`` is ``b`` or lies inside it (both resolved, symlinks followed)."""
+    a, b = Path(a).resolve(), Path(b).resolve()
+    return a == b or b in a.parents
+
+
+def refuse_inside(out: Path, root: Path, flag: str = "--out", what: str = "dataset") -> None:
+    """The input folder is never written to: refuse an output inside it (the one
+    check every command makes, symlinks followed)."""
+    if _inside(out, root):
+        raise CLIError(f"{flag} {out} lies inside the input {what} {root}; the input folder is never written to "
+                       "(choose an output folder outside it)")
+
+
+def refuse_overlap(out: Path, folders=(), files=(), flag: str = "--out") -> None:
+    """For a command that writes a folder of its own from inputs: refuse an output inside
+    an input folder, and one that is or holds any input (replacing it would delete it)."""
+    for src in folders:
+        if src is not None:
+            refuse_inside(out, src, flag, "folder")
+    for src in (*folders, *files):
+        if src is not None and _inside(src, out):
+            raise CLIError(f"{flag} {out} is or holds the input {src}; writing there could destroy the input "
+                           "(choose an output folder elsewhere)")
+
+
+def output_path(text: str | None, flag: str = "--out", default: Path | None = None) -> Path:
+    """An output path given on the command line: empty refused (never silently a default)."""
+    if text is None:
+        if default is None:
+            raise CLIError(f"{flag} is required")
+        return default
+    if not text.strip():
+        raise CLIError(f"{flag} is empty; give a path (e.g. {flag} out/mine)")
+    if "\0" in text:
+        raise CLIError(f"{flag} contains a NUL character")
+    return Path(text)
+
+
+def input_path(text: str, flag: str) -> Path:
+    """An input path given on the command line: empty refused."""
+    if text is None or not str(text).strip():
+        raise CLIError(f"{flag} is empty; give a path")
+    if "\0" in str(text):
+        raise CLIError(f"{flag} contains a NUL character")
+    return Path(text)
+
+
+def emit_json(obj) -> None:
+    """Print one JSON object on stdout (``--json``)."""
+    print(json.dumps(obj, allow_nan=False, default=_jsonable))
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    raise TypeError(f"not JSON-serialisable: {type(x).__name__}")
+
+
+def progress_enabled(quiet: bool = False) -> bool:
+    """Progress bars: on a terminal only, and never under ``--quiet`` or ``--json``."""
+    return (not quiet) and sys.stderr.isatty()
+
+
+def progress_bar(total: int, desc: str, enabled: bool, unit: str = "file"):
+    """A tqdm bar on stderr, or None."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False)
+
+
+def add_output_flags(p, what: str = "the summary") -> None:
+    """``--json`` and ``--quiet`` on a sub-command."""
+    p.add_argument("--json", action="store_true", help=f"print one JSON object instead of {what} (for scripts)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary (errors still on stderr)")
+
+
+def add_max_frames_flag(p) -> None:
+    """``--max-frames`` on a sub-command that loads a dataset."""
+    from pipeline.io.limits import MAX_FRAMES
+
+    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help=f"refuse datasets of more frames (default {MAX_FRAMES}; a guard against runaway input)")
+
+
+def frame_cap_of(args):
+    """The ``with`` context of ``--max-frames`` (:func:`pipeline.io.dataset.frame_cap`)."""
+    import contextlib
+
+    from pipeline.io.dataset import frame_cap
+
+    n = getattr(args, "max_frames", None)
+    if n is None:
+        return contextlib.nullcontext()
+    if n < 1:
+        raise CLIError(f"--max-frames must be at least 1, got {n}")
+    return frame_cap(n)

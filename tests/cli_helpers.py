@@ -1,0 +1,68 @@
+"""Test helpers: ``basecal`` in-process with its output captured, refusal checks, folder hashes."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import os
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+DEMO = REPO / "datasets" / "demo"
+
+#: Exit status of a refusal (bad input).
+EXIT_REFUSED = 2
+
+
+def tree_hash(root: Path) -> dict[str, str]:
+    """sha256 of every file under ``root`` (and of every symlink's target path), by relative path."""
+    root = Path(root)
+    out = {}
+    for q in sorted(root.rglob("*")):
+        if q.is_symlink():
+            out[q.relative_to(root).as_posix()] = "link:" + os.readlink(q)
+        elif q.is_file():
+            out[q.relative_to(root).as_posix()] = hashlib.sha256(q.read_bytes()).hexdigest()
+    return out
+
+
+def basecal(*args, cwd: Path | None = None) -> tuple[int, str, str]:
+    """Run ``basecal ARGS`` in this process: ``(exit status, stdout, stderr)``."""
+    from synth.app.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    old = os.getcwd()
+    env = os.environ.pop("BASECAL_DEBUG", None)
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                rc = main([str(a) for a in args])
+            except SystemExit as e:  # argparse
+                rc = e.code if isinstance(e.code, int) else 2
+    finally:
+        os.chdir(old)
+        if env is not None:
+            os.environ["BASECAL_DEBUG"] = env
+    return rc, out.getvalue(), err.getvalue()
+
+
+def assert_refused(res: tuple[int, str, str], *needles: str) -> str:
+    """Exit status 2, exactly one stderr line ``basecal: error: ...`` holding every needle, no traceback."""
+    rc, out, err = res
+    assert "Traceback" not in err and "Traceback" not in out, err
+    assert rc == EXIT_REFUSED, (rc, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("basecal: error: "), lines[0]
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    return lines[0]
+
+
+def assert_ok(res: tuple[int, str, str]) -> str:
+    rc, out, err = res
+    assert rc == 0 and "Traceback" not in err, (rc, out, err)
+    return out
