@@ -10,7 +10,8 @@ import numpy as np
 
 from pipeline.io.dataset import DatasetError, DatasetWarning
 from pipeline.run import RunError, run_pipeline, write_result
-from synth.app.common import CLIError, dataset_root, refuse_inside
+from synth.app.common import (CLIError, add_max_frames_flag, add_output_flags, dataset_root, emit_json, frame_cap_of,
+                              input_path, output_path, refuse_inside)
 
 __all__ = ["add_run_parser", "cmd_run", "format_summary", "EXIT_INCONSISTENT"]
 
@@ -50,20 +51,49 @@ def format_summary(result) -> str:
 def cmd_run(args) -> int:
     """Handler of ``basecal run``."""
     sensors = tuple(s.strip() for s in args.sensors.split(",") if s.strip())
-    dataset = Path(args.dataset)
+    dataset = input_path(args.dataset, "DATASET")
     root = dataset_root(dataset)
-    out = Path(args.out) if args.out else Path("out") / (root.name or "run")
+    out = output_path(args.out, "--out", Path("out") / (root.name or "run"))
     refuse_inside(out, root)
     try:
-        with warnings.catch_warnings():  # dropped frames are reported in the summary, not as Python warnings
+        with warnings.catch_warnings(), frame_cap_of(args):  # dropped frames: in the summary, not as warnings
             warnings.simplefilter("ignore", DatasetWarning)
-            result = run_pipeline(dataset, sensors=sensors, depth=args.depth, self_calibrate=args.self_calibrate)
+            result = run_pipeline(root, sensors=sensors, depth=args.depth, self_calibrate=args.self_calibrate)
     except (DatasetError, RunError) as exc:
         raise CLIError(str(exc)) from None
+    except np.linalg.LinAlgError as exc:  # numerically unusable input that the plausibility bounds let through
+        raise CLIError(f"{root / 'dataset.json'}: the estimation did not converge (numpy: {exc}); check "
+                       "camera.T_base_camera, camera.K and the joints for values off by orders of magnitude "
+                       "(basecal validate lists what it finds)") from None
+    if args.no_timing:
+        result.timing_s = {}  # result.json then depends on the inputs only: compare runs byte for byte
     path = write_result(result, out)
-    print(format_summary(result))
-    print(f"result written to {path}")
+    if args.json:
+        emit_json(run_json(result, path))
+    elif not args.quiet:
+        print(format_summary(result))
+        print(f"result written to {path}")
     return 0 if result.trusted else EXIT_INCONSISTENT
+
+
+def run_json(result, path) -> dict:
+    """The one JSON object ``basecal run --json`` prints: the best estimate, what was used and refused."""
+    best = result.best()
+    return {
+        "ok": True,
+        "trusted": bool(result.trusted),
+        "result": str(path),
+        "dataset": result.dataset,
+        "source": best["source"],
+        "T_planned_actual": best["T_planned_actual"],
+        "translation_mm": best["translation_mm"],
+        "euler_zyx_rad": best["euler_zyx_rad"],
+        "std": best["std"],
+        "sensors": {k: {"T_planned_actual": v["T_planned_actual"], "std": v["std"]} for k, v in result.sensors.items()},
+        "frames_used": len(result.frames_used),
+        "frames_rejected": [{k: r.get(k) for k in ("frame", "sensor", "reason")} for r in result.frames_rejected],
+        "warnings": list(result.warnings),
+    }
 
 
 def add_run_parser(subparsers) -> argparse.ArgumentParser:
@@ -81,5 +111,9 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:
                    help="camera depth model: the exact sphere/disc silhouette (default) or the paper's area law (eq 17)")
     r.add_argument("--self-calibrate", action="store_true",
                    help="fit the area-law constant from the planned frames' encoder points")
+    r.add_argument("--no-timing", action="store_true",
+                   help="leave timings out of result.json (timing_s empty), so that two runs compare byte for byte")
+    add_max_frames_flag(r)
+    add_output_flags(r)
     r.set_defaults(func=cmd_run)
     return r
