@@ -35,8 +35,8 @@ import numpy as np
 from pipeline import defaults
 from pipeline.estimation.consistency import Consistency, check_consistency
 from pipeline.estimation.estimators import DegenerateGeometryError
-from pipeline.estimation.pairs import PointPairs, pair_points
-from pipeline.estimation.stages import Fusion, SensorEstimate, estimate_sensor, fuse_sensors
+from pipeline.estimation.pairs import pair_points
+from pipeline.estimation.stages import Fusion, estimate_sensor, fuse_sensors
 from pipeline.io.dataset import Dataset, load_dataset
 from pipeline.io.result import estimate_json, fusion_json, result_to_json, sensor_json, write_result
 from pipeline.robot import robot_from_dataset

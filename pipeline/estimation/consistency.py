@@ -24,7 +24,7 @@ import numpy as np
 
 from cameras.transforms import log_so3, skew
 
-__all__ = ["Consistency", "PointConsistency", "check_consistency", "residual_consistency", "CONSISTENCY_LEVEL",
+__all__ = ["Consistency", "PointConsistency", "check_consistency", "disagreement", "residual_consistency", "CONSISTENCY_LEVEL",
            "PARAMETERS"]
 
 #: The sensors are called inconsistent when their disagreement is beyond this
@@ -179,6 +179,29 @@ def _relative(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return d, G
 
 
+def disagreement(T_a: np.ndarray, cov_a: np.ndarray, T_b: np.ndarray, cov_b: np.ndarray):
+    """Two independent estimates of ``T_planned_actual`` against each other.
+
+    Parameters
+    ----------
+    T_a, T_b : (4, 4) float
+    cov_a, cov_b : (6, 6) float
+        Covariances of their left perturbations ``xi``.
+
+    Returns
+    -------
+    d : (6,) float
+        ``[t_a - t_b (mm), log(R_a R_b^T) (rad)]``.
+    S : (6, 6) float
+        Its covariance.
+    m2 : float
+        ``d^T S^-1 d``, chi-square with 6 dof when both are right.
+    """
+    d, G = _relative(np.asarray(T_a, float), np.asarray(T_b, float))
+    S = G @ (np.asarray(cov_a, float) + np.asarray(cov_b, float)) @ G.T
+    return d, S, float(d @ np.linalg.solve(S, d))
+
+
 def check_consistency(camera, encoders, camera_points=None, encoder_points=None) -> Consistency:
     """Compare the camera-only and the encoder-only estimates, and their points frame by frame.
 
@@ -193,11 +216,9 @@ def check_consistency(camera, encoders, camera_points=None, encoder_points=None)
     -------
     Consistency
     """
-    Tc, Te = camera.result.T_planned_actual, encoders.result.T_planned_actual
-    d, G = _relative(Tc, Te)
-    S = G @ (camera.result.covariance + encoders.result.covariance) @ G.T
+    d, S, m2 = disagreement(camera.result.T_planned_actual, camera.result.covariance,
+                            encoders.result.T_planned_actual, encoders.result.covariance)
     Si_d = np.linalg.solve(S, d)
-    m2 = float(d @ Si_d)
     frames, diff, pm2 = np.zeros(0, int), np.zeros((0, 3)), np.zeros(0)
     if camera_points is not None and encoder_points is not None:
         c, e = camera_points.by_frame(), encoder_points.by_frame()

@@ -1,0 +1,238 @@
+"""``basecal diagnose``: where the sim-to-real gap lies, which unmodelled effect causes it, how far it shrinks.
+
+:func:`diagnose` runs ``basecal run``'s stages on a recorded folder (never its
+``truth.json``), then
+
+1. **where** (:mod:`synth.diagnosis.stages`): every stage's gap against the
+   nominal simulator, with its noise floor and significance; the first
+   significant stage in data-flow order is where the gap lies;
+2. **which** (:mod:`synth.diagnosis.candidates`, :mod:`synth.diagnosis.photometric`):
+   every candidate effect of the vocabulary fitted on some grid points and
+   scored on the others; the best enters the verdict when it saves held-out
+   cost beyond its parameters' penalty, shrinks the gap and is of a size a
+   real rig has (:data:`PRACTICAL_MAGNITUDE` of its realistic minimum); when
+   one is not enough, pairs are tried;
+3. **how far**: the gap at every stage before and after the verdict's
+   effects, and the share of the first stage's gap above its noise floor
+   that remains (``unexplained``). A gap that no candidate explains stays
+   unexplained; it is never forced onto the nearest candidate.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.io.dataset import DatasetWarning
+from pipeline.run import run_pipeline
+from synth.diagnosis.candidates import CandidateFit, fit_candidate, fold_of_points, geometric_candidates, whitening
+from synth.diagnosis.forward import RigModel, predict_blobs
+from synth.diagnosis.stages import StageGap, observe, stage_gaps
+
+__all__ = ["Diagnosis", "CandidateReport", "diagnose", "PRACTICAL_MAGNITUDE", "MIN_SCORE", "MIN_SHRINK",
+           "PAIR_GAIN", "PAIR_TOP"]
+
+#: A fitted effect counts only when at least this fraction of the smallest size a real rig has.
+PRACTICAL_MAGNITUDE = 0.5
+#: Least held-out score (cost saved beyond the BIC penalty) for the verdict.
+MIN_SCORE = 10.0
+#: Least held-out shrink of the gap for the verdict.
+MIN_SHRINK = 0.3
+#: A pair enters the verdict when its score beats the best single's by this much.
+PAIR_GAIN = 10.0
+#: Pairs are formed from this many best single candidates.
+PAIR_TOP = 4
+#: Stages whose statistic the candidates' held-out predictions give directly.
+HELDOUT_STAGES = ("centroid", "area")
+
+
+@dataclass(frozen=True, eq=False)
+class CandidateReport:
+    """A candidate as ``diagnosis.json`` lists it."""
+
+    fit: CandidateFit
+    stage: str
+    gap_before: float
+    gap_after: float
+
+    @property
+    def shrink(self) -> float:
+        return float(1.0 - self.gap_after / self.gap_before) if self.gap_before > 0 else 0.0
+
+    @property
+    def practical(self) -> bool:
+        return all(m >= PRACTICAL_MAGNITUDE for m in self.fit.magnitudes)
+
+    @property
+    def credible(self) -> bool:
+        """Enough to enter the verdict."""
+        return self.fit.score >= MIN_SCORE and self.shrink >= MIN_SHRINK and self.practical
+
+    def to_json(self) -> dict:
+        e = self.fit.effects
+        return {
+            "effect": self.fit.name,
+            "params": e[0].values() if len(e) == 1 else {x.name: x.values() for x in e},
+            "stage": self.stage, "gap_before": self.gap_before, "gap_after": self.gap_after, "shrink": self.shrink,
+            "score": self.fit.score, "k": self.fit.k, "magnitude": list(self.fit.magnitudes),
+            "credible": self.credible,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Diagnosis:
+    """The record of a diagnosis (``diagnosis.json`` is :meth:`to_json`).
+
+    Attributes
+    ----------
+    stages : list of StageGap
+    first_stage : str or None
+        The first significant stage; None when no stage is significant.
+    candidates : list of CandidateReport
+        Best first.
+    verdict : list of CandidateReport
+        The effects that explain the gap (empty when none does, or no gap).
+    after : list of StageGap
+        Every stage with the verdict's effects in the simulator (empty without a verdict).
+    unexplained : float
+        Share of the first stage's gap above its noise floor that remains on
+        held-out points (1 when nothing explains it, 0 without a gap).
+    transform : dict
+        The camera-only estimate before and after the verdict's effects,
+        against the encoder-only one.
+    run : pipeline.run.RunResult
+    """
+
+    stages: list
+    first_stage: str | None
+    candidates: list
+    verdict: list
+    after: list
+    unexplained: float
+    transform: dict
+    run: object = None
+    notes: list = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {
+            "dataset": self.run.dataset if self.run is not None else None,
+            "stages": [g.to_json() for g in self.stages],
+            "first_stage": self.first_stage,
+            "candidates": [c.to_json() for c in self.candidates],
+            "verdict": [c.fit.name for c in self.verdict],
+            "unexplained": self.unexplained,
+            "after": [g.to_json() for g in self.after],
+            "transform": self.transform,
+            "notes": self.notes,
+        }
+
+    def effects(self) -> list:
+        """The verdict's fitted effects, in order."""
+        return [e for c in self.verdict for e in c.fit.effects]
+
+
+def _heldout_gap(obs, stage: str, uv, area) -> float:
+    if stage == "centroid":
+        return float(np.median(np.linalg.norm(obs.uv - uv, axis=1)))
+    return float(np.median(np.abs(obs.area / area - 1.0)))
+
+
+def _report(obs, fit: CandidateFit, stage: str, nominal) -> CandidateReport:
+    before = _heldout_gap(obs, stage, nominal.centroid_uv, nominal.area_px2)
+    after = _heldout_gap(obs, stage, fit.heldout["uv"], fit.heldout["area"])
+    return CandidateReport(fit, stage, before, after)
+
+
+def _primary_stage(gaps: list[StageGap]) -> str:
+    """The held-out stage candidates are judged on: the first significant of centroid / area, else the larger ratio."""
+    by = {g.stage: g for g in gaps}
+    sig = [s for s in HELDOUT_STAGES if s in by and by[s].significant]
+    if sig:
+        return sig[0]
+    return max(HELDOUT_STAGES, key=lambda s: by[s].ratio if s in by else 0.0)
+
+
+def _camera_only(run) -> dict:
+    e = run.estimates.get("camera")
+    return None if e is None else {"T_planned_actual": e.result.T_planned_actual.tolist()}
+
+
+def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None, progress=None) -> Diagnosis:
+    """Diagnose a recorded dataset folder against its nominal simulator.
+
+    Parameters
+    ----------
+    path : path-like
+        The dataset folder (never its ``truth.json``).
+    rng : np.random.Generator, optional
+        For the nominal simulations (default seeded 0: the same folder gives the same diagnosis).
+    progress : callable, optional
+        ``progress(step: str)`` after each fitted candidate (a progress bar's update).
+
+    Returns
+    -------
+    Diagnosis
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    tick = progress or (lambda step: None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        run = run_pipeline(path, reference=False)
+    obs = observe(run)
+    rig = RigModel.nominal(run.ds)
+    gaps = stage_gaps(obs, rig, rng)
+    tick("stages")
+    sig = [g for g in gaps if g.significant]
+    first = sig[0].stage if sig else None
+    notes = []
+    if first is None:
+        return Diagnosis(gaps, None, [], [], [], 0.0, {"camera_only": _camera_only(run)}, run, notes)
+    W, folds = whitening(obs, rig), fold_of_points(obs.points)
+    nominal = predict_blobs(rig, obs.joints)
+    stage = _primary_stage(gaps)
+    singles = []
+    for cls in geometric_candidates(rig):
+        singles.append(_report(obs, fit_candidate(obs, rig, [cls], W, folds), stage, nominal))
+        tick(cls.name)
+    singles.sort(key=lambda c: -c.fit.score)
+    verdict = [singles[0]] if singles and singles[0].credible else []
+    candidates = list(singles)
+    if verdict and _still_significant(obs, rig, verdict[0].fit.effects, gaps, rng):
+        best = verdict[0]
+        for other in [c for c in singles[1:PAIR_TOP + 1] if c.fit.score > 0]:
+            classes = [type(best.fit.effects[0]), type(other.fit.effects[0])]
+            pair = _report(obs, fit_candidate(obs, rig, classes, W, folds), stage, nominal)
+            tick(pair.fit.name)
+            candidates.append(pair)
+            if pair.fit.score > best.fit.score + PAIR_GAIN and pair.practical and pair.shrink >= MIN_SHRINK:
+                if len(verdict) == 1 or pair.fit.score > verdict[0].fit.score:
+                    verdict = [pair]
+        candidates.sort(key=lambda c: -c.fit.score)
+    after, unexplained, transform = _after(obs, rig, run, gaps, verdict, rng)
+    return Diagnosis(gaps, first, candidates, verdict, after, unexplained, transform, run, notes)
+
+
+def _still_significant(obs, rig, effects, gaps, rng) -> bool:
+    """Whether a held-out-relevant stage stays significant with ``effects`` in the simulator."""
+    after = stage_gaps(obs, rig.with_effects(effects), rng, repeats=20)
+    by = {g.stage: g for g in after}
+    return any(by[s].significant for s in HELDOUT_STAGES)
+
+
+def _after(obs, rig, run, gaps, verdict, rng):
+    by = {g.stage: g for g in gaps}
+    first = next(g for g in gaps if g.significant)
+    if not verdict:
+        return [], 1.0, {"camera_only": _camera_only(run)}
+    effects = [e for c in verdict for e in c.fit.effects]
+    after = stage_gaps(obs, rig.with_effects(effects), rng)
+    stage = first.stage if first.stage in HELDOUT_STAGES else verdict[0].stage
+    g0 = by[stage]
+    best = verdict[0]
+    excess_before = max(best.gap_before - g0.noise_floor, 1e-300)
+    excess_after = max(best.gap_after - g0.noise_floor, 0.0)
+    unexplained = float(min(1.0, excess_after / excess_before))
+    return after, unexplained, {"camera_only": _camera_only(run)}
