@@ -219,7 +219,7 @@ BAD_SOURCES = [
     ("pose: unknown unit", "camera_pose.yaml", "unit: cm\ntranslation: [27, 0, 90]\nrotation: [1, 0, 0, 0]\n",
      ("camera_pose.yaml", "field 'unit'", "unknown unit 'cm'")),
     ("pose in mm read as metres", "camera_pose.yaml", "translation: [270, 0, 900]\nrotation: [1, 0, 0, 0]\n",
-     ("dataset.json", "camera.T_base_camera", "beyond the workspace bound")),
+     ("camera_pose.yaml", "field 'translation'", "beyond the workspace bound", "read in m")),
     ("joints: not a number", "joints.csv", "image,joint1,joint2,joint3,joint4,joint5,joint6\n"
                                            "planned/000.png,0.1,abc,0,0,0,0\n",
      ("joints.csv", "row 2", "field 'joint2'", "expected a number, got 'abc'")),
@@ -237,7 +237,7 @@ BAD_SOURCES = [
      ("joints.csv", "field 'rows'", "2 joint readings for 12 images")),
     ("joints: degrees given as rad", "joints.csv", "image,joint1,joint2,joint3,joint4,joint5,joint6\n"
                                                    "planned/000.png,10,20,90,0,45,0\n",
-     ("dataset.json", "frames[0]", "field 'joints'", "degrees?")),
+     ("joints.csv", "row 2", "field 'joint1'", "degrees?", "--joint-unit deg")),
     ("urdf: tip not a link", "robot.urdf", None, ("robot.urdf", "field '--tip'", "'flange' is not a link")),
     ("urdf: not XML", "robot.urdf", "<robot><link name='flange'>", ("robot.urdf", "not valid XML")),
 ]
@@ -322,3 +322,24 @@ def test_rpy_is_ros_fixed_axes():
 
     for rpy in ([0.1, 0.2, 0.3], [np.pi - 1e-9, 0.0, 0.0], [0.0, np.pi / 2, 0.0], [1e-12, -1e-12, np.pi]):
         np.testing.assert_allclose(imp.rpy_to_R(rpy), euler_zyx_to_R(rpy[::-1]), rtol=0, atol=1e-15)
+
+
+EXAMPLE = DEMO.parent / "rig-example"
+
+
+@pytest.mark.parametrize("camera,joints", [("camera.yaml", "joints.csv"), ("camera_info.yaml", "joints.jsonl")])
+def test_worked_example_of_the_docs(tmp_path, camera, joints):
+    """docs/your-rig.md: import, validate, run, export on datasets/rig-example."""
+    before = tree_hash(EXAMPLE)
+    E = EXAMPLE
+    assert_ok(basecal("import", tmp_path / "my-rig", "--planned", E / "planned", "--actual", E / "actual",
+                      "--joints", E / joints, "--camera", E / camera, "--camera-pose", E / "camera_pose.yaml",
+                      "--urdf", E / "robot.urdf", "--tip", "flange", "--target", "sphere", "--radius", "12"))
+    out = assert_ok(basecal("validate", tmp_path / "my-rig"))
+    assert "valid: 12 frames (12 images, 12 joint readings), pairs: camera 6, encoders 6" in out
+    doc = json.loads(assert_ok(basecal("run", tmp_path / "my-rig", "--out", tmp_path / "res", "--json")))
+    assert doc["ok"] and doc["source"] == "fused" and doc["frames_used"] == 12
+    assert abs(doc["translation_mm"][0] + 10.0) < 1.0 and abs(doc["translation_mm"][1] + 60.0) < 1.0
+    urdf = assert_ok(basecal("export", tmp_path / "res" / "result.json", "--format", "urdf"))
+    assert '<joint name="planned_base_to_actual_base" type="fixed">' in urdf
+    assert tree_hash(EXAMPLE) == before

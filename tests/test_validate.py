@@ -109,3 +109,38 @@ def test_joints_that_put_the_target_behind_the_camera_warn(ds):
     _save(ds, m)
     rep = validate_dataset(ds)
     assert rep.ok and any("behind the camera" in w for w in rep.warnings)
+
+
+class _TTY:
+    """A stderr that says it is a terminal (tqdm then draws)."""
+
+    def __init__(self):
+        import io
+
+        self.buf = io.StringIO()
+
+    def isatty(self):
+        return True
+
+    def write(self, s):
+        return self.buf.write(s)
+
+    def flush(self):
+        pass
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_progress_bar_on_a_terminal_only_and_not_under_quiet(ds, monkeypatch, capsys, quiet):
+    import sys
+
+    from synth.app.cli import main
+
+    tty = _TTY()
+    monkeypatch.setattr(sys, "stderr", tty)
+    rc = main(["validate", str(ds)] + (["--quiet"] if quiet else []))
+    assert rc == 0
+    drew = "checking images" in tty.buf.getvalue()
+    assert drew is (not quiet)
+    monkeypatch.undo()
+    rc, out, err = basecal("validate", ds)  # not a terminal: no bar
+    assert rc == 0 and err == ""

@@ -44,6 +44,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from cameras.transforms import check_rigid, invert_T, quat_to_R
+from pipeline.io import limits
 from pipeline.io.dataset import (
     DIST_COUNTS,
     FORMAT,
@@ -326,9 +327,20 @@ def _read_opencv_camera(p: Path) -> CameraIntrinsics:
             if not nd.isReal() and not nd.isInt():
                 raise SourceError(p, "expected a number of pixels", field=key)
             size.append(nd.real())
-        return CameraIntrinsics(_image_size(size[0], size[1], p, "image_width", "image_height"), K, dist, "opencv")
+        cam = CameraIntrinsics(_image_size(size[0], size[1], p, "image_width", "image_height"), K, dist, "opencv")
     finally:
         fs.release()
+    return _plausible(p, cam, kname, dname)
+
+
+def _plausible(p: Path, cam: CameraIntrinsics, kfield: str, dfield: str) -> CameraIntrinsics:
+    """The plausibility bounds of ``basecal run`` (pipeline.io.limits), naming the source file."""
+    for problem, fld in ((limits.image_size_problem(*cam.image_size), "image size"),
+                         (limits.intrinsics_problem(cam.K, cam.image_size), kfield),
+                         (limits.distortion_problem(cam.K, cam.dist, cam.image_size), dfield)):
+        if problem is not None:
+            raise SourceError(p, problem, field=fld)
+    return cam
 
 
 def _read_ros_camera(p: Path, doc: dict) -> CameraIntrinsics:
@@ -370,7 +382,7 @@ def _read_ros_camera(p: Path, doc: dict) -> CameraIntrinsics:
         if coeffs.size not in (0, n):
             raise SourceError(p, f"distortion model {model!r} has {n} coefficients, got {coeffs.size}", field=dname)
     dist = coeffs if coeffs.size else np.zeros(5)
-    return CameraIntrinsics(_image_size(w, h, p, wname, hname), K, dist, kind)
+    return _plausible(p, CameraIntrinsics(_image_size(w, h, p, wname, hname), K, dist, kind), kname, dname)
 
 
 # --------------------------------------------------------------------------- transforms
@@ -501,9 +513,14 @@ def read_transform(path: str | os.PathLike, *, unit: str | None = None, key: str
     T[:3, :3] = R
     T[:3, 3] = np.asarray(t, float) * scale
     try:
-        return check_rigid(T, name=rfield)
+        T = check_rigid(T, name=rfield)
     except ValueError as e:
         raise SourceError(p, f"not a rigid transform ({e})", field=rfield) from None
+    problem = limits.translation_problem(T[:3, 3])
+    if problem is not None:
+        raise SourceError(p, f"{problem}; read in {u} (say 'unit: mm' in the file, or --pose-unit, if that is wrong)",
+                          field=prefix + tk if "matrix" not in doc and "T" not in doc else rfield)
+    return T
 
 
 # --------------------------------------------------------------------------- joints
@@ -565,7 +582,7 @@ def _is_float(text: str) -> bool:
 
 
 def read_joints(path: str | os.PathLike, *, n_joints: int | None = None, joint_names: Sequence[str] | None = None,
-                unit: str = "rad", session: str | None = None) -> JointTable:
+                unit: str = "rad", session: str | None = None, bounds: np.ndarray | None = None) -> JointTable:
     """Read a log of joint readings: CSV or JSON lines (``.jsonl`` / ``.ndjson``).
 
     CSV: a header row (any cell not a number) names the columns; columns
@@ -593,6 +610,9 @@ def read_joints(path: str | os.PathLike, *, n_joints: int | None = None, joint_n
         Unit of the readings of revolute joints (converted to rad).
     session : {"planned", "actual"}, optional
         The session of every row (a joints file a session).
+    bounds : (n, 2) float, optional
+        Accepted range of each reading (``pipeline.io.limits.joint_bounds``
+        of the robot); a reading beyond it is refused naming its row.
 
     Returns
     -------
@@ -620,6 +640,13 @@ def read_joints(path: str | os.PathLike, *, n_joints: int | None = None, joint_n
             raise SourceError(p, f"unknown session {r.session!r}; expected 'planned' or 'actual'", row=r.row,
                               field="session")
         q = None if r.q is None else r.q * scale
+        if q is not None and bounds is not None and len(q) == len(bounds):
+            out = limits.joint_problem(q, bounds, "the robot's limits; 2 pi rad where none are stated")
+            if out is not None:
+                j, why = out
+                name = table.joint_names[j] if table.joint_names else f"joint {j + 1}"
+                raise SourceError(p, why + (" (or pass --joint-unit deg)" if unit == "rad" and "degrees?" in why else ""),
+                                  row=r.row, field=name)
         rows.append(JointRow(r.row, q, r.image, session or r.session, r.index, r.time))
     return JointTable(table.file, tuple(rows), table.joint_names)
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from pipeline.io import importers as imp
 from pipeline.io.dataset import DatasetError
+from pipeline.io.limits import joint_bounds
 from synth.app.common import (
     CLIError,
     add_output_flags,
@@ -86,19 +87,22 @@ def cmd_import(args) -> int:
         if urdf is not None:
             robot, T_base_link0 = imp.urdf_robot(urdf, args.tip, args.base)
             joint_names, n_joints, robot_name = list(robot.joint_names), robot.n_joints, robot.name
+            bounds = joint_bounds(list(robot.joint_types), robot.joint_limits)
         else:
             dh_rows = imp.read_dh(dh)
             n_joints = len(dh_rows)
+            bounds = joint_bounds(["revolute"] * n_joints, None)
         if planned is not None:
             images, notes = imp.session_images(planned, actual)
         else:
             images, notes = imp.table_images(images_dir, table)
         tables = []
         if joints_one is not None:
-            tables = [imp.read_joints(joints_one, n_joints=n_joints, joint_names=joint_names, unit=args.joint_unit)]
+            tables = [imp.read_joints(joints_one, n_joints=n_joints, joint_names=joint_names, unit=args.joint_unit,
+                                      bounds=bounds)]
         elif jp is not None:
-            tables = [imp.read_joints(f, n_joints=n_joints, joint_names=joint_names, unit=args.joint_unit, session=s)
-                      for f, s in ((jp, "planned"), (ja, "actual"))]
+            tables = [imp.read_joints(f, n_joints=n_joints, joint_names=joint_names, unit=args.joint_unit, session=s,
+                                      bounds=bounds) for f, s in ((jp, "planned"), (ja, "actual"))]
         joints, how = (None, "none")
         if tables:
             joints, how = imp.match_joints(images, tables, how=args.match, tolerance_s=args.time_tolerance)
