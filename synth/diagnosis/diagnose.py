@@ -115,6 +115,8 @@ class Diagnosis:
     transform: dict
     run: object = None
     notes: list = field(default_factory=list)
+    obs: object = None
+    rig: object = None
 
     def to_json(self) -> dict:
         return {
@@ -155,9 +157,14 @@ def _primary_stage(gaps: list[StageGap]) -> str:
     return max(HELDOUT_STAGES, key=lambda s: by[s].ratio if s in by else 0.0)
 
 
-def _camera_only(run) -> dict:
-    e = run.estimates.get("camera")
-    return None if e is None else {"T_planned_actual": e.result.T_planned_actual.tolist()}
+def _transform(run) -> dict:
+    """The camera-only estimate against the encoder-only one, before any correction."""
+    c = run.consistency
+    out = {"camera_before_sigma": None if c is None else c.sigma, "camera_after_sigma": None, "camera_after": None}
+    for s in ("camera", "encoders"):
+        e = run.estimates.get(s)
+        out[f"{s}_T_planned_actual"] = None if e is None else e.result.T_planned_actual.tolist()
+    return out
 
 
 def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None, progress=None) -> Diagnosis:
@@ -189,7 +196,7 @@ def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None,
     first = sig[0].stage if sig else None
     notes = []
     if first is None:
-        return Diagnosis(gaps, None, [], [], [], 0.0, {"camera_only": _camera_only(run)}, run, notes)
+        return Diagnosis(gaps, None, [], [], [], 0.0, _transform(run), run, notes, obs, rig)
     W, folds = whitening(obs, rig), fold_of_points(obs.points)
     nominal = predict_blobs(rig, obs.joints)
     stage = _primary_stage(gaps)
@@ -212,7 +219,7 @@ def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None,
                     verdict = [pair]
         candidates.sort(key=lambda c: -c.fit.score)
     after, unexplained, transform = _after(obs, rig, run, gaps, verdict, rng)
-    return Diagnosis(gaps, first, candidates, verdict, after, unexplained, transform, run, notes)
+    return Diagnosis(gaps, first, candidates, verdict, after, unexplained, transform, run, notes, obs, rig)
 
 
 def _still_significant(obs, rig, effects, gaps, rng) -> bool:
@@ -226,7 +233,7 @@ def _after(obs, rig, run, gaps, verdict, rng):
     by = {g.stage: g for g in gaps}
     first = next(g for g in gaps if g.significant)
     if not verdict:
-        return [], 1.0, {"camera_only": _camera_only(run)}
+        return [], 1.0, _transform(run)
     effects = [e for c in verdict for e in c.fit.effects]
     after = stage_gaps(obs, rig.with_effects(effects), rng)
     stage = first.stage if first.stage in HELDOUT_STAGES else verdict[0].stage
@@ -235,4 +242,4 @@ def _after(obs, rig, run, gaps, verdict, rng):
     excess_before = max(best.gap_before - g0.noise_floor, 1e-300)
     excess_after = max(best.gap_after - g0.noise_floor, 0.0)
     unexplained = float(min(1.0, excess_after / excess_before))
-    return after, unexplained, {"camera_only": _camera_only(run)}
+    return after, unexplained, _transform(run)
