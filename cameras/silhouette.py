@@ -504,3 +504,69 @@ def area_law_constant(K: np.ndarray, shape: str, radius: float, z0: float) -> fl
     if not z0 > 0:
         raise ValueError(f"z0 must be > 0 (mm), got {z0}")
     return float(np.pi * ff * radius**2 / z0**2)
+
+
+# --------------------------------------------------------------------------- tilted discs (appended)
+_TILTED_ITER = 30
+_TILTED_TOL = (1e-7, 1e-9)  # px (centre), log area: the conic's own rounding is ~1e-11
+
+
+def disc_from_ellipse_tilted(K: np.ndarray, centre_uv: np.ndarray, area, radius, normal_camera) -> np.ndarray:
+    """Exact centres of tilted discs of known normal from their image ellipses' centres and areas.
+
+    The inverse of :func:`disc_ellipse` for a known normal: the disc centre
+    ``c = Z K^-1 [u_c, v_c, 1]`` is found (Newton's method on ``(u_c, v_c, log Z)``)
+    whose ellipse has the given centre and area. A tilted disc's ellipse is smaller
+    than a facing disc's at the same depth (to first order by ``cos`` of the angle
+    between the normal and the line of sight, and larger by ``1 / cos`` of the
+    line of sight's angle off the axis), and its centre is not the projection of
+    the disc's centre.
+
+    Parameters
+    ----------
+    K : (3, 3) float, px
+    centre_uv : (N, 2) or (2,) float, px
+        The ellipses' centres.
+    area : float or (N,) float, px^2
+    radius : float or (N,) float, mm
+    normal_camera : (3,) or (N, 3) float, camera frame
+        The discs' normals (either sign).
+
+    Returns
+    -------
+    c_camera : (N, 3) float, mm, camera frame
+
+    Raises
+    ------
+    ValueError
+        If a disc would be seen edge-on, or Newton's method does not converge.
+    """
+    K, m, a_n, R = _ellipse_inputs(K, centre_uv, area, radius)
+    n_pts = len(m)
+    nrm = np.broadcast_to(np.asarray(normal_camera, dtype=float).reshape(-1, 3), (n_pts, 3))
+    target = np.column_stack([np.asarray(centre_uv, dtype=float).reshape(-1, 2), np.log(a_n * K[0, 0] * K[1, 1])])
+    # start: the facing disc; x = (u_c, v_c, log Z)
+    x = np.column_stack([target[:, :2], np.log(R * np.sqrt(np.pi / a_n))])
+    Ki = np.linalg.inv(K)
+
+    def forward(x):
+        ray = np.column_stack([x[:, :2], np.ones(len(x))]) @ Ki.T
+        e = disc_ellipse(K, ray * np.exp(x[:, 2:3]), R, nrm)
+        return np.column_stack([e.centre_uv, np.log(e.area)])
+
+    step = np.array([1e-4, 1e-4, 1e-7])
+    for _ in range(_TILTED_ITER):
+        f = forward(x)
+        r = f - target
+        if np.all(np.abs(r[:, :2]) < _TILTED_TOL[0]) and np.all(np.abs(r[:, 2]) < _TILTED_TOL[1]):
+            break
+        J = np.empty((n_pts, 3, 3))
+        for k in range(3):
+            dx = np.zeros(3)
+            dx[k] = step[k]
+            J[:, :, k] = (forward(x + dx) - forward(x - dx)) / (2.0 * step[k])
+        x = x - np.linalg.solve(J, r[..., None])[..., 0]
+    else:
+        raise ValueError("disc_from_ellipse_tilted did not converge: check the normals (a disc near edge-on?)")
+    ray = np.column_stack([x[:, :2], np.ones(n_pts)]) @ Ki.T
+    return ray * np.exp(x[:, 2:3])

@@ -26,8 +26,10 @@ from pipeline.vision.blobs import (
     Blob,
     BlobParams,
     BlobRejected,
+    detect_blobs,
     extract_blob,
     extract_blobs,
+    measure_blob,
     to_grey,
 )
 
@@ -58,10 +60,14 @@ ELLIPSE_AXIS_TOL_PX = 0.05
 ELLIPSE_ANGLE_TOL_RAD = 0.005
 REFLECTION_RATIO_TOL = 0.02  # second_best_ratio vs the true area ratio
 SATURATED_CENTROID_TOL_PX = 0.05
+# small dark dots (R = 3 to 5 px, blur up to 0.7 px; the blur test spreads the edge over 2 px):
+# |mean relative area error|, the flat limb model
+SMALL_DOT_AREA_TOL_REL = 0.01
 REAL_CENTROID_TOL_PX = 0.3  # per dot, vs SimpleBlobDetector / moment centroid
 REAL_CENTROID_RMS_PX = 0.1  # over all dots of an image
 
-REAL_DIR = Path("/work/shared/real/rct-circle-grid-10x10/images")
+# the real photographs, committed with the repository (datasets/real/rct-circle-grid-10x10)
+REAL_DIR = Path(__file__).resolve().parent.parent / "datasets" / "real" / "rct-circle-grid-10x10" / "images"
 
 SUPERSAMPLE = 8
 BG_LEVEL = 40.0  # 8-bit background grey level of the synthetic scenes
@@ -585,6 +591,78 @@ def test_extract_blobs_mixed_inputs(rng, tmp_path):
     assert isinstance(out[0], Blob) and isinstance(out[2], Blob)
     assert isinstance(out[1], BlobRejected) and out[1].reason == "empty_image"
     assert np.allclose(out[0].centroid_uv, out[2].centroid_uv, atol=1e-6)
+
+
+# ---------------------------------------------------------------- polarity, many targets, flat limb
+
+DARK_EQUIV_TOL = 1e-9  # a dark target and its inverted bright image: the same numbers
+
+
+def test_dark_polarity_measures_the_inverted_image(rng):
+    shape = (96, 128)
+    bright = scene(render_ellipse(shape, 60.3, 44.8, 9.0, 7.0, 0.4), background(shape, "gradient", rng), rng,
+                   noise=1.5)
+    dark = np.invert(bright)  # 255 - value: dark target on a light background
+    b = extract_blob(bright)
+    d = extract_blob(dark, params=BlobParams(polarity="dark"))
+    assert np.allclose(b.centroid_uv, d.centroid_uv, atol=DARK_EQUIV_TOL, rtol=0)
+    assert abs(b.area_px2 - d.area_px2) <= DARK_EQUIV_TOL * b.area_px2
+    # a float image within [0, 1]: 1 - value
+    f = extract_blob(1.0 - bright / 255.0, params=BlobParams(polarity="dark"))
+    assert np.allclose(f.centroid_uv, b.centroid_uv, atol=EQUIV_CENTROID_TOL_PX)
+    reject_reason(dark)  # taken for a bright target it is refused
+    with pytest.raises(ValueError, match="polarity"):
+        BlobParams(polarity="grey")
+
+
+def test_detect_and_measure_many_targets(rng):
+    shape = (120, 200)
+    centres = [(30.2, 30.7, 6.0), (90.6, 31.1, 7.5), (150.3, 29.4, 5.0), (60.4, 85.9, 9.0), (140.8, 88.2, 4.0)]
+    cov = sum(render_ellipse(shape, cx, cy, r) for cx, cy, r in centres)
+    img = scene(cov, background(shape, "vignette", rng), rng, noise=1.0)
+    det = detect_blobs(img)
+    assert len(det) == len(centres)
+    found = []
+    for cx, cy, r in centres:
+        i = int(np.argmin(np.hypot(det.centroid_uv[:, 0] - cx, det.centroid_uv[:, 1] - cy)))
+        blob = measure_blob(det, i)
+        found.append(i)
+        assert np.hypot(*(blob.centroid_uv - (cx, cy))) < BACKGROUND_CENTROID_TOL_PX
+        assert abs(blob.area_px2 / (math.pi * r * r) - 1.0) < BACKGROUND_AREA_TOL_REL
+        assert blob.quality.second_best_ratio == 0.0 and blob.quality.n_candidates == len(centres)
+    assert sorted(found) == list(range(len(centres)))
+    # the same numbers as extract_blob on the image of one target
+    one = scene(render_ellipse(shape, 60.4, 85.9, 9.0), background(shape, "flat", rng), rng, noise=1.0)
+    d1 = detect_blobs(one)
+    assert len(d1) == 1
+    m, e = measure_blob(d1, 0), extract_blob(one)
+    assert np.allclose(m.centroid_uv, e.centroid_uv, atol=1e-12) and m.area_px2 == e.area_px2
+    assert det.params == BlobParams() and det.threshold > 0 and det.noise > 0
+    with pytest.raises(BlobRejected) as info:
+        detect_blobs(np.full(shape, 7, np.uint8))
+    assert info.value.reason == "empty_image"
+
+
+@pytest.mark.parametrize("blur", [0.0, 0.7])
+def test_flat_limb_model_on_small_printed_dots(rng, blur):
+    """Dark dots of radius 3 to 5 px on white: the flat limb fit alone is unbiased."""
+    shape = (48, 48)
+    params = BlobParams(polarity="dark", limb_model="flat")
+    for r in (3.0, 4.0, 5.0):
+        errs = []
+        for _ in range(6):
+            cx, cy = random_centre(rng, shape)
+            cov = render_ellipse(shape, cx, cy, r)
+            if blur:
+                cov = cv2.GaussianBlur(cov, (0, 0), blur)
+            img = to_dtype(230.0 - 180.0 * cov + rng.normal(0.0, 1.0, shape), np.uint8)
+            blob = extract_blob(img, params=params, min_area_px2=5.0)
+            assert np.hypot(blob.centroid_uv[0] - cx, blob.centroid_uv[1] - cy) < BACKGROUND_CENTROID_TOL_PX
+            assert blob.quality.limb_shading == 0.0
+            errs.append(blob.area_px2 / (math.pi * r * r) - 1.0)
+        assert abs(np.mean(errs)) < SMALL_DOT_AREA_TOL_REL, (r, errs)
+    with pytest.raises(ValueError, match="limb_model"):
+        BlobParams(limb_model="shaded")
 
 
 # ---------------------------------------------------------------- real images

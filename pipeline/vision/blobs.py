@@ -181,6 +181,7 @@ among :data:`REJECT_REASONS` and a message that says what was seen.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from dataclasses import dataclass
@@ -197,8 +198,11 @@ __all__ = [
     "BlobParams",
     "BlobQuality",
     "BlobRejected",
+    "Detection",
+    "detect_blobs",
     "extract_blob",
     "extract_blobs",
+    "measure_blob",
     "to_grey",
 ]
 
@@ -279,6 +283,18 @@ class BlobParams:
         Reject a blob whose half-level region touches the image border.
     max_candidates : int
         At most this many detection components (the largest) are examined.
+    limb_model : {'auto', 'flat'}
+        The edge fit's limb models: the flat, shaded and asymmetric ones, chosen
+        by their significance (default, for a sphere), or the flat one alone (a
+        printed disc, whose edge is a step: on small, sharpened dots the shaded
+        terms take up the ringing of the edge and only add noise).
+    polarity : {'bright', 'dark'}
+        The target is brighter than its surroundings (default: the sphere
+        target) or darker (printed dots on white paper).  A dark target is
+        measured on the inverted image (integer images: ``max - value``; float
+        images within [0, 1]: ``1 - value``; other float images: ``-value``),
+        so every step above holds unchanged; its saturation is the black
+        level (the inverted dtype maximum), ``saturation_level`` is ignored.
     """
 
     colour_mode: str = "luminance"
@@ -296,8 +312,14 @@ class BlobParams:
     saturation_level: float | None = None
     reject_border: bool = True
     max_candidates: int = 16
+    polarity: str = "bright"
+    limb_model: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.limb_model not in ("auto", "flat"):
+            raise ValueError(f"limb_model must be 'auto' or 'flat', not {self.limb_model!r}")
+        if self.polarity not in ("bright", "dark"):
+            raise ValueError(f"polarity must be 'bright' or 'dark', not {self.polarity!r}")
         if self.colour_mode not in ("luminance", "max", "mean"):
             raise ValueError(f"colour_mode must be 'luminance', 'max' or 'mean', not {self.colour_mode!r}")
         if self.channel_order not in ("rgb", "bgr"):
@@ -473,8 +495,9 @@ class BlobRejected(ValueError):
 
 def _saturation_level(a: np.ndarray, params: BlobParams) -> float:
     """The clipped value: the override, the integer dtype's maximum, or 1.0 for a
-    float image within [0, 1] (no saturation test for other float images)."""
-    if params.saturation_level is not None:
+    float image within [0, 1] (no saturation test for other float images).  ``a`` is
+    the image as measured (inverted for a dark target, whose override is ignored)."""
+    if params.saturation_level is not None and params.polarity == "bright":
         return float(params.saturation_level)
     if np.issubdtype(a.dtype, np.integer):
         return float(np.iinfo(a.dtype).max)
@@ -1052,13 +1075,14 @@ def _conic_along_rays(q, cx, cy, th) -> np.ndarray:
     return (-bb + np.sqrt(np.maximum(bb * bb - 4.0 * aa * cc, 0.0))) / (2.0 * aa)
 
 
-def _edge_silhouette(dw, valid, cx, cy, major, minor, ang, sigma0, noise, method):
+def _edge_silhouette(dw, valid, cx, cy, major, minor, ang, sigma0, noise, method, shaded=True):
     """The true silhouette from its edge (see the module notes).
 
     ``dw``: the background-subtracted window; ``valid``: its pixels the fit may use;
     ``(cx, cy), major, minor, ang``: a first ellipse (coverage moments); ``sigma0``: a
     first edge blur, px; ``noise``: the local noise; ``method``: 'edge' (the limb fit)
-    or 'gradient' (the rays alone).
+    or 'gradient' (the rays alone); ``shaded``: whether the shaded limb models are
+    tried (False: the flat model alone, for a printed target).
 
     Returns None when the edge cannot be measured, else a dict: area (px^2), centre
     (window coordinates), axes (major, minor, angle), sigma (PSF, px), shading (the
@@ -1131,6 +1155,8 @@ def _edge_silhouette(dw, valid, cx, cy, major, minor, ang, sigma0, noise, method
             if data is None:
                 return None
             f0 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_FLAT)
+        if not shaded:
+            return _flat_result(f0, ecx, ecy, ea, eb, rme)
         f1 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_SHADED)
         f01 = _fstat(f0, f1)
         # the asymmetric terms (where the shading matters at all): one Levenberg-Marquardt
@@ -1161,6 +1187,20 @@ def _edge_silhouette(dw, valid, cx, cy, major, minor, ang, sigma0, noise, method
     return {"area": area, "centre": (float(q[0]), float(q[1])), "axes": _conic_axes(q), "sigma": sig,
             "shading": wgt, "area_std": math.sqrt(var) if var >= 0 else math.nan, "method": "edge",
             "t": t, "w2": w2, "fits": (f0, f1, f2)}
+
+
+def _flat_result(f0, ecx, ecy, ea, eb, rme):
+    """The flat limb fit as the silhouette (``limb_model='flat'``), with the same checks."""
+    q = f0["q"]
+    if not (np.isfinite(q).all() and q[2] * q[4] - q[3] ** 2 > 0):
+        return None
+    area = _conic_area(q)
+    if math.hypot(q[0] - ecx, q[1] - ecy) > 0.25 * rme + 1.0 or not 0.7 < area / (math.pi * ea * eb) < 1.4:
+        return None
+    var = f0["var_area"]
+    return {"area": area, "centre": (float(q[0]), float(q[1])), "axes": _conic_axes(q), "sigma": f0["sigma"],
+            "shading": 0.0, "area_std": math.sqrt(var) if var >= 0 else math.nan, "method": "edge",
+            "t": math.nan, "w2": 0.0, "fits": (f0, None, None)}
 
 
 # --------------------------------------------------------------------------
@@ -1203,58 +1243,14 @@ def extract_blob(
     ValueError
         For an array that is not an image.
     """
-    a = np.asarray(image)
-    if a.size == 0 or a.ndim < 2 or min(a.shape[:2]) < 3:
-        raise BlobRejected("empty_image", f"image of shape {a.shape} holds no pixels to search")
-    if a.dtype == bool:
-        a = a.astype(np.uint8) * np.uint8(255)
-    g = to_grey(a, params)
-    if not np.isfinite(g).all():
-        finite = np.isfinite(g)
-        if not finite.any():
-            raise BlobRejected("empty_image", "image holds no finite value")
-        g = np.where(finite, g, np.float32(g[finite].min()))
-    h, w = g.shape
-    gmin, gmax, _, _ = cv2.minMaxLoc(g)
-    span = gmax - gmin
-    if span <= 0.0 or span <= 1e-9 * max(1.0, abs(gmax)):
-        raise BlobRejected("empty_image", f"constant image (every pixel = {gmax:g})")
-    # quantisation step: one grey level, or 1/255 of the range of a float image
-    quant = 1.0 if np.issubdtype(a.dtype, np.integer) else span / 255.0
-    sigma_floor = quant / math.sqrt(12.0)
-    sat_level = _saturation_level(a, params)
-
+    a, g, sigma_floor, sat_level = _prepare(image, params)
     scale = float(params.background_scale_px)
     if expected_area is not None and expected_area > 0:
         scale = max(scale, 2.5 * math.sqrt(4.0 * expected_area / math.pi))
 
     for _attempt in range(3):
-        bg = _coarse_background(g, scale)
-        d = g - bg
-        sub = d[::4, ::4].ravel() if d.size > 40000 else d.ravel()
-        med_d, sig_d = _robust_loc_scale(sub)
-        sig_d = max(sig_d, sigma_floor)
-        dmax = float(cv2.minMaxLoc(d)[1])
-        thr = med_d + max(params.detect_sigma * sig_d, 0.1 * (dmax - med_d))
-        mask = (d > thr).view(np.uint8)
-        labels = _label(mask)
-        stats, cents = labels.stats, labels.centroids
-        areas = stats[1:, cv2.CC_STAT_AREA]
-        idx = np.nonzero(areas >= _MIN_COMPONENT_PX)[0] + 1
-        if idx.size == 0:
-            raise BlobRejected(
-                "no_target",
-                f"nothing above the background + {params.detect_sigma:g} sigma "
-                f"(sigma = {sig_d:.3g}, brightest excess {dmax - med_d:.3g}) in more than "
-                f"{_MIN_COMPONENT_PX - 1} connected pixels",
-            )
-        idx = idx[np.argsort(-stats[idx, cv2.CC_STAT_AREA], kind="stable")][: params.max_candidates]
-        cands = []
-        for lab in idx:
-            x, y, ww, hh, ar = (int(v) for v in stats[lab])
-            crop = d[y : y + hh, x : x + ww]
-            pk = float(crop[labels.window(x, y, x + ww, y + hh) == lab].max()) - med_d
-            cands.append(_Cand(int(lab), x, y, ww, hh, ar, pk, (float(cents[lab][0]), float(cents[lab][1]))))
+        d, med_d, _sig, _thr, labels, idx = _detect_once(g, scale, params, sigma_floor)
+        cands = [_candidate(d, med_d, labels, int(lab)) for lab in idx[: params.max_candidates]]
         if expected_area is not None and expected_area > 0:
             best = min(cands, key=lambda c: (abs(math.log(c.area / expected_area)), -c.peak))
         else:
@@ -1264,9 +1260,203 @@ def extract_blob(
             break
         scale = 2.5 * size
 
-    n_candidates = len(np.nonzero(areas >= _MIN_COMPONENT_PX)[0])
-    return _refine(a, g, d, med_d, labels, best, cands, n_candidates, sigma_floor, sat_level,
+    return _refine(a, g, d, med_d, labels, best, cands, int(idx.size), sigma_floor, sat_level,
                    min_area_px2, expected_area, params)
+
+
+def _invert(a: np.ndarray) -> np.ndarray:
+    """The image with its polarity reversed (see ``BlobParams.polarity``)."""
+    if np.issubdtype(a.dtype, np.integer):
+        return np.invert(a)  # max - a (unsigned), max + min - a (signed)
+    if a.size and float(np.nanmin(a)) >= 0.0 and float(np.nanmax(a)) <= 1.0:
+        return 1.0 - a
+    return -a
+
+
+def _prepare(image: np.ndarray, params: BlobParams):
+    """The image as measured (inverted for a dark target), its grey levels, the
+    quantisation noise floor and the saturation level; the empty-image refusals."""
+    a = np.asarray(image)
+    if a.size == 0 or a.ndim < 2 or min(a.shape[:2]) < 3:
+        raise BlobRejected("empty_image", f"image of shape {a.shape} holds no pixels to search")
+    if a.dtype == bool:
+        a = a.astype(np.uint8) * np.uint8(255)
+    if params.polarity == "dark":
+        a = _invert(a)
+    g = to_grey(a, params)
+    if not np.isfinite(g).all():
+        finite = np.isfinite(g)
+        if not finite.any():
+            raise BlobRejected("empty_image", "image holds no finite value")
+        g = np.where(finite, g, np.float32(g[finite].min()))
+    gmin, gmax, _, _ = cv2.minMaxLoc(g)
+    span = gmax - gmin
+    if span <= 0.0 or span <= 1e-9 * max(1.0, abs(gmax)):
+        raise BlobRejected("empty_image", f"constant image (every pixel = {gmax:g})")
+    # quantisation step: one grey level, or 1/255 of the range of a float image
+    quant = 1.0 if np.issubdtype(a.dtype, np.integer) else span / 255.0
+    return a, g, quant / math.sqrt(12.0), _saturation_level(a, params)
+
+
+def _detect_once(g: np.ndarray, scale: float, params: BlobParams, sigma_floor: float):
+    """Steps 2 and 3 at one background scale: the background-subtracted image, its
+    median and robust spread, the threshold, the labels and the components of at
+    least ``_MIN_COMPONENT_PX`` pixels, largest first."""
+    bg = _coarse_background(g, scale)
+    d = g - bg
+    sub = d[::4, ::4].ravel() if d.size > 40000 else d.ravel()
+    med_d, sig_d = _robust_loc_scale(sub)
+    sig_d = max(sig_d, sigma_floor)
+    dmax = float(cv2.minMaxLoc(d)[1])
+    thr = med_d + max(params.detect_sigma * sig_d, 0.1 * (dmax - med_d))
+    mask = (d > thr).view(np.uint8)
+    labels = _label(mask)
+    areas = labels.stats[1:, cv2.CC_STAT_AREA]
+    idx = np.nonzero(areas >= _MIN_COMPONENT_PX)[0] + 1
+    if idx.size == 0:
+        raise BlobRejected(
+            "no_target",
+            f"nothing above the background + {params.detect_sigma:g} sigma "
+            f"(sigma = {sig_d:.3g}, brightest excess {dmax - med_d:.3g}) in more than "
+            f"{_MIN_COMPONENT_PX - 1} connected pixels",
+        )
+    idx = idx[np.argsort(-labels.stats[idx, cv2.CC_STAT_AREA], kind="stable")]
+    return d, med_d, sig_d, thr, labels, idx
+
+
+def _candidate(d: np.ndarray, med_d: float, labels: _Labels, lab: int) -> _Cand:
+    x, y, ww, hh, ar = (int(v) for v in labels.stats[lab])
+    crop = d[y : y + hh, x : x + ww]
+    pk = float(crop[labels.window(x, y, x + ww, y + hh) == lab].max()) - med_d
+    cents = labels.centroids
+    return _Cand(lab, x, y, ww, hh, ar, pk, (float(cents[lab][0]), float(cents[lab][1])))
+
+
+# --------------------------------------------------------------------------
+# many targets: every candidate of an image, measured one by one
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """Every detection component of an image (steps 2 and 3 of the module notes),
+    each to be measured in its own window by :func:`measure_blob`.
+
+    Attributes
+    ----------
+    centroid_uv : ndarray, shape (M, 2)
+        Pixel centroids of the components above the threshold, px, largest first.
+    area_px : ndarray, shape (M,)
+        Their pixel counts.
+    bbox : ndarray, shape (M, 4)
+        Their bounding boxes ``(x, y, width, height)``, px.
+    peak : ndarray, shape (M,)
+        Their largest excess over the background, grey levels of the image as
+        measured (inverted for a dark target).
+    threshold : float
+        The detection threshold above the coarse background, grey levels.
+    noise : float
+        The robust spread of the background-subtracted image (noise and texture).
+    params : BlobParams
+        The tuning the image was detected with (and is measured with).
+    """
+
+    centroid_uv: np.ndarray
+    area_px: np.ndarray
+    bbox: np.ndarray
+    peak: np.ndarray
+    threshold: float
+    noise: float
+    params: BlobParams
+    _state: tuple = dataclasses.field(repr=False, default=())
+
+    def __len__(self) -> int:
+        return len(self.area_px)
+
+
+def detect_blobs(
+    image: np.ndarray, *, background_scale_px: float | None = None, params: BlobParams = BlobParams()
+) -> Detection:
+    """Every candidate target of an image, for images that hold many (a grid of dots).
+
+    The same detection as :func:`extract_blob` (steps 1 to 3 of the module notes,
+    ``params.polarity`` included), at one background scale, keeping every component
+    (``params.max_candidates`` does not apply): choosing among them is the caller's
+    (e.g. :func:`pipeline.vision.dotgrid.find_dot_grid`).
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W) or (H, W, 3|4)
+        As for :func:`extract_blob`.
+    background_scale_px : float, optional
+        Diameter of the background opening, px (default
+        ``params.background_scale_px``); it must exceed the largest target's
+        diameter.
+    params : BlobParams
+        Tuning; :func:`measure_blob` measures with the same.
+
+    Returns
+    -------
+    Detection
+
+    Raises
+    ------
+    BlobRejected
+        ``'empty_image'`` or ``'no_target'``.
+    """
+    a, g, sigma_floor, sat_level = _prepare(image, params)
+    scale = float(background_scale_px if background_scale_px is not None else params.background_scale_px)
+    if not scale > 0:
+        raise ValueError(f"background_scale_px must be positive, got {background_scale_px}")
+    d, med_d, sig_d, thr, labels, idx = _detect_once(g, scale, params, sigma_floor)
+    cands = [_candidate(d, med_d, labels, int(lab)) for lab in idx]
+
+    def ro(x):
+        x = np.asarray(x)
+        x.setflags(write=False)
+        return x
+
+    return Detection(
+        centroid_uv=ro(np.array([c.centroid for c in cands], dtype=np.float64).reshape(-1, 2)),
+        area_px=ro(np.array([c.area for c in cands], dtype=np.int64)),
+        bbox=ro(np.array([(c.x, c.y, c.w, c.h) for c in cands], dtype=np.int64).reshape(-1, 4)),
+        peak=ro(np.array([c.peak for c in cands], dtype=np.float64)),
+        threshold=float(thr - med_d),
+        noise=float(sig_d),
+        params=params,
+        _state=(a, g, d, med_d, labels, cands, sigma_floor, sat_level),
+    )
+
+
+def measure_blob(detection: Detection, index: int, *, min_area_px2: float = 20.0) -> Blob:
+    """Measure one candidate of a :class:`Detection` as :func:`extract_blob` measures its target.
+
+    Steps 5 to 11 of the module notes in the candidate's own window (the other
+    candidates are left out of its background and edge fits); no rival is looked
+    for, every candidate being a target (``quality.second_best_ratio`` is 0).
+
+    Parameters
+    ----------
+    detection : Detection
+    index : int
+        Which candidate (an index into ``detection.centroid_uv``).
+    min_area_px2 : float
+        As for :func:`extract_blob`.
+
+    Returns
+    -------
+    Blob
+
+    Raises
+    ------
+    BlobRejected
+        As :func:`extract_blob` (never ``'ambiguous'``); the measurement is on
+        the exception where one was made.
+    """
+    a, g, d, med_d, labels, cands, sigma_floor, sat_level = detection._state
+    c = cands[int(index)]
+    return _refine(a, g, d, med_d, labels, c, [c], len(cands), sigma_floor, sat_level, min_area_px2, None,
+                   detection.params)
 
 
 def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floor, sat_level,
@@ -1388,7 +1578,8 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
             valid &= cv2.dilate(others.view(np.uint8), ker, iterations=2) == 0
         major0, minor0, ang0 = _ellipse_from_central(mu20, mu11, mu02)
         edge = _edge_silhouette(dw, valid, cx, cy, major0, minor0, ang0, max(0.3, edge_w / 1.349), noise,
-                                "gradient" if params.area_method == "gradient" else "edge")
+                                "gradient" if params.area_method == "gradient" else "edge",
+                                shaded=params.limb_model == "auto")
     area_used = "level"
     if edge is not None and params.area_method != "level":
         area = edge["area"]
