@@ -588,3 +588,113 @@ def test_threshold_literals_are_the_chi_square_quantiles():
 
     assert np.isclose(OUTLIER_THRESHOLD, np.sqrt(chi2.ppf(0.999, 3)), rtol=1e-12)
     assert np.isclose(DEFAULT_F_SCALE, np.sqrt(chi2.ppf(0.95, 3)), rtol=1e-12)
+
+
+# ---------------------------------------------------------------- the registry, one problem vs a batch
+from pipeline.estimation.estimators import (  # noqa: E402
+    ESTIMATORS,
+    Estimator,
+    get_estimator,
+    paper_normal_equations,
+    register,
+    unit_weight_covariance,
+    weighted_normal_equations,
+)
+
+#: A batch of one against the single path: same core functions, rounding only (mm, rad entries of T) ...
+BATCH_SINGLE_TOL = 1e-9
+#: ... except for the weighted ML, whose single-problem Levenberg-Marquardt accepts its frozen-weight
+#: steps on the full cost and so stops a little short of the fixed point the batch's Gauss-Newton
+#: reaches (issue 14): agreement in sigmas of the reported covariance.
+BATCH_SINGLE_SIGMA = 0.05
+
+
+def _noisy_problem(seed, n=18):
+    rng = np.random.default_rng(seed)
+    pp, pa = pairs(n=n)
+    Cp, Ca = camera_covs(pp), camera_covs(pa, 0.2, 1.5)
+    return pp + draw(rng, Cp), pa + draw(rng, Ca), Cp, Ca
+
+
+def test_registry_has_the_builtin_estimators_and_refuses_unknown_names():
+    assert {"weighted", "weighted-gaussian", "kalman", "paper", "closed-form"} <= set(ESTIMATORS)
+    assert get_estimator("closed_form") is ESTIMATORS["closed-form"] is get_estimator("closedform")
+    with pytest.raises(ValueError, match="method must be one of"):
+        get_estimator("ransac")
+    with pytest.raises(ValueError, match="already registered"):
+        @register
+        class Impostor(Estimator):  # noqa: F841
+            name = "paper"
+
+
+def test_a_registered_estimator_is_one_class_and_estimate_finds_it():
+    calls = []
+
+    @register
+    class Toy(Estimator):
+        name = "toy-closed-form"
+        description = "the closed form under another name"
+
+        def estimate(self, p_planned, p_actual, cov_planned=None, cov_actual=None, **options):
+            calls.append(options)
+            return estimate_closed_form(p_planned, p_actual)
+
+    try:
+        pp, pa, Cp, Ca = _noisy_problem(20)
+        res = estimate(pp, pa, Cp, Ca, method="toy-closed-form", flag=1)
+        np.testing.assert_array_equal(res.T_planned_actual, estimate_closed_form(pp, pa).T_planned_actual)
+        assert calls == [{"flag": 1}]
+        # the default batch loops over estimate; a failing trial is ok=False, not an exception
+        bp, ba = np.stack([pp, pp]), np.stack([pa, pa])
+        ba[1, :] = ba[1, 0]  # coincident points: degenerate
+        b = get_estimator("toy-closed-form").estimate_batch(bp, ba)
+        assert b.ok.tolist() == [True, False] and np.array_equal(b.T_planned_actual[0], res.T_planned_actual)
+    finally:
+        ESTIMATORS.pop("toy-closed-form")
+
+
+@pytest.mark.parametrize("name", ["closed-form", "paper", "weighted-gaussian", "weighted"])
+def test_batch_of_one_equals_the_single_estimate(name):
+    est = get_estimator(name)
+    for seed in range(4):
+        pp, pa, Cp, Ca = _noisy_problem(30 + seed)
+        single = est.estimate(pp, pa, Cp, Ca)
+        batch = est.estimate_batch(pp[None], pa[None], Cp[None], Ca[None])
+        assert batch.ok[0] and batch.converged[0] and batch.method == name
+        if name == "weighted" and single.info["n_outliers"] != int(batch.n_outliers[0]):
+            continue  # an outlier decision at the threshold; the sweeps' tests bound the difference
+        if name in ("closed-form", "paper"):
+            np.testing.assert_allclose(batch.T_planned_actual[0], single.T_planned_actual, rtol=0,
+                                       atol=BATCH_SINGLE_TOL)
+            np.testing.assert_allclose(batch.covariance[0], single.covariance, rtol=1e-9, atol=0)
+        else:
+            dev = np.abs(log_se3(batch.T_planned_actual[0] @ invert_T(single.T_planned_actual)))
+            assert np.all(dev < BATCH_SINGLE_SIGMA * single.std), (seed, dev / single.std)
+            np.testing.assert_allclose(batch.covariance[0], single.covariance, rtol=1e-3, atol=0)
+
+
+def test_normal_equations_are_those_of_the_analytic_jacobians():
+    """The batched cores against the (finite-difference checked) Jacobians of one problem."""
+    pp, pa, Cp, Ca = _noisy_problem(40, n=9)
+    T = estimate_closed_form(pp, pa).T_planned_actual @ exp_se3([0.3, -0.2, 0.1, 0.01, -0.02, 0.015])
+    # the paper's: J^T J and J^T f of eq 5
+    x = vec6_from_T(T)
+    f, J = paper_residual_and_jacobian(x, pp, pa)
+    from pipeline.estimation.estimators import _paper_moments
+
+    JtJ, Jtf, R = paper_normal_equations(x, _paper_moments(pp, pa))
+    np.testing.assert_allclose(JtJ, J.T @ J, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(Jtf, J.T @ f, rtol=1e-10, atol=1e-7)
+    # the closed form's sum w J^T J
+    w = np.linspace(0.5, 2.0, len(pp))
+    Jx = residual_jacobian_xi(T, pa)
+    _, _, H = unit_weight_covariance(T[:3, :3], T[:3, 3], pp, pa, w)
+    np.testing.assert_allclose(H, np.einsum("n,nij,nik->jk", w, Jx, Jx), rtol=1e-12, atol=1e-9)
+    # the weighted ML's: sum A^T A and sum A^T e of the whitened residuals
+    L = _residual_cholesky(T[:3, :3], Cp, Ca)
+    e, A = whitened_residuals_and_jacobian(T, pp, pa, L)
+    H, g, d2 = weighted_normal_equations(pp[None], pa[None], Cp[None], Ca[None], T[None, :3, :3], T[None, :3, 3],
+                                         np.ones((1, len(pp))))
+    np.testing.assert_allclose(H[0], np.einsum("nij,nik->jk", A, A), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(g[0], np.einsum("nij,ni->j", A, e), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(d2[0], np.sum(e * e, axis=1), rtol=1e-10)

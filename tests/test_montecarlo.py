@@ -7,9 +7,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from cameras.transforms import apply_T, invert_T, log_se3
-from pipeline.estimation.estimators import estimate_closed_form
+from pipeline.estimation.estimators import estimate_closed_form, get_estimator
 from pipeline.robot.kinematics import fk_points
-from pipeline.robot.encoders import encoder_points
 from pipeline.vision.points import camera_points
 from synth.accuracy import montecarlo as mc
 
@@ -88,11 +87,6 @@ def test_batched_points_equal_the_pipeline(shape, rig):
     p2, C2 = camera_points(r.camera_model(), uv, A, pixel_std=0.5, area_std_px2=0.005 * A)
     np.testing.assert_allclose(p1, p2, atol=1e-9)
     np.testing.assert_allclose(C1, C2, rtol=1e-5, atol=1e-10)
-    Q = tb["q"].reshape(-1, 6) + rng.normal(0, 1e-3, (36, 6))
-    p1, C1 = mc.encoder_points_batch(r.robot, Q, 2e-4)
-    p2, C2 = encoder_points(r.robot, Q, 2e-4)
-    np.testing.assert_allclose(p1, p2, atol=1e-9)
-    np.testing.assert_allclose(C1, C2, rtol=1e-9, atol=1e-15)
 
 
 @pytest.mark.parametrize("pixel_std", [0.1, 3.0])
@@ -113,8 +107,9 @@ def test_batched_estimators_equal_the_library(rig, pixel_std):
 def test_closed_form_equals_scipy_align_vectors_and_the_library(rig):
     draws = mc.draw_measurements(rig, 5, np.random.default_rng(2))
     pp, pa = draws.cam_pp, draws.cam_pa
-    T, _, ok = mc.closed_form_batch(pp, pa)
-    assert ok.all()
+    res = get_estimator("closed-form").estimate_batch(pp, pa)
+    T, ok = res.T_planned_actual, res.ok
+    assert ok.all() and res.converged.all()
     for m in range(5):
         a, b = pp[m] - pp[m].mean(0), pa[m] - pa[m].mean(0)
         R_scipy = Rotation.align_vectors(a, b)[0].as_matrix()  # the peer implementation
@@ -274,3 +269,28 @@ def test_image_level_renders_and_extracts(rig):
     assert fused < 5 * lv["crlb"]["fused"]["rmse_t_mm"]  # one trial: loosely at the bound
     assert res.data["timing"]["per_trial_s"] > 0
     print(f"image level: {res.data['timing']['per_trial_s']:.2f} s a trial")
+
+
+# --------------------------------------------------------------------------- the registry
+def test_a_registered_estimator_appears_in_the_sweeps(rig):
+    """Adding an estimator is one class: the sweep runs it (its default row, on the baseline data)."""
+    from pipeline.estimation.estimators import ESTIMATORS, Estimator, estimate_closed_form, register
+
+    @register
+    class Toy(Estimator):
+        name = "toy"
+        description = "the closed form, one trial at a time"
+
+        def estimate(self, p_planned, p_actual, cov_planned=None, cov_actual=None, **options):
+            return estimate_closed_form(p_planned, p_actual)
+
+    try:
+        assert mc.ESTIMATORS[-1] == "toy" and mc.ESTIMATOR_INFO["toy"]["data"] == "baseline"
+        res = mc.run_sweeps(rig, [mc.Sweep("pixel_std", (0.5,))], trials=40, seed=4)
+        lv = res.data["sweeps"][0]["levels"][0]["estimators"]
+        assert lv["toy"]["n_ok"] == 40 and lv["toy"]["label"] == "the closed form, one trial at a time"
+        assert lv["toy"]["rmse_t_mm"] == pytest.approx(lv["closed_form"]["rmse_t_mm"], rel=1e-9)
+        assert res.data["setup"]["estimators"]["toy"]["bound"] == "camera"
+    finally:
+        ESTIMATORS.pop("toy")
+    assert "toy" not in mc.ESTIMATORS

@@ -5,21 +5,60 @@ and ``p_actual[i]`` in the actual base frame, with (paper eq 3)::
 
     p_planned[i] = T_planned_actual @ p_actual[i]
 
-All functions are pure functions of arrays (mm, rad) and return an
-:class:`EstimateResult`, in the style of scikit-image's transform estimators.
-Three methods are provided:
+Estimators are objects in one registry
+--------------------------------------
+Every estimator is a subclass of :class:`Estimator` registered with
+:func:`register` in :data:`ESTIMATORS` (``name -> instance``):
 
-* :func:`estimate_paper_gauss_newton` -- the paper's section 3.1, exactly:
-  Gauss-Newton on the ZYX Euler pose vector ``x = [p, phi, theta, psi]``
-  (eqs 4-6) with the damping factor ``beta``.
-* :func:`estimate_closed_form` -- Horn / Umeyama / Kabsch without scale, by SVD,
-  with the reflection fix; optional per-point scalar weights.
-* :func:`estimate_weighted` -- maximum likelihood under anisotropic point
-  covariances on *both* point sets, Levenberg-Marquardt on the left
+* ``"weighted"`` (:class:`WeightedML`): maximum likelihood under anisotropic
+  point covariances on *both* point sets, Levenberg-Marquardt on the left
   perturbation ``xi`` of ``docs/conventions.md``, robust loss, Mahalanobis
   outlier rejection and a covariance of the result.
+* ``"kalman"`` (:class:`KalmanFused`): the Kalman filter of
+  :mod:`pipeline.estimation.fusion` over the pairs in the order given.
+* ``"weighted-gaussian"`` (:class:`GaussianML`): the weighted estimator with a
+  Gaussian (linear) loss and no outlier rejection.
+* ``"paper"`` (:class:`PaperGaussNewton`): the paper's section 3.1, exactly:
+  Gauss-Newton on the ZYX Euler pose vector ``x = [p, phi, theta, psi]``
+  (eqs 4-6) with the damping factor ``beta``.
+* ``"closed-form"`` (:class:`ClosedForm`): Horn / Umeyama / Kabsch without
+  scale (:func:`cameras.transforms.kabsch`), with the reflection fix;
+  optional per-point scalar weights.
 
-:func:`estimate` dispatches between them.
+:func:`estimate` (``method=NAME``), ``basecal run`` (through
+:func:`estimate_weighted` and :func:`estimate_paper_gauss_newton`, thin
+forms of the registered objects) and the Monte-Carlo sweeps of
+:mod:`synth.accuracy.montecarlo` all dispatch through the registry.
+
+**Adding an estimator is one class**::
+
+    @register
+    class MyEstimator(Estimator):
+        name = "mine"
+        description = "what it is"
+
+        def estimate(self, p_planned, p_actual, cov_planned=None, cov_actual=None, **options):
+            ...
+            return EstimateResult(...)
+
+``estimate(..., method="mine")`` then finds it, and the accuracy sweeps run
+it (one row, on the baseline sensor's pairs, unless ``sweep`` says otherwise:
+see :attr:`Estimator.sweep`); :meth:`Estimator.estimate_batch` loops over
+trials unless the class vectorises it.
+
+One problem, or M at once
+-------------------------
+``estimate`` solves one problem ((N, 3) points) and returns an
+:class:`EstimateResult` (residuals, history, diagnostics); ``estimate_batch``
+solves M problems ((M, N, 3) points, (M, N, 3, 3) covariances) for the
+Monte-Carlo trials and returns a :class:`BatchEstimate`. Both run on the same
+batched core functions (:func:`cameras.transforms.kabsch` and, in
+:mod:`pipeline.estimation.normal_equations`, :func:`unit_weight_covariance`,
+:func:`paper_normal_equations`, :func:`weighted_normal_equations`), a single
+problem being the batch of one; the single path adds what only it needs
+(input checks naming the fault, a convergence test per iteration, the
+Levenberg-Marquardt damping of the weighted estimator, histories), the batch
+runs a fixed number of vectorised steps (tested against the single path).
 
 Covariance convention
 ---------------------
@@ -40,7 +79,7 @@ Failures
 Inputs that cannot define a rigid transform raise
 :class:`DegenerateGeometryError` (a ``ValueError``) with a message saying what
 to fix; shape mismatches raise ``ValueError``. No estimator returns a transform
-from a rank-deficient problem.
+from a rank-deficient problem (a batch flags such trials in ``ok``).
 """
 
 from __future__ import annotations
@@ -50,16 +89,28 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from cameras.transforms import (
-    R_to_euler_zyx,
-    R_to_quat,
-    T_from_vec6,
-    apply_T,
-    check_rigid,
-    exp_se3,
-    make_T,
-    skew,
-    vec6_from_T,
+from cameras.transforms import R_to_euler_zyx, R_to_quat, apply_T, check_rigid, exp_se3, kabsch, make_T, vec6_from_T
+from pipeline.estimation.fusion import Measurement, kalman_fuse
+from pipeline.estimation.normal_equations import (
+    _LOSSES,
+    _apply_step,
+    _as_covs,
+    _paper_covariance,
+    _paper_f_J,
+    _paper_moments,
+    _residual_cholesky,
+    _rho,
+    _sym,
+    euler_cov_to_xi_cov,
+    euler_zyx_partials,
+    euler_zyx_rate_matrix,
+    inverse_sym3,
+    paper_normal_equations,
+    paper_residual_and_jacobian,
+    residual_jacobian_xi,
+    unit_weight_covariance,
+    weighted_normal_equations,
+    whitened_residuals_and_jacobian,
 )
 
 __all__ = [
@@ -70,15 +121,30 @@ __all__ = [
     "DEFAULT_F_SCALE",
     "PRACTICAL_TOL_MM",
     "PRACTICAL_TOL_RAD",
+    "BATCH_ITERATIONS",
     "EstimateResult",
+    "BatchEstimate",
     "DegenerateGeometryError",
+    "Estimator",
+    "ESTIMATORS",
+    "register",
+    "get_estimator",
+    "ClosedForm",
+    "PaperGaussNewton",
+    "WeightedML",
+    "GaussianML",
+    "KalmanFused",
     "check_point_pairs",
     "euler_zyx_partials",
     "euler_zyx_rate_matrix",
     "euler_cov_to_xi_cov",
     "paper_residual_and_jacobian",
+    "paper_normal_equations",
     "residual_jacobian_xi",
     "whitened_residuals_and_jacobian",
+    "inverse_sym3",
+    "unit_weight_covariance",
+    "weighted_normal_equations",
     "estimate_paper_gauss_newton",
     "estimate_closed_form",
     "estimate_weighted",
@@ -122,9 +188,6 @@ PRACTICAL_TOL_MM = 0.1
 #: grid measurements.
 PRACTICAL_TOL_RAD = 1e-3
 
-_EX, _EY, _EZ = np.eye(3)
-_SKEW_EX, _SKEW_EY, _SKEW_EZ = skew(_EX), skew(_EY), skew(_EZ)
-_LOSSES = ("linear", "huber", "cauchy")
 
 
 class DegenerateGeometryError(ValueError):
@@ -224,6 +287,38 @@ class EstimateResult:
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
 
 
+@dataclass(frozen=True, eq=False)
+class BatchEstimate:
+    """Results of M estimations at once (:meth:`Estimator.estimate_batch`, e.g. Monte-Carlo trials).
+
+    Attributes
+    ----------
+    T_planned_actual : (M, 4, 4) float
+    covariance : (M, 6, 6) float
+        Covariance of ``xi`` (the module docstring's convention), as the
+        single estimate reports it.
+    ok : (M,) bool
+        False where a trial has no usable estimate (degenerate geometry, too
+        few inliers, non-finite numbers): the single estimate would raise.
+    converged : (M,) bool
+        The method's stopping test was met (always ``ok`` for the closed form).
+    method : str
+        The estimator's name.
+    n_outliers : (M,) int or None
+        Pairs left out as outliers (weighted estimators).
+    """
+
+    T_planned_actual: np.ndarray
+    covariance: np.ndarray
+    ok: np.ndarray
+    converged: np.ndarray
+    method: str
+    n_outliers: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.ok)
+
+
 # --------------------------------------------------------------------------
 # input checks
 # --------------------------------------------------------------------------
@@ -302,13 +397,19 @@ def check_point_pairs(p_planned, p_actual) -> tuple[np.ndarray, np.ndarray]:
     return pp, pa
 
 
-def _check_jacobian_rank(J: np.ndarray, what: str, hint: str = "", s: np.ndarray | None = None) -> None:
-    if s is None:
-        s = np.linalg.svd(J, compute_uv=False)
-    if not np.all(np.isfinite(s)) or s[-1] < JACOBIAN_RCOND * s[0]:
-        ratio = s[-1] / s[0] if s[0] > 0 else 0.0
+def _check_euler_rank(x: np.ndarray, what: str, hint: str = "") -> None:
+    """Raise when the paper's Jacobian ``J_f`` (eq 5) at ``x`` is rank deficient.
+
+    ``J_f = [-I, skew(R p_i) E]`` = (the ``xi`` Jacobian, of full rank for the
+    non-collinear points :func:`check_point_pairs` lets through) times
+    ``diag(I, E)``, so ``J_f`` loses rank exactly where the Euler-rate matrix
+    ``E`` (:func:`euler_zyx_rate_matrix`) does: its singular values are
+    ``sqrt(1 +- sin theta)`` and 1, their ratio ``|cos theta| / (1 + |sin theta|)``.
+    """
+    ratio = abs(float(np.cos(x[4]))) / (1.0 + abs(float(np.sin(x[4])))) if np.all(np.isfinite(x)) else 0.0
+    if not ratio >= JACOBIAN_RCOND:
         raise DegenerateGeometryError(
-            f"{what} is rank deficient (singular-value ratio {ratio:.3g} < {JACOBIAN_RCOND:g}): "
+            f"{what} is rank deficient (Euler-rate singular-value ratio {ratio:.3g} < {JACOBIAN_RCOND:g}): "
             f"the pose is not determined by these points{hint}"
         )
 
@@ -324,93 +425,439 @@ def _check_H_rank(H: np.ndarray, what: str) -> None:
         )
 
 
+
+#: Iterations of the batched estimators (fixed, so that every trial's
+#: arithmetic is independent of the others in its batch): the weighted ML's
+#: Gauss-Newton steps before the outlier test (``weighted``) and after it
+#: (``resolve``), and the paper's damped Gauss-Newton steps (``paper``).
+BATCH_ITERATIONS = {"weighted": 3, "resolve": 3, "paper": 30}
+#: Batched weighted ML: trials go on iterating (robust loss: IRLS converges
+#: linearly) while their step exceeds this (mm and rad together, as the single
+#: path's ``tol``), up to ``GN_MAX_ITER`` steps; converged where it fell below.
+GN_TOL = 1e-9
+GN_MAX_ITER = 30
+#: IRLS steps (robust far from the solution) before Newton's Huber curvature is used.
+NEWTON_AFTER = 2
+#: Batched closed form: a trial whose cross-covariance has ``s2 < BATCH_RANK_RTOL s1``
+#: (rank < 2) is flagged (the single path raises); ``COLLINEAR_RTOL ** 2``.
+BATCH_RANK_RTOL = COLLINEAR_RTOL**2
 # --------------------------------------------------------------------------
-# ZYX Euler angles (paper's eq 2)
+# the registry
 # --------------------------------------------------------------------------
 
 
-def euler_zyx_partials(phi_zyx) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rotation ``R = Rz(phi) Ry(theta) Rx(psi)`` and its analytic partials.
+class Estimator:
+    """An estimator of ``T_planned_actual`` from paired points: subclass, set ``name``, implement :meth:`estimate`.
 
-    Parameters
+    Attributes
     ----------
-    phi_zyx : (3,) float, rad
-        ``[phi, theta, psi]``.
-
-    Returns
-    -------
-    R, dR_dphi, dR_dtheta, dR_dpsi : (3, 3) float
-        ``dR/dphi = skew(e_z) R``, ``dR/dtheta = Rz skew(e_y) Ry Rx``,
-        ``dR/dpsi = R skew(e_x)``.
+    name : str
+        The registry key and ``method=`` of :func:`estimate`.
+    description : str
+        One line, for listings and reports.
+    sweep : tuple of (row, data, label, options) or None
+        The rows this estimator contributes to the accuracy sweeps
+        (:mod:`synth.accuracy.montecarlo`): the row's name, the data it runs on
+        (``"camera"``, ``"encoders"``, ``"both"`` (both sensors' pairs, in
+        arrival order), ``"per_point"`` (one pair a point, both sensors'
+        information-weighted mean) or ``"baseline"`` (the sweep's baseline
+        sensor)), a label and options for :meth:`estimate_batch` /
+        :meth:`estimate`. None (the default): one row named ``name`` on the
+        baseline data; ``()``: none.
     """
-    a, b, c = np.asarray(phi_zyx, dtype=float).reshape(3)
-    # elementary rotations written out (the same R as cameras.transforms.euler_zyx_to_R,
-    # which a test checks; scipy's per-call overhead dominated the iteration)
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    Rz = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
-    Ry = np.array([[cb, 0.0, sb], [0.0, 1.0, 0.0], [-sb, 0.0, cb]])
-    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cc, -sc], [0.0, sc, cc]])
-    R = Rz @ Ry @ Rx
-    return R, _SKEW_EZ @ R, Rz @ _SKEW_EY @ Ry @ Rx, R @ _SKEW_EX
+
+    name: str = ""
+    description: str = ""
+    sweep: tuple | None = None
+
+    def estimate(self, p_planned, p_actual, cov_planned=None, cov_actual=None, **options) -> EstimateResult:
+        """One problem: (N, 3) points (mm), optional (N, 3, 3) / (3, 3) covariances (mm^2)."""
+        raise NotImplementedError
+
+    def estimate_batch(self, p_planned, p_actual, cov_planned=None, cov_actual=None, **options) -> BatchEstimate:
+        """M problems: (M, N, 3) points, optional (M, N, 3, 3) covariances.
+
+        This default solves them one at a time with :meth:`estimate`; a trial
+        that raises ``ValueError`` is ``ok = False``. Subclasses vectorise it.
+        """
+        pp = np.asarray(p_planned, dtype=float)
+        M = len(pp)
+        T = np.full((M, 4, 4), np.nan)
+        cov = np.full((M, 6, 6), np.nan)
+        ok = np.zeros(M, dtype=bool)
+        conv = np.zeros(M, dtype=bool)
+        for m in range(M):
+            try:
+                r = self.estimate(pp[m], p_actual[m], None if cov_planned is None else cov_planned[m],
+                                  None if cov_actual is None else cov_actual[m], **options)
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            T[m], cov[m], ok[m], conv[m] = r.T_planned_actual, r.covariance, True, r.converged
+        return BatchEstimate(T, cov, ok, conv, self.name)
+
+    def sweep_rows(self) -> tuple:
+        """The accuracy-sweep rows (see :attr:`sweep`), defaults filled in."""
+        if self.sweep is None:
+            return ((self.name, "baseline", self.description or self.name, {}),)
+        return tuple(self.sweep)
+
+    def __repr__(self) -> str:
+        return f"<estimator {self.name!r}: {self.description}>"
 
 
-def euler_zyx_rate_matrix(phi_zyx) -> np.ndarray:
-    """Map ZYX Euler-angle rates to the spatial (planned-frame) angular velocity.
+#: The registered estimators, ``name -> instance``, in registration order.
+ESTIMATORS: dict[str, Estimator] = {}
 
-    For ``R = Rz(phi) Ry(theta) Rx(psi)``, ``dR R^T = skew(omega)`` with
-    ``omega = E @ [dphi, dtheta, dpsi]`` and::
+#: Other spellings :func:`get_estimator` accepts.
+_ALIASES = {"closedform": "closed-form"}
 
-        E = [e_z, Rz(phi) e_y, Rz(phi) Ry(theta) e_x]
-          = [[0, -sin(phi), cos(phi) cos(theta)],
-             [0,  cos(phi), sin(phi) cos(theta)],
-             [1,  0,        -sin(theta)        ]]
 
-    ``E`` is singular at ``theta = +-pi/2`` (gimbal lock).
+def register(cls: type) -> type:
+    """Class decorator: add an instance of ``cls`` (an :class:`Estimator` with a ``name``) to :data:`ESTIMATORS`."""
+    inst = cls()
+    if not isinstance(inst, Estimator) or not inst.name:
+        raise ValueError(f"{cls.__name__} must be an Estimator subclass with a name")
+    old = ESTIMATORS.get(inst.name)
+    if old is not None and type(old) is not cls:
+        raise ValueError(f"an estimator named {inst.name!r} is already registered ({type(old).__name__})")
+    ESTIMATORS[inst.name] = inst
+    return cls
 
-    Parameters
-    ----------
-    phi_zyx : (3,) float, rad
 
-    Returns
-    -------
-    E : (3, 3) float
+def get_estimator(name: str) -> Estimator:
+    """The registered estimator called ``name`` (case and ``_`` / ``-`` do not matter).
+
+    Raises
+    ------
+    ValueError
+        Unknown name; the message lists the registered ones.
     """
-    a, b, _ = np.asarray(phi_zyx, dtype=float).reshape(3)
-    ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
-    return np.array([[0.0, -sa, ca * cb], [0.0, ca, sa * cb], [1.0, 0.0, -sb]])
+    key = str(name).replace("_", "-").lower()
+    key = _ALIASES.get(key, key)
+    if key not in ESTIMATORS:
+        raise ValueError(f"method must be one of {list(ESTIMATORS)}, got {name!r}")
+    return ESTIMATORS[key]
 
 
-def euler_cov_to_xi_cov(x: np.ndarray, cov_x: np.ndarray) -> np.ndarray:
-    """Map a covariance of the paper's pose vector to the ``xi`` convention.
+def _needs_covariances(name: str, cov_planned, cov_actual) -> None:
+    if cov_planned is None and cov_actual is None:
+        raise ValueError(
+            f"the {name!r} estimator needs cov_planned and/or cov_actual; without covariances use "
+            "method='closed-form' (estimate_closed_form)"
+        )
 
-    With ``x = [t, Phi]`` and ``T = exp_se3(xi) @ T(x)``, a small change
-    ``dx = [dt, dPhi]`` corresponds to ``omega = E(Phi) dPhi`` and (since the
-    decoupled left perturbation moves the translation by ``rho + omega x t``)
-    ``rho = dt + skew(t) @ omega``. Hence ``xi = M dx`` with::
 
-        M = [[I, skew(t) E],
-             [0, E        ]]
+def _covariance_traces(cov_planned, cov_actual, n: int) -> np.ndarray:
+    """``trace(cov_planned_i) + trace(cov_actual_i)`` (a rotation-invariant scalar variance), (N,)."""
+    tr = np.zeros(n)
+    for C, name in ((cov_planned, "cov_planned"), (cov_actual, "cov_actual")):
+        if C is not None:
+            tr = tr + np.trace(_as_covs(C, n, name), axis1=1, axis2=2)
+    return tr
 
-    and ``cov_xi = M cov_x M^T``.
 
-    Parameters
-    ----------
-    x : (6,) float
-        ``[x, y, z, phi, theta, psi]`` (mm, rad).
-    cov_x : (6, 6) float
-        Covariance of ``x`` (mm^2, mm rad, rad^2).
+# --------------------------------------------------------------------------
+# weighted maximum likelihood (anisotropic covariances on both sets)
+# --------------------------------------------------------------------------
 
-    Returns
-    -------
-    cov_xi : (6, 6) float
+
+@register
+class WeightedML(Estimator):
+    """Maximum-likelihood ``T_planned_actual`` under anisotropic point covariances (robust by default).
+
+    Both point sets are noisy: ``r_i = p_planned_i - T p_actual_i`` has
+    covariance ``S_i = cov_planned_i + R cov_actual_i R^T``, re-evaluated with
+    the current ``R``. With ``W_i = S_i^-1`` and ``d_i^2 = r_i^T W_i r_i`` (the
+    squared Mahalanobis distance) the robust cost
+    ``0.5 f_scale^2 sum_i rho(d_i^2 / f_scale^2)`` is minimised over the left
+    perturbation ``xi`` (``T <- exp_se3(delta) @ T``) with the analytic
+    Jacobian of :func:`residual_jacobian_xi` (normal equations
+    :func:`weighted_normal_equations`, IRLS weights ``rho'``). The start is the
+    closed form weighted by ``1 / trace(S_i)`` (trace is rotation invariant).
+    Then pairs with ``d_i > outlier_threshold`` are flagged, excluded and the
+    problem is re-solved once from the current estimate.
+
+    :meth:`estimate` runs Levenberg-Marquardt to a step below ``tol``;
+    :meth:`estimate_batch` runs Gauss-Newton (IRLS, with Newton's Huber
+    curvature once near the solution) for :data:`BATCH_ITERATIONS` steps and on
+    while a trial's step exceeds :data:`GN_TOL`, on the same normal equations.
     """
-    x = np.asarray(x, dtype=float).reshape(6)
-    E = euler_zyx_rate_matrix(x[3:])
-    M = np.eye(6)
-    M[:3, 3:] = skew(x[:3]) @ E
-    M[3:, 3:] = E
-    C = M @ np.asarray(cov_x, dtype=float) @ M.T
-    return 0.5 * (C + C.T)
+
+    name = "weighted"
+    description = "weighted maximum likelihood, robust (Huber) with Mahalanobis outlier rejection"
+    sweep = (("camera", "camera", "camera only (weighted ML)", {}),
+             ("encoders", "encoders", "encoders only (weighted ML)", {}))
+    #: Robust-loss options and their defaults.
+    defaults = {"loss": "huber", "f_scale": DEFAULT_F_SCALE, "outlier_threshold": OUTLIER_THRESHOLD}
+
+    def _robust(self, options: Mapping[str, Any]) -> tuple[str, float, float | None]:
+        unknown = sorted(set(options) - set(self.defaults))
+        if unknown:
+            raise TypeError(f"{self.name} estimator: unknown option(s) {unknown}; expected {sorted(self.defaults)}")
+        o = {**self.defaults, **options}
+        loss, f_scale, thr = o["loss"], o["f_scale"], o["outlier_threshold"]
+        if loss not in _LOSSES:
+            raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
+        f_scale = DEFAULT_F_SCALE if f_scale is None else float(f_scale)
+        if not f_scale > 0:
+            raise ValueError(f"f_scale must be > 0, got {f_scale}")
+        return loss, f_scale, thr
+
+    # -- one problem ------------------------------------------------------------
+    def estimate(self, p_planned, p_actual, cov_planned=None, cov_actual=None, *, T0=None, max_iter: int = 50,
+                 tol: float = 1e-10, **robust) -> EstimateResult:
+        """One problem; see :func:`estimate_weighted` for the parameters and the result."""
+        pp, pa = check_point_pairs(p_planned, p_actual)
+        n = len(pp)
+        loss, f_scale, outlier_threshold = self._robust(robust)
+        _needs_covariances(self.name, cov_planned, cov_actual)
+        Cp = _as_covs(cov_planned, n, "cov_planned")
+        Ca = _as_covs(cov_actual, n, "cov_actual")
+        tr = np.trace(Cp, axis1=1, axis2=2) + np.trace(Ca, axis1=1, axis2=2)
+        if np.any(tr <= 0):
+            raise ValueError(
+                f"pairs {np.flatnonzero(tr <= 0)[:10].tolist()} have zero covariance in both sets; "
+                "give every pair a positive definite covariance"
+            )
+        T = _closed_form_T(pp, pa, 1.0 / tr) if T0 is None else check_rigid(T0, "T0")
+        _residual_cholesky(T[:3, :3], Cp, Ca)  # every S_i positive definite, or say which is not
+        f2 = f_scale**2
+        problem = (pp[None], pa[None], Cp[None], Ca[None])
+
+        def evaluate(T, mask):
+            """(cost, H, g, d2) at T over the pairs in ``mask``."""
+            H, g, d2 = weighted_normal_equations(*problem, T[None, :3, :3], T[None, :3, 3], mask[None] * 1.0,
+                                                 loss, f2)
+            d2 = d2[0]
+            if not np.all(np.isfinite(d2)) or np.any(d2 < 0):
+                _residual_cholesky(T[:3, :3], Cp, Ca)
+                raise ValueError("the weighted estimator's residual covariances became singular; check them")
+            return 0.5 * f2 * float(_rho(d2[mask] / f2, loss)[0].sum()), H[0], g[0], d2
+
+        mask = np.ones(n, dtype=bool)
+        history = [vec6_from_T(T)]
+        cost_history = [evaluate(T, mask)[0]]
+        T, iters, converged, cost = _lm(evaluate, T, mask, max_iter, tol, history, cost_history)
+        d2 = evaluate(T, mask)[3]
+        resolved = False
+        if outlier_threshold is not None and np.any(d2 > outlier_threshold**2):
+            mask = d2 <= outlier_threshold**2
+            n_in = int(mask.sum())
+            if n_in < 3:
+                raise DegenerateGeometryError(
+                    f"{n - n_in} of {n} pairs exceed the Mahalanobis outlier threshold {outlier_threshold:.3g}; "
+                    "fewer than 3 inliers remain: check the covariances (too small?) or the point pairing"
+                )
+            try:
+                check_point_pairs(pp[mask], pa[mask])
+            except DegenerateGeometryError as exc:
+                raise DegenerateGeometryError(
+                    f"after rejecting {n - n_in} outlier pair(s) the inliers are degenerate: {exc}"
+                ) from None
+            T, it2, converged, cost = _lm(evaluate, T, mask, max_iter, tol, history, cost_history)
+            iters += it2
+            resolved = True
+            d2 = evaluate(T, mask)[3]
+        H = weighted_normal_equations(*problem, T[None, :3, :3], T[None, :3, 3], mask[None] * 1.0)[0][0]
+        _check_H_rank(H, "the weighted estimator's final")
+        cov = _sym(np.linalg.inv(H))
+        r = pp - apply_T(T, pa)
+        return EstimateResult(
+            T_planned_actual=T,
+            covariance=cov,
+            residuals_mm=r,
+            residual_norms_mm=np.linalg.norm(r, axis=1),
+            mahalanobis=np.sqrt(d2),
+            inliers=mask,
+            iterations=iters,
+            converged=converged,
+            history=history,
+            cost_history=cost_history,
+            method="weighted",
+            cost=cost,
+            info={
+                "n_outliers": int(n - mask.sum()),
+                "resolved_without_outliers": resolved,
+                "loss": loss,
+                "f_scale": f_scale,
+                "outlier_threshold": outlier_threshold,
+                "estimator": self.name,
+            },
+        )
+
+    # -- M problems ---------------------------------------------------------------
+    def estimate_batch(self, p_planned, p_actual, cov_planned=None, cov_actual=None, *, n_iter: int | None = None,
+                       resolve_iter: int | None = None, **robust) -> BatchEstimate:
+        """M problems at once: (M, N, 3) points, (M, N, 3, 3) covariances (both given, zeros allowed).
+
+        ``n_iter`` Gauss-Newton steps (default ``BATCH_ITERATIONS["weighted"]``),
+        on while a step exceeds :data:`GN_TOL`; then, where some pair's
+        Mahalanobis distance exceeds ``outlier_threshold``, ``resolve_iter`` more
+        (default ``BATCH_ITERATIONS["resolve"]``) without those pairs. The
+        covariance is the inverse of the un-robustified normal matrix of the
+        inliers at the solution, as in :meth:`estimate`.
+        """
+        loss, f_scale, thr = self._robust(robust)
+        n_iter = BATCH_ITERATIONS["weighted"] if n_iter is None else int(n_iter)
+        resolve_iter = BATCH_ITERATIONS["resolve"] if resolve_iter is None else int(resolve_iter)
+        pp = np.asarray(p_planned, dtype=float)
+        pa = np.asarray(p_actual, dtype=float)
+        _needs_covariances(self.name, cov_planned, cov_actual)
+        cp = np.zeros(pp.shape + (3,)) if cov_planned is None else np.asarray(cov_planned, dtype=float)
+        ca = np.zeros(pp.shape + (3,)) if cov_actual is None else np.asarray(cov_actual, dtype=float)
+        f2 = f_scale**2
+        M, N = pp.shape[:2]
+        tr = np.trace(cp, axis1=2, axis2=3) + np.trace(ca, axis1=2, axis2=3)
+        R, t, s = kabsch(pp, pa, 1.0 / tr)
+        ok = (s[:, 1] >= BATCH_RANK_RTOL * s[:, 0]) & (s[:, 0] > 0)
+        mask = np.ones((M, N))
+        R, t, conv = _gauss_newton(pp, pa, cp, ca, R, t, mask, loss, f2, n_iter)
+        n_out = np.zeros(M, int)
+        H, _, d2 = weighted_normal_equations(pp, pa, cp, ca, R, t, mask)
+        if thr is not None:
+            out = d2 > thr**2
+            redo = np.flatnonzero(out.any(axis=1))
+            if len(redo):
+                m2 = (~out[redo]).astype(float)
+                n_out[redo] = out[redo].sum(1)
+                ok[redo] &= m2.sum(1) >= 3
+                args = (pp[redo], pa[redo], cp[redo], ca[redo])
+                R2, t2, c2 = _gauss_newton(*args, R[redo], t[redo], m2, loss, f2, resolve_iter)
+                R[redo], t[redo], conv[redo] = R2, t2, c2
+                H[redo] = weighted_normal_equations(*args, R2, t2, m2)[0]
+        with np.errstate(all="ignore"):
+            cov = _sym(np.linalg.inv(H))
+        ok &= np.all(np.isfinite(cov), axis=(1, 2)) & np.all(np.isfinite(t), axis=1)
+        return BatchEstimate(make_T(R, t), cov, ok, conv & ok, self.name, n_out)
+
+
+def _lm(evaluate, T, mask, max_iter, tol, history, cost_history):
+    """Levenberg-Marquardt / IRLS on ``xi`` over the pairs in ``mask``. Returns (T, iterations, converged, cost).
+
+    Steps from the IRLS normal equations ``(H + lam diag(H)) delta = -g``,
+    accepted where they do not raise the robust cost; converged when a step
+    is below ``tol`` (or the damping saturates).
+    """
+    cost, H, g, _ = evaluate(T, mask)
+    lam = 1e-4
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        _check_H_rank(H, f"the weighted estimator's (iteration {it})")
+        Hd = np.diag(np.diag(H))
+        while True:
+            delta = -np.linalg.solve(H + lam * Hd, g)
+            small = np.linalg.norm(delta) < tol
+            T_new = exp_se3(delta) @ T
+            new = evaluate(T_new, mask)
+            if new[0] <= cost or small:
+                if new[0] <= cost:
+                    T = T_new
+                    cost, H, g, _ = new
+                    lam = max(lam * 0.1, 1e-12)
+                break
+            lam *= 10.0
+            if lam > 1e12:
+                small = True
+                break
+        history.append(vec6_from_T(T))
+        cost_history.append(cost)
+        if small:
+            converged = True
+            break
+    return T, it, converged, cost
+
+
+def _gauss_newton(pp, pa, cp, ca, R, t, mask, loss, f2, n_iter, tol=GN_TOL, max_iter=GN_MAX_ITER):
+    """``n_iter`` Gauss-Newton (IRLS) steps for every trial, then more, up to ``max_iter``, for
+    the trials whose last step (mm and rad together) is still above ``tol``.
+
+    Returns (R, t, converged (M,) bool: the last step was at most ``tol``).
+    """
+    R, t = R.copy(), t.copy()
+    active = np.arange(len(R))
+    for it in range(max_iter):
+        if it >= n_iter and len(active) == 0:
+            break
+        newton = it >= NEWTON_AFTER
+        if len(active) == len(R):
+            H, g, _ = weighted_normal_equations(pp, pa, cp, ca, R, t, mask, loss, f2, newton)
+        else:
+            H, g, _ = weighted_normal_equations(pp[active], pa[active], cp[active], ca[active], R[active],
+                                                t[active], mask[active], loss, f2, newton)
+        with np.errstate(all="ignore"):
+            delta = -np.linalg.solve(H, g[..., None])[..., 0]
+        R[active], t[active] = _apply_step(R[active], t[active], delta)
+        if it + 1 >= n_iter:
+            big = ~(np.linalg.norm(delta, axis=1) <= tol)
+            active = active[big]
+    converged = np.ones(len(R), dtype=bool)
+    converged[active] = False
+    return R, t, converged
+
+
+@register
+class KalmanFused(Estimator):
+    """The Kalman filter of :mod:`pipeline.estimation.fusion` over the pairs, in the order given.
+
+    :meth:`estimate` feeds every pair to :func:`pipeline.estimation.fusion.kalman_fuse`
+    as one measurement (``sensors`` and ``points`` label them; options such
+    as ``gate`` go to the filter). Its final estimate minimises the batch
+    Mahalanobis cost of all the pairs it fused (see the fusion module), so
+    :meth:`estimate_batch`, for the Monte-Carlo trials, is that batch solve:
+    the Gaussian weighted ML (:class:`GaussianML`) on all pairs. The filter
+    folds its first measurements with weights at an intermediate rotation;
+    the two agree to ~0.002 sigma on the median draw (tested).
+    """
+
+    name = "kalman"
+    description = "Kalman filter over both sensors' pairs in arrival order"
+    sweep = (("fused", "both", "fused (Kalman)", {}),)
+
+    def estimate(self, p_planned, p_actual, cov_planned=None, cov_actual=None, *, sensors=None, points=None,
+                 **fuse_options) -> EstimateResult:
+        pp, pa = check_point_pairs(p_planned, p_actual)
+        n = len(pp)
+        _needs_covariances(self.name, cov_planned, cov_actual)
+        _as_covs(cov_planned, n, "cov_planned")  # validated; the filter takes them as given
+        _as_covs(cov_actual, n, "cov_actual")
+        Cp = np.broadcast_to(np.zeros((3, 3)) if cov_planned is None else np.asarray(cov_planned, float), (n, 3, 3))
+        Ca = np.broadcast_to(np.zeros((3, 3)) if cov_actual is None else np.asarray(cov_actual, float), (n, 3, 3))
+        ms = [Measurement(pp[k], pa[k], Cp[k], Ca[k], "pair" if sensors is None else str(sensors[k]),
+                          k if points is None else int(points[k])) for k in range(n)]
+        res = kalman_fuse(ms, **fuse_options)
+        T = res.T_planned_actual
+        r = pp - apply_T(T, pa)
+        d2 = np.einsum("ni,nij,nj->n", r, inverse_sym3(Cp + T[:3, :3] @ Ca @ T[:3, :3].T), r)
+        inliers = np.array([not st.gated for st in res.steps])
+        cost = 0.5 * float(d2[inliers].sum())
+        return EstimateResult(
+            T_planned_actual=T, covariance=res.covariance, residuals_mm=r, residual_norms_mm=np.linalg.norm(r, axis=1),
+            mahalanobis=np.sqrt(d2), inliers=inliers, iterations=int(sum(st.iterations for st in res.steps)),
+            converged=True, history=[vec6_from_T(T)], cost_history=[cost], method=self.name, cost=cost,
+            info={"fusion": res, "n_outliers": int(n - inliers.sum())},
+        )
+
+    def estimate_batch(self, p_planned, p_actual, cov_planned=None, cov_actual=None, **options) -> BatchEstimate:
+        res = GAUSSIAN_ML.estimate_batch(p_planned, p_actual, cov_planned, cov_actual, **options)
+        return BatchEstimate(res.T_planned_actual, res.covariance, res.ok, res.converged, self.name, res.n_outliers)
+
+
+@register
+class GaussianML(WeightedML):
+    """The weighted maximum likelihood with a Gaussian (linear) loss and no outlier rejection.
+
+    The exact Gaussian ML when the noise is Gaussian by construction (the
+    accuracy sweeps, where every pair is an inlier).
+    """
+
+    name = "weighted-gaussian"
+    description = "weighted maximum likelihood, Gaussian loss, no outlier rejection"
+    sweep = (("weighted", "per_point", "weighted ML, both sensors fused per point", {}),)
+    defaults = {"loss": "linear", "f_scale": DEFAULT_F_SCALE, "outlier_threshold": None}
+
+
+GAUSSIAN_ML = ESTIMATORS["weighted-gaussian"]
 
 
 # --------------------------------------------------------------------------
@@ -418,33 +865,211 @@ def euler_cov_to_xi_cov(x: np.ndarray, cov_x: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 
-def paper_residual_and_jacobian(x, p_planned, p_actual) -> tuple[np.ndarray, np.ndarray]:
-    """The paper's residual ``f`` (eq 4) and Jacobian ``J_f`` (eq 5).
+@register
+class PaperGaussNewton(Estimator):
+    """The paper's Gauss-Newton on the ZYX Euler pose vector (section 3.1, eqs 4-6), unweighted.
 
-    Parameters
-    ----------
-    x : (6,) float
-        ``[x, y, z, phi, theta, psi]`` (mm, rad, ZYX).
-    p_planned : (N, 3) float, mm, planned frame
-    p_actual : (N, 3) float, mm, actual frame
-
-    Returns
-    -------
-    f : (3N,) float, mm
-        Stacked ``p_planned_i - p - R p_actual_i``.
-    J : (3N, 6) float
-        ``[df/dp, df/dPhi]`` with ``df/dp = -[I ... I]^T`` and
-        ``df/dPhi = -[dR/dphi p_i, dR/dtheta p_i, dR/dpsi p_i]`` (mm / rad).
+    See :func:`estimate_paper_gauss_newton`. :meth:`estimate_batch` runs
+    ``n_iter`` (default ``BATCH_ITERATIONS["paper"]``) steps of eq 6 from
+    ``x = 0`` on every trial, on the same normal equations
+    (:func:`paper_normal_equations`).
     """
-    x = np.asarray(x, dtype=float).reshape(6)
-    n = len(p_actual)
-    R, *dRs = euler_zyx_partials(x[3:])
-    f = (p_planned - x[:3] - p_actual @ R.T).ravel()
-    J = np.empty((3 * n, 6))
-    J[:, :3] = -np.tile(np.eye(3), (n, 1))
-    for j, dR in enumerate(dRs):
-        J[:, 3 + j] = -(p_actual @ dR.T).ravel()
-    return f, J
+
+    name = "paper"
+    description = "the paper's Gauss-Newton (eqs 4-6), unweighted"
+    sweep = (("paper", "baseline", "paper's Gauss-Newton (eqs 4-6)", {}),)
+
+    def estimate(self, p_planned, p_actual, cov_planned=None, cov_actual=None, *, beta: float = 0.75, x0=None,
+                 tol: float = 1e-10, max_iter: int = 100, practical_tol_mm: float = PRACTICAL_TOL_MM,
+                 practical_tol_rad: float = PRACTICAL_TOL_RAD) -> EstimateResult:
+        pp, pa = check_point_pairs(p_planned, p_actual)
+        if not beta > 0:
+            raise ValueError(f"beta must be > 0, got {beta}")
+        x = np.zeros(6) if x0 is None else np.asarray(x0, dtype=float).reshape(6).copy()
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"x0 must be finite, got {x}")
+        n = len(pp)
+        hint = (
+            "; the ZYX Euler angles are singular at theta = +-pi/2 (gimbal lock): "
+            "use method='closed-form' or 'weighted', which do not use Euler angles"
+        )
+        moments = _paper_moments(pp, pa)
+        partials = euler_zyx_partials(x[3:])
+        f = _paper_f_J(x, pp, pa, partials, jacobian=False)[0]
+        history = [x.copy()]
+        cost_history = [0.5 * float(f @ f)]
+        step_norms: list[float] = []
+        iterations_practical = None
+        converged = False
+        k = 0
+        for k in range(1, max_iter + 1):
+            _check_euler_rank(x, f"the paper's Jacobian J_f at iteration {k}", hint)
+            JtJ, Jtf, _ = paper_normal_equations(x, moments, partials)
+            step = beta * np.linalg.solve(JtJ, Jtf)  # = beta * pinv(J) @ f, eq 6
+            x = x - step
+            partials = euler_zyx_partials(x[3:])
+            f = _paper_f_J(x, pp, pa, partials, jacobian=False)[0]
+            history.append(x.copy())
+            cost_history.append(0.5 * float(f @ f))
+            step_norms.append(float(np.linalg.norm(step)))
+            if (
+                iterations_practical is None
+                and np.linalg.norm(step[:3]) < practical_tol_mm
+                and np.linalg.norm(step[3:]) < practical_tol_rad
+            ):
+                iterations_practical = k
+            if step_norms[-1] < tol:
+                converged = True
+                break
+        if not np.all(np.isfinite(x)):
+            raise DegenerateGeometryError("the paper's Gauss-Newton diverged to non-finite values; check the inputs")
+
+        _check_euler_rank(x, "the paper's Jacobian J_f at the solution", hint)
+        JtJ, _, R = paper_normal_equations(x, moments, partials)
+        cov, sigma2 = _paper_covariance(x, R, JtJ, pp, pa)
+        T = make_T(R, x[:3])
+        r = pp - apply_T(T, pa)
+        return EstimateResult(
+            T_planned_actual=T,
+            covariance=cov,
+            residuals_mm=r,
+            residual_norms_mm=np.linalg.norm(r, axis=1),
+            mahalanobis=None,
+            inliers=np.ones(n, dtype=bool),
+            iterations=k,
+            converged=converged,
+            history=history,
+            cost_history=cost_history,
+            method="paper",
+            cost=cost_history[-1],
+            info={
+                "iterations_practical": iterations_practical,
+                "practical_tol_mm": practical_tol_mm,
+                "practical_tol_rad": practical_tol_rad,
+                "step_norms": step_norms,
+                "sigma2_mm2": float(sigma2),
+                "beta": beta,
+            },
+        )
+
+    def estimate_batch(self, p_planned, p_actual, cov_planned=None, cov_actual=None, *, beta: float = 0.75,
+                       n_iter: int | None = None, tol: float = 1e-10) -> BatchEstimate:
+        pp = np.asarray(p_planned, dtype=float)
+        pa = np.asarray(p_actual, dtype=float)
+        n_iter = BATCH_ITERATIONS["paper"] if n_iter is None else int(n_iter)
+        moments = _paper_moments(pp, pa)
+        x = np.zeros(pp.shape[:-2] + (6,))
+        step = np.full_like(x, np.inf)
+        with np.errstate(all="ignore"):
+            for _ in range(n_iter):
+                JtJ, Jtf, _ = paper_normal_equations(x, moments)
+                step = beta * np.linalg.solve(JtJ, Jtf[..., None])[..., 0]
+                x = x - step
+            ok = np.all(np.isfinite(x), axis=-1)
+            JtJ, _, R = paper_normal_equations(x, moments)
+            cov, _ = _paper_covariance(x, R, JtJ, pp, pa)
+        conv = ok & (np.linalg.norm(step, axis=-1) < tol)
+        return BatchEstimate(make_T(R, x[..., :3]), cov, ok, conv, self.name)
+
+
+# --------------------------------------------------------------------------
+# closed form (Horn / Umeyama / Kabsch, no scale)
+# --------------------------------------------------------------------------
+
+
+def _closed_form_T(pp: np.ndarray, pa: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The weighted Kabsch transform of one problem; raises when the weighted geometry has rank < 2."""
+    R, t, S = kabsch(pp, pa, w / w.max())
+    if S[1] < BATCH_RANK_RTOL * S[0] or S[0] <= 0:
+        raise DegenerateGeometryError(
+            "the weighted cross-covariance of the point sets has rank < 2 "
+            f"(singular values {S.tolist()}): need at least 3 non-collinear grid points "
+            "with positive weight"
+        )
+    return make_T(R, t)
+
+
+@register
+class ClosedForm(Estimator):
+    """Least-squares rigid transform in closed form (Horn / Umeyama / Kabsch, no scale).
+
+    See :func:`estimate_closed_form`. With covariances (and no ``weights``)
+    each pair is weighted by ``1 / trace(cov_planned_i + cov_actual_i)`` unless
+    ``weight_by_covariance=False``; the accuracy sweeps run it unweighted.
+    """
+
+    name = "closed-form"
+    description = "closed form (Kabsch / Umeyama), optional scalar weights"
+    sweep = (("closed_form", "baseline", "closed form, unweighted (Kabsch)", {"weight_by_covariance": False}),)
+
+    def _weights(self, cov_planned, cov_actual, n: int, weights, weight_by_covariance: bool):
+        if weights is not None or not weight_by_covariance or (cov_planned is None and cov_actual is None):
+            return weights
+        tr = _covariance_traces(cov_planned, cov_actual, n)
+        if np.any(tr <= 0):
+            raise ValueError("closed-form weights 1/trace(cov) need a non-zero covariance for every pair")
+        return 1.0 / tr
+
+    def estimate(self, p_planned, p_actual, cov_planned=None, cov_actual=None, *, weights=None,
+                 weight_by_covariance: bool = True) -> EstimateResult:
+        pp, pa = check_point_pairs(p_planned, p_actual)
+        n = len(pp)
+        weights = self._weights(cov_planned, cov_actual, n, weights, weight_by_covariance)
+        if weights is None:
+            w = np.ones(n)
+        else:
+            w = np.asarray(weights, dtype=float)
+            if w.shape != (n,):
+                raise ValueError(f"weights must have shape ({n},), got {w.shape}")
+            if not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise ValueError("weights must be finite and non-negative")
+            pos = w > 0
+            if np.count_nonzero(pos) < 3:
+                raise DegenerateGeometryError(
+                    f"need at least 3 non-collinear grid points with positive weight; got {np.count_nonzero(pos)}"
+                )
+            if not pos.all():
+                check_point_pairs(pp[pos], pa[pos])
+            w = w / w.max()
+        T = _closed_form_T(pp, pa, w)
+        cov, sigma2, H = unit_weight_covariance(T[:3, :3], T[:3, 3], pp, pa, w)
+        _check_H_rank(H, "the closed-form")
+        r = pp - apply_T(T, pa)
+        w_user = w if weights is None else np.asarray(weights, dtype=float)
+        cost = 0.5 * float(np.einsum("n,ni,ni->", w_user, r, r))
+        return EstimateResult(
+            T_planned_actual=T,
+            covariance=cov,
+            residuals_mm=r,
+            residual_norms_mm=np.linalg.norm(r, axis=1),
+            mahalanobis=None,
+            inliers=w > 0,
+            iterations=0,
+            converged=True,
+            history=[vec6_from_T(T)],
+            cost_history=[cost],
+            method="closed-form",
+            cost=cost,
+            info={"sigma2_mm2": float(sigma2)},
+        )
+
+    def estimate_batch(self, p_planned, p_actual, cov_planned=None, cov_actual=None, *, weights=None,
+                       weight_by_covariance: bool = True) -> BatchEstimate:
+        pp = np.asarray(p_planned, dtype=float)
+        pa = np.asarray(p_actual, dtype=float)
+        if weights is None and weight_by_covariance and (cov_planned is not None or cov_actual is not None):
+            tr = sum(np.trace(np.asarray(C, dtype=float), axis1=-2, axis2=-1)
+                     for C in (cov_planned, cov_actual) if C is not None)
+            weights = 1.0 / tr
+        R, t, s = kabsch(pp, pa, weights)
+        ok = (s[..., 1] >= BATCH_RANK_RTOL * s[..., 0]) & (s[..., 0] > 0)
+        cov = unit_weight_covariance(R, t, pp, pa, weights)[0]
+        return BatchEstimate(make_T(R, t), cov, ok, ok.copy(), self.name)
+
+
+# --------------------------------------------------------------------------
+# the functions of one problem (thin forms of the registered estimators)
+# --------------------------------------------------------------------------
 
 
 def estimate_paper_gauss_newton(
@@ -458,7 +1083,7 @@ def estimate_paper_gauss_newton(
     practical_tol_mm: float = PRACTICAL_TOL_MM,
     practical_tol_rad: float = PRACTICAL_TOL_RAD,
 ) -> EstimateResult:
-    """The paper's Gauss-Newton estimate of ``T_planned_actual`` (section 3.1).
+    """The paper's Gauss-Newton estimate of ``T_planned_actual`` (section 3.1): the ``"paper"`` estimator.
 
     Unknown ``x = [p_bb1, Phi_bb1] = [x, y, z, phi, theta, psi]`` (eq 2, mm and
     ZYX Euler angles in rad, ``R = Rz(phi) Ry(theta) Rx(psi)``); residual ``f``
@@ -467,9 +1092,11 @@ def estimate_paper_gauss_newton(
 
         x(k+1) = x(k) - beta * pinv(J_f(k)) @ f(k)
 
-    Because the update is a damped Gauss-Newton step, the error contracts by
-    about ``1 - beta`` per iteration (0.25 for the paper's 0.75) near the
-    solution: convergence is linear, not quadratic, unless ``beta = 1``.
+    with ``pinv(J_f) f = (J_f^T J_f)^-1 J_f^T f`` from the normal equations
+    (:func:`paper_normal_equations`). Because the update is a damped
+    Gauss-Newton step, the error contracts by about ``1 - beta`` per iteration
+    (0.25 for the paper's 0.75) near the solution: convergence is linear, not
+    quadratic, unless ``beta = 1``.
 
     Two convergence tests are reported:
 
@@ -510,152 +1137,17 @@ def estimate_paper_gauss_newton(
         Bad point geometry (see :func:`check_point_pairs`), or a rank-deficient
         ``J_f`` at some iterate (e.g. gimbal lock, ``theta = +-pi/2``).
     """
-    pp, pa = check_point_pairs(p_planned, p_actual)
-    if not beta > 0:
-        raise ValueError(f"beta must be > 0, got {beta}")
-    x = np.zeros(6) if x0 is None else np.asarray(x0, dtype=float).reshape(6).copy()
-    if not np.all(np.isfinite(x)):
-        raise ValueError(f"x0 must be finite, got {x}")
-    n = len(pp)
-    hint = (
-        "; the ZYX Euler angles are singular at theta = +-pi/2 (gimbal lock): "
-        "use method='closed-form' or 'weighted', which do not use Euler angles"
-    )
-
-    f, J = paper_residual_and_jacobian(x, pp, pa)
-    history = [x.copy()]
-    cost_history = [0.5 * float(f @ f)]
-    step_norms: list[float] = []
-    iterations_practical = None
-    converged = False
-    k = 0
-    for k in range(1, max_iter + 1):
-        U, sv, Vt = np.linalg.svd(J, full_matrices=False)
-        _check_jacobian_rank(J, f"the paper's Jacobian J_f at iteration {k}", hint, sv)
-        step = beta * (Vt.T @ ((U.T @ f) / sv))  # = beta * pinv(J) @ f, eq 6
-        x = x - step
-        f, J = paper_residual_and_jacobian(x, pp, pa)
-        history.append(x.copy())
-        cost_history.append(0.5 * float(f @ f))
-        step_norms.append(float(np.linalg.norm(step)))
-        if (
-            iterations_practical is None
-            and np.linalg.norm(step[:3]) < practical_tol_mm
-            and np.linalg.norm(step[3:]) < practical_tol_rad
-        ):
-            iterations_practical = k
-        if step_norms[-1] < tol:
-            converged = True
-            break
-    if not np.all(np.isfinite(x)):
-        raise DegenerateGeometryError("the paper's Gauss-Newton diverged to non-finite values; check the inputs")
-
-    _check_jacobian_rank(J, "the paper's Jacobian J_f at the solution", hint)
-    T = T_from_vec6(x)
-    r = pp - apply_T(T, pa)
-    dof = 3 * n - 6
-    sigma2 = float(f @ f) / dof
-    cov_x = sigma2 * np.linalg.inv(J.T @ J)
-    cov = euler_cov_to_xi_cov(x, cov_x)
-    return EstimateResult(
-        T_planned_actual=T,
-        covariance=cov,
-        residuals_mm=r,
-        residual_norms_mm=np.linalg.norm(r, axis=1),
-        mahalanobis=None,
-        inliers=np.ones(n, dtype=bool),
-        iterations=k,
-        converged=converged,
-        history=history,
-        cost_history=cost_history,
-        method="paper",
-        cost=cost_history[-1],
-        info={
-            "iterations_practical": iterations_practical,
-            "practical_tol_mm": practical_tol_mm,
-            "practical_tol_rad": practical_tol_rad,
-            "step_norms": step_norms,
-            "sigma2_mm2": sigma2,
-            "beta": beta,
-        },
-    )
-
-
-# --------------------------------------------------------------------------
-# closed form (Horn / Umeyama / Kabsch, no scale)
-# --------------------------------------------------------------------------
-
-
-def residual_jacobian_xi(T_planned_actual, p_actual) -> np.ndarray:
-    """Jacobian of ``r_i = p_planned_i - T p_actual_i`` w.r.t. the left perturbation.
-
-    For ``T(xi) = exp_se3(xi) @ T_hat`` with the decoupled ``exp_se3``,
-    ``T(xi) p = R_d q + rho`` where ``q = T_hat p`` and ``R_d = exp_so3(omega)``
-    (the translation of ``T_hat`` is rotated by ``R_d``, ``rho`` is not), so at
-    ``xi = 0``::
-
-        d r_i / d rho   = -I
-        d r_i / d omega = -d(R_d q_i)/d omega = +skew(q_i)
-
-    i.e. ``d r_i / d xi = -[I, -skew(T_hat p_actual_i)]``.
-
-    Parameters
-    ----------
-    T_planned_actual : (4, 4) float
-        The linearisation point ``T_hat``.
-    p_actual : (N, 3) float, mm, actual frame
-
-    Returns
-    -------
-    J : (N, 3, 6) float
-    """
-    q = apply_T(T_planned_actual, np.asarray(p_actual, dtype=float))
-    n = len(q)
-    J = np.zeros((n, 3, 6))
-    J[:, :, :3] = -np.eye(3)
-    # skew(q) for every row
-    J[:, 0, 4], J[:, 0, 5] = -q[:, 2], q[:, 1]
-    J[:, 1, 3], J[:, 1, 5] = q[:, 2], -q[:, 0]
-    J[:, 2, 3], J[:, 2, 4] = -q[:, 1], q[:, 0]
-    return J
-
-
-def _covariance_from_unit_weight(T, pp, pa, w) -> tuple[np.ndarray, float]:
-    """``sigma^2 (sum w_i J_i^T J_i)^-1`` with ``sigma^2 = sum w_i |r_i|^2 / (3N' - 6)``."""
-    J = residual_jacobian_xi(T, pa)
-    r = pp - apply_T(T, pa)
-    H = np.einsum("n,nij,nik->jk", w, J, J)
-    _check_H_rank(H, "the closed-form")
-    n_eff = int(np.count_nonzero(w > 0))
-    sigma2 = float(np.einsum("n,ni,ni->", w, r, r)) / (3 * n_eff - 6)
-    C = sigma2 * np.linalg.inv(H)
-    return 0.5 * (C + C.T), sigma2
-
-
-def _kabsch(pp: np.ndarray, pa: np.ndarray, w: np.ndarray) -> np.ndarray:
-    ws = w / w.sum()
-    ca = ws @ pa
-    cp = ws @ pp
-    H = (pa - ca).T @ (ws[:, None] * (pp - cp))  # sum w (a - ca)(p - cp)^T
-    U, S, Vt = np.linalg.svd(H)
-    if S[1] < COLLINEAR_RTOL**2 * S[0] or S[0] <= 0:
-        raise DegenerateGeometryError(
-            "the weighted cross-covariance of the point sets has rank < 2 "
-            f"(singular values {S.tolist()}): need at least 3 non-collinear grid points "
-            "with positive weight"
-        )
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    D = np.diag([1.0, 1.0, d if d != 0 else 1.0])
-    R = Vt.T @ D @ U.T
-    return make_T(R, cp - R @ ca)
+    return ESTIMATORS["paper"].estimate(p_planned, p_actual, beta=beta, x0=x0, tol=tol, max_iter=max_iter,
+                                        practical_tol_mm=practical_tol_mm, practical_tol_rad=practical_tol_rad)
 
 
 def estimate_closed_form(p_planned, p_actual, weights=None) -> EstimateResult:
-    """Least-squares rigid transform in closed form (Horn / Umeyama / Kabsch, no scale).
+    """Least-squares rigid transform in closed form (Horn / Umeyama / Kabsch, no scale): the ``"closed-form"`` estimator.
 
-    Minimises ``sum_i w_i |p_planned_i - R p_actual_i - t|^2`` exactly: with
-    weighted centroids ``c_p``, ``c_a`` and ``H = sum w_i (a_i - c_a)(p_i - c_p)^T
-    = U S V^T``, ``R = V diag(1, 1, det(V U^T)) U^T`` (the reflection fix) and
+    Minimises ``sum_i w_i |p_planned_i - R p_actual_i - t|^2`` exactly
+    (:func:`cameras.transforms.kabsch`): with weighted centroids ``c_p``, ``c_a``
+    and ``H = sum w_i (a_i - c_a)(p_i - c_p)^T = U S V^T``,
+    ``R = V diag(1, 1, det(V U^T)) U^T`` (the reflection fix) and
     ``t = c_p - R c_a``. Valid for any rotation, including 180 degrees.
 
     Parameters
@@ -672,8 +1164,9 @@ def estimate_closed_form(p_planned, p_actual, weights=None) -> EstimateResult:
         ``method='closed-form'``, ``iterations=0``, ``converged=True``.
         ``covariance`` is ``sigma^2 (sum w_i J_i^T J_i)^-1`` with ``J_i`` from
         :func:`residual_jacobian_xi` and the unit-weight variance
-        ``sigma^2 = sum w_i |r_i|^2 / (3N - 6)`` (N counting positive weights).
-        ``mahalanobis`` is None; ``inliers`` marks the positive weights.
+        ``sigma^2 = sum w_i |r_i|^2 / (3N - 6)`` (N counting positive weights;
+        :func:`unit_weight_covariance`). ``mahalanobis`` is None; ``inliers``
+        marks the positive weights.
 
     Raises
     ------
@@ -683,167 +1176,7 @@ def estimate_closed_form(p_planned, p_actual, weights=None) -> EstimateResult:
     ValueError
         Weights of the wrong shape, negative or non-finite.
     """
-    pp, pa = check_point_pairs(p_planned, p_actual)
-    n = len(pp)
-    if weights is None:
-        w = np.ones(n)
-    else:
-        w = np.asarray(weights, dtype=float)
-        if w.shape != (n,):
-            raise ValueError(f"weights must have shape ({n},), got {w.shape}")
-        if not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise ValueError("weights must be finite and non-negative")
-        pos = w > 0
-        if np.count_nonzero(pos) < 3:
-            raise DegenerateGeometryError(
-                f"need at least 3 non-collinear grid points with positive weight; got {np.count_nonzero(pos)}"
-            )
-        if not pos.all():
-            check_point_pairs(pp[pos], pa[pos])
-        w = w / w.max()
-    T = _kabsch(pp, pa, w)
-    cov, sigma2 = _covariance_from_unit_weight(T, pp, pa, w)
-    r = pp - apply_T(T, pa)
-    w_user = w if weights is None else np.asarray(weights, dtype=float)
-    cost = 0.5 * float(np.einsum("n,ni,ni->", w_user, r, r))
-    return EstimateResult(
-        T_planned_actual=T,
-        covariance=cov,
-        residuals_mm=r,
-        residual_norms_mm=np.linalg.norm(r, axis=1),
-        mahalanobis=None,
-        inliers=w > 0,
-        iterations=0,
-        converged=True,
-        history=[vec6_from_T(T)],
-        cost_history=[cost],
-        method="closed-form",
-        cost=cost,
-        info={"sigma2_mm2": sigma2},
-    )
-
-
-# --------------------------------------------------------------------------
-# weighted maximum likelihood (anisotropic covariances on both sets)
-# --------------------------------------------------------------------------
-
-
-def _as_covs(C, n: int, name: str) -> np.ndarray:
-    if C is None:
-        return np.zeros((n, 3, 3))
-    C = np.asarray(C, dtype=float)
-    if C.shape == (3, 3):
-        C = np.broadcast_to(C, (n, 3, 3))
-    if C.shape != (n, 3, 3):
-        raise ValueError(f"{name} must have shape ({n}, 3, 3) or (3, 3) (mm^2), got {C.shape}")
-    if not np.all(np.isfinite(C)):
-        raise ValueError(f"{name} contains NaN or infinity")
-    asym = np.abs(C - np.swapaxes(C, 1, 2)).max(axis=(1, 2))
-    scale = np.abs(C).max(axis=(1, 2))
-    bad = asym > 1e-9 * np.maximum(scale, 1e-300)
-    if bad.any():
-        raise ValueError(f"{name} must be symmetric; not at rows {np.flatnonzero(bad)[:10].tolist()}")
-    return 0.5 * (C + np.swapaxes(C, 1, 2))
-
-
-def _residual_cholesky(R: np.ndarray, Cp: np.ndarray, Ca: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factors of ``S_i = Cp_i + R Ca_i R^T``, (N, 3, 3)."""
-    S = Cp + np.einsum("ij,njk,lk->nil", R, Ca, R)
-    try:
-        return np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
-        bad = [i for i in range(len(S)) if np.linalg.eigvalsh(S[i])[0] <= 0]
-        raise ValueError(
-            f"residual covariance cov_planned_i + R cov_actual_i R^T is not positive definite at rows "
-            f"{bad[:10]}; give every pair a positive definite covariance (at least one of the two sets)"
-        ) from None
-
-
-def whitened_residuals_and_jacobian(T_planned_actual, p_planned, p_actual, L) -> tuple[np.ndarray, np.ndarray]:
-    """Whitened residuals and their Jacobian w.r.t. the left perturbation.
-
-    ``e_i = L_i^-1 r_i`` with ``r_i = p_planned_i - T p_actual_i`` and ``L_i``
-    the (frozen) lower Cholesky factor of the residual covariance ``S_i``;
-    ``A_i = L_i^-1 d r_i/d xi`` (see :func:`residual_jacobian_xi`). The
-    estimator re-evaluates ``L`` at every iterate (with the current ``R``) but
-    treats it as constant when linearising, as in iteratively re-weighted
-    least squares; the extra terms of ``dS/dR`` have zero mean at the truth.
-
-    Parameters
-    ----------
-    T_planned_actual : (4, 4) float
-    p_planned, p_actual : (N, 3) float, mm
-    L : (N, 3, 3) float
-        Lower Cholesky factors of ``S_i`` (mm).
-
-    Returns
-    -------
-    e : (N, 3) float, dimensionless
-    A : (N, 3, 6) float, per mm / per rad
-    """
-    r = np.asarray(p_planned, dtype=float) - apply_T(T_planned_actual, p_actual)
-    J = residual_jacobian_xi(T_planned_actual, p_actual)
-    e = np.linalg.solve(L, r[..., None])[..., 0]
-    A = np.linalg.solve(L, J)
-    return e, A
-
-
-def _rho(z: np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]:
-    """Robust loss ``rho(z)`` and ``rho'(z)`` of the squared scaled norm ``z`` (scipy's forms)."""
-    if loss == "linear":
-        return z, np.ones_like(z)
-    if loss == "huber":
-        big = z > 1.0
-        sz = np.sqrt(np.where(big, z, 1.0))
-        return np.where(big, 2.0 * sz - 1.0, z), np.where(big, 1.0 / sz, 1.0)
-    if loss == "cauchy":
-        return np.log1p(z), 1.0 / (1.0 + z)
-    raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
-
-
-def _lm(pp, pa, Cp, Ca, T, mask, loss, f_scale, max_iter, tol, history, cost_history):
-    """Levenberg-Marquardt / IRLS on ``xi`` over the pairs in ``mask``. Returns (T, iterations, converged)."""
-    f2 = f_scale**2
-
-    def evaluate(T):
-        L = _residual_cholesky(T[:3, :3], Cp, Ca)
-        e, A = whitened_residuals_and_jacobian(T, pp, pa, L)
-        d2 = np.einsum("ni,ni->n", e, e)
-        rho, drho = _rho(d2[mask] / f2, loss)
-        return 0.5 * f2 * float(rho.sum()), e, A, drho
-
-    cost, e, A, drho = evaluate(T)
-    lam = 1e-4
-    converged = False
-    it = 0
-    em, Am = e[mask], A[mask]
-    for it in range(1, max_iter + 1):
-        H = np.einsum("n,nij,nik->jk", drho, Am, Am)
-        g = np.einsum("n,nij,ni->j", drho, Am, em)
-        _check_H_rank(H, f"the weighted estimator's (iteration {it})")
-        Hd = np.diag(np.diag(H))
-        while True:
-            delta = -np.linalg.solve(H + lam * Hd, g)
-            small = np.linalg.norm(delta) < tol
-            T_new = exp_se3(delta) @ T
-            new = evaluate(T_new)
-            if new[0] <= cost or small:
-                if new[0] <= cost:
-                    T = T_new
-                    cost, e, A, drho = new
-                    em, Am = e[mask], A[mask]
-                    lam = max(lam * 0.1, 1e-12)
-                break
-            lam *= 10.0
-            if lam > 1e12:
-                small = True
-                break
-        history.append(vec6_from_T(T))
-        cost_history.append(cost)
-        if small:
-            converged = True
-            break
-    return T, it, converged, cost
+    return ESTIMATORS["closed-form"].estimate(p_planned, p_actual, weights=weights)
 
 
 def estimate_weighted(
@@ -859,19 +1192,10 @@ def estimate_weighted(
     max_iter: int = 50,
     tol: float = 1e-10,
 ) -> EstimateResult:
-    """Maximum-likelihood ``T_planned_actual`` under anisotropic point covariances.
+    """Maximum-likelihood ``T_planned_actual`` under anisotropic point covariances: the ``"weighted"`` estimator.
 
-    Both point sets are noisy: ``r_i = p_planned_i - T p_actual_i`` has
-    covariance ``S_i = cov_planned_i + R cov_actual_i R^T``, re-evaluated with
-    the current ``R``. Residuals are whitened with the Cholesky factor ``L_i``
-    of ``S_i`` (``e_i = L_i^-1 r_i``, ``d_i = |e_i|`` the Mahalanobis distance)
-    and the robust cost ``0.5 f_scale^2 sum_i rho(d_i^2 / f_scale^2)`` is
-    minimised by Levenberg-Marquardt (IRLS weights ``rho'``) on the left
-    perturbation ``xi`` (``T <- exp_se3(delta) @ T``) with the analytic
-    Jacobian of :func:`residual_jacobian_xi`. The start is ``T0`` or the closed
-    form weighted by ``1 / trace(S_i)`` (trace is rotation invariant). Then
-    pairs with ``d_i > outlier_threshold`` are flagged, excluded and the
-    problem is re-solved once from the current estimate.
+    See :class:`WeightedML` for the method. Levenberg-Marquardt (IRLS weights
+    ``rho'``) to a step below ``tol``, then one re-solve without the outliers.
 
     Parameters
     ----------
@@ -900,8 +1224,8 @@ def estimate_weighted(
     Returns
     -------
     EstimateResult
-        ``method='weighted'``. ``covariance = (sum_inliers A_i^T A_i)^-1`` at
-        the solution, from the un-robustified whitened Jacobian of the inliers
+        ``method='weighted'``. ``covariance = (sum_inliers J_i^T S_i^-1 J_i)^-1`` at
+        the solution, from the un-robustified normal matrix of the inliers
         (no residual-variance rescaling: the given covariances are taken as
         true). ``mahalanobis`` holds ``d_i`` for every pair at the solution;
         ``inliers`` the pairs used in the final solve;
@@ -916,101 +1240,13 @@ def estimate_weighted(
         Bad covariance shapes, asymmetric or not positive definite ``S_i``,
         unknown loss.
     """
-    pp, pa = check_point_pairs(p_planned, p_actual)
-    n = len(pp)
-    if loss not in _LOSSES:
-        raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
-    if not f_scale > 0:
-        raise ValueError(f"f_scale must be > 0, got {f_scale}")
-    if cov_planned is None and cov_actual is None:
-        raise ValueError(
-            "estimate_weighted needs cov_planned and/or cov_actual; "
-            "without covariances use estimate_closed_form"
-        )
-    Cp = _as_covs(cov_planned, n, "cov_planned")
-    Ca = _as_covs(cov_actual, n, "cov_actual")
-    tr = np.trace(Cp, axis1=1, axis2=2) + np.trace(Ca, axis1=1, axis2=2)
-    if np.any(tr <= 0):
-        raise ValueError(
-            f"pairs {np.flatnonzero(tr <= 0)[:10].tolist()} have zero covariance in both sets; "
-            "give every pair a positive definite covariance"
-        )
-    if T0 is None:
-        T = estimate_closed_form(pp, pa, weights=1.0 / tr).T_planned_actual
-    else:
-        T = check_rigid(T0, "T0")
-
-    history = [vec6_from_T(T)]
-    cost_history: list[float] = []
-    mask = np.ones(n, dtype=bool)
-    # cost of the start, for the record
-    L0 = _residual_cholesky(T[:3, :3], Cp, Ca)
-    e0, _ = whitened_residuals_and_jacobian(T, pp, pa, L0)
-    cost_history.append(0.5 * f_scale**2 * float(_rho(np.einsum("ni,ni->n", e0, e0) / f_scale**2, loss)[0].sum()))
-
-    T, iters, converged, cost = _lm(pp, pa, Cp, Ca, T, mask, loss, f_scale, max_iter, tol, history, cost_history)
-
-    def mahalanobis(T):
-        L = _residual_cholesky(T[:3, :3], Cp, Ca)
-        e, A = whitened_residuals_and_jacobian(T, pp, pa, L)
-        return np.sqrt(np.einsum("ni,ni->n", e, e)), A
-
-    d, A = mahalanobis(T)
-    resolved = False
-    if outlier_threshold is not None and np.any(d > outlier_threshold):
-        mask = d <= outlier_threshold
-        n_in = int(mask.sum())
-        if n_in < 3:
-            raise DegenerateGeometryError(
-                f"{n - n_in} of {n} pairs exceed the Mahalanobis outlier threshold {outlier_threshold:.3g}; "
-                "fewer than 3 inliers remain: check the covariances (too small?) or the point pairing"
-            )
-        try:
-            check_point_pairs(pp[mask], pa[mask])
-        except DegenerateGeometryError as exc:
-            raise DegenerateGeometryError(
-                f"after rejecting {n - n_in} outlier pair(s) the inliers are degenerate: {exc}"
-            ) from None
-        T, it2, converged, cost = _lm(pp, pa, Cp, Ca, T, mask, loss, f_scale, max_iter, tol, history, cost_history)
-        iters += it2
-        resolved = True
-        d, A = mahalanobis(T)
-
-    H = np.einsum("nij,nik->jk", A[mask], A[mask])
-    _check_H_rank(H, "the weighted estimator's final")
-    cov = np.linalg.inv(H)
-    cov = 0.5 * (cov + cov.T)
-    r = pp - apply_T(T, pa)
-    return EstimateResult(
-        T_planned_actual=T,
-        covariance=cov,
-        residuals_mm=r,
-        residual_norms_mm=np.linalg.norm(r, axis=1),
-        mahalanobis=d,
-        inliers=mask,
-        iterations=iters,
-        converged=converged,
-        history=history,
-        cost_history=cost_history,
-        method="weighted",
-        cost=cost,
-        info={
-            "n_outliers": int(n - mask.sum()),
-            "resolved_without_outliers": resolved,
-            "loss": loss,
-            "f_scale": f_scale,
-            "outlier_threshold": outlier_threshold,
-        },
-    )
-
-
-# --------------------------------------------------------------------------
-# dispatcher
-# --------------------------------------------------------------------------
+    return ESTIMATORS["weighted"].estimate(p_planned, p_actual, cov_planned, cov_actual, T0=T0, loss=loss,
+                                           f_scale=f_scale, outlier_threshold=outlier_threshold, max_iter=max_iter,
+                                           tol=tol)
 
 
 def estimate(p_planned, p_actual, cov_planned=None, cov_actual=None, method: str = "weighted", **kwargs) -> EstimateResult:
-    """Estimate ``T_planned_actual`` from paired points with the chosen method.
+    """Estimate ``T_planned_actual`` from paired points with a registered estimator.
 
     Parameters
     ----------
@@ -1018,37 +1254,19 @@ def estimate(p_planned, p_actual, cov_planned=None, cov_actual=None, method: str
     p_actual : (N, 3) array_like, mm, actual frame
     cov_planned, cov_actual : (N, 3, 3) or (3, 3) array_like, mm^2, optional
         Point covariances (see :func:`estimate_weighted`).
-    method : {'weighted', 'paper', 'closed-form'}
-        ``'weighted'``: :func:`estimate_weighted` (needs a covariance).
-        ``'paper'``: :func:`estimate_paper_gauss_newton`; covariances are not
-        used (the paper's method is unweighted).
-        ``'closed-form'``: :func:`estimate_closed_form`; when covariances are
-        given, each pair is weighted by ``1 / trace(cov_planned_i + cov_actual_i)``.
+    method : str
+        A name in :data:`ESTIMATORS`: ``'weighted'`` (:func:`estimate_weighted`,
+        needs a covariance), ``'weighted-gaussian'``, ``'kalman'``, ``'paper'``
+        (:func:`estimate_paper_gauss_newton`; covariances are not used, the
+        paper's method is unweighted), ``'closed-form'``
+        (:func:`estimate_closed_form`; when covariances are given, each pair is
+        weighted by ``1 / trace(cov_planned_i + cov_actual_i)``), or any
+        estimator registered since.
     **kwargs
-        Passed to the chosen estimator.
+        Passed to the estimator's ``estimate``.
 
     Returns
     -------
     EstimateResult
     """
-    m = method.replace("_", "-").lower()
-    if m == "weighted":
-        if cov_planned is None and cov_actual is None:
-            raise ValueError(
-                "method='weighted' needs cov_planned and/or cov_actual; pass them or use method='closed-form'"
-            )
-        return estimate_weighted(p_planned, p_actual, cov_planned, cov_actual, **kwargs)
-    if m == "paper":
-        return estimate_paper_gauss_newton(p_planned, p_actual, **kwargs)
-    if m in ("closed-form", "closedform"):
-        if (cov_planned is not None or cov_actual is not None) and "weights" not in kwargs:
-            n = len(np.asarray(p_planned))
-            tr = np.zeros(n)
-            for C, name in ((cov_planned, "cov_planned"), (cov_actual, "cov_actual")):
-                if C is not None:
-                    tr = tr + np.trace(_as_covs(C, n, name), axis1=1, axis2=2)
-            if np.any(tr <= 0):
-                raise ValueError("closed-form weights 1/trace(cov) need a non-zero covariance for every pair")
-            kwargs["weights"] = 1.0 / tr
-        return estimate_closed_form(p_planned, p_actual, **kwargs)
-    raise ValueError(f"method must be 'weighted', 'paper' or 'closed-form', got {method!r}")
+    return get_estimator(method).estimate(p_planned, p_actual, cov_planned, cov_actual, **kwargs)

@@ -19,9 +19,9 @@ def encoder_points(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> tuple
 
     Parameters
     ----------
-    robot : pipeline.robot.kinematics.DHRobot or pipeline.robot.urdf.URDFRobot
-        Anything with ``fk_points(Q)`` and ``position_jacobian_batch(Q)``; a
-        URDF robot takes its joints in chain order.
+    robot : pipeline.robot.kinematics.SerialRobot
+        A DH or URDF robot (the robot interface); a URDF robot takes its
+        joints in chain order.
     Q : (N, n) float, rad (mm for a URDF robot's prismatic joints)
     joint_std : float or (n,) float, rad (mm for prismatic joints)
 
@@ -30,16 +30,10 @@ def encoder_points(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> tuple
     p_base : (N, 3) float, mm
     cov_base : (N, 3, 3) float, mm²
     """
-    from pipeline.robot.kinematics import DHRobot, fk_points, position_jacobian_batch
-
     Q = np.atleast_2d(np.asarray(Q, dtype=float))
     s = np.broadcast_to(np.asarray(joint_std, dtype=float), (Q.shape[1],))
-    if isinstance(robot, DHRobot):
-        p = fk_points(robot, Q)
-        J = position_jacobian_batch(robot, Q)
-    else:  # a URDF robot: the same quantities as methods
-        p = robot.fk_points(Q)
-        J = robot.position_jacobian_batch(Q)
+    T, J = robot.fk_jacobian_batch(Q)  # one pass of the chain for both
+    p, J = T[:, :3, 3], J[:, :3]
     cov = (J * (s**2)[None, None, :]) @ np.transpose(J, (0, 2, 1))
     return p, cov
 

@@ -8,7 +8,8 @@ the replanning use without asking which kind it is:
 * ``fk(q)`` (4, 4), ``fk_batch(Q)`` (M, 4, 4): ``T_base_tool``;
 * ``fk_points(Q)``: tool origins, (M, 3) or (3,);
 * ``jacobian(q)`` (6, n), ``jacobian_batch(Q)`` (M, 6, n), ``position_jacobian(q)``,
-  ``position_jacobian_batch(Q)`` (M, 3, n), and ``fk_jacobian(q)`` (both at once);
+  ``position_jacobian_batch(Q)`` (M, 3, n), and ``fk_jacobian(q)``,
+  ``fk_jacobian_batch(Q)`` (pose and Jacobian in one pass);
 * ``n_joints``, ``joint_limits`` ((n, 2) or None), ``revolute`` ((n,) bool),
   ``reach_mm``, ``T_base_link0``, ``T_flange_tool``.
 
@@ -174,14 +175,13 @@ class SerialRobot:
         ``v`` in mm/rad (mm/mm for a prismatic joint), ``omega`` in rad/rad (0
         for a prismatic joint), base coordinates, per unit joint rate.
         """
+        return self.fk_jacobian_batch(Q)[1]
+
+    def fk_jacobian_batch(self, Q) -> tuple[np.ndarray, np.ndarray]:
+        """``T_base_tool`` (M, 4, 4) and the geometric Jacobians (M, 6, n) of Q (M, n), in one pass."""
         Q, _ = self._batch(Q)
         T, zs, os_ = self._chain(Q)
-        J = self._jacobian(zs, os_, [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]])
-        out = np.empty((Q.shape[0], 6, self.n_joints))
-        for r in range(6):
-            for j in range(self.n_joints):
-                out[:, r, j] = J[r][j]
-        return out
+        return T, _assemble(self._jacobian(zs, os_, [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]]), Q.shape[0])
 
     def jacobian(self, q) -> np.ndarray:
         """Geometric Jacobian ``[v; omega]`` (6, n) at one configuration q (n,)."""
@@ -199,6 +199,16 @@ class SerialRobot:
     def position_jacobian(self, q) -> np.ndarray:
         """``d p_base_tool / d q`` (3, n) at one configuration, mm/rad."""
         return self.jacobian(q)[:3]
+
+
+def _assemble(rows: list, M: int) -> np.ndarray:
+    """(M, r, c) array from an r x c nested list of (M,) arrays or floats (filled component-major,
+    where the writes are contiguous, then transposed once)."""
+    out = np.empty((len(rows), len(rows[0]), M))
+    for i, row in enumerate(rows):
+        for j, c in enumerate(row):
+            out[i, j] = c
+    return np.ascontiguousarray(out.transpose(2, 0, 1))
 
 
 # --------------------------------------------------------------------------- #
@@ -342,12 +352,8 @@ class DHRobot(SerialRobot):
     # -- kinematics (the SerialRobot interface) ------------------------------ #
     def _chain(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         X, Y, Z, P, zs, os_ = _dh_chain(self, list(Q.T), np.cos, np.sin)
-        M = Q.shape[0]
-        T = np.zeros((M, 4, 4))
-        for k, col in enumerate((X, Y, Z, P)):
-            for i in range(3):
-                T[:, i, k] = col[i]
-        T[:, 3, 3] = 1.0
+        cols = (X, Y, Z, P)
+        T = _assemble([[c[i] for c in cols] for i in range(3)] + [[0.0, 0.0, 0.0, 1.0]], Q.shape[0])
         return T, zs, os_
 
     def _chain_one(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -366,13 +372,8 @@ class DHRobot(SerialRobot):
         M, n = Q.shape
         cols: list = []
         _dh_chain(self, list(Q.T), np.cos, np.sin, frames=cols)
-        out = np.zeros((M, n + 2, 4, 4))
-        for j, frame in enumerate(cols):
-            for k, col in enumerate(frame):
-                for i in range(3):
-                    out[:, j, i, k] = col[i]
-        out[:, :, 3, 3] = 1.0
-        return out
+        return np.stack([_assemble([[c[i] for c in frame] for i in range(3)] + [[0.0, 0.0, 0.0, 1.0]], M)
+                         for frame in cols], axis=1)
 
     # -- manifest I/O (dicts only, no files) ------------------------------- #
     @classmethod

@@ -56,8 +56,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
-from cameras.silhouette import SHAPES, sphere_ellipse_jacobian
-from cameras.transforms import skew
+from cameras.silhouette import SHAPES, disc_ellipse, sphere_ellipse, sphere_ellipse_jacobian
+from cameras.transforms import log_so3, skew
+from pipeline.robot.encoders import encoder_points
 
 __all__ = [
     "POSE_DOF",
@@ -172,8 +173,6 @@ def camera_point_information(
     if area_std_rel is not None:
         if not area_std_rel > 0:
             raise ValueError(f"area_std_rel must be > 0, got {area_std_rel}")
-        from cameras.silhouette import disc_ellipse, sphere_ellipse
-
         A = (sphere_ellipse(K, c, radius) if shape == "sphere" else disc_ellipse(K, c, radius)).area
         s_A = area_std_rel * A
     else:
@@ -193,9 +192,12 @@ def camera_point_information(
 def encoder_point_covariance(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> np.ndarray:
     """Covariance ``J_p Sigma_q J_p^T`` of the tool origin from noisy joint readings.
 
+    That of :func:`pipeline.robot.encoders.encoder_points` (what ``basecal run`` assumes).
+
     Parameters
     ----------
-    robot : pipeline.robot.kinematics.DHRobot
+    robot : pipeline.robot.kinematics.SerialRobot
+        A DH or URDF robot.
     Q : (N, n) float, rad
         True joint angles.
     joint_std : float or (n,) float, rad
@@ -204,12 +206,7 @@ def encoder_point_covariance(robot, Q: np.ndarray, joint_std: float | np.ndarray
     -------
     cov_base : (N, 3, 3) float, mm², base frame
     """
-    from pipeline.robot.kinematics import position_jacobian_batch
-
-    Q = np.atleast_2d(np.asarray(Q, dtype=float))
-    s = np.broadcast_to(np.asarray(joint_std, dtype=float), (Q.shape[1],))
-    J = position_jacobian_batch(robot, Q)
-    return _sym((J * (s**2)[None, None, :]) @ np.transpose(J, (0, 2, 1)))
+    return _sym(encoder_points(robot, Q, joint_std)[1])
 
 
 def encoder_point_information(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> np.ndarray:
@@ -276,8 +273,7 @@ def pose_information(
     W = np.linalg.inv(_sym(S))
     J = np.zeros((n, 3, 6))
     J[:, :, :3] = np.eye(3)
-    for i in range(n):
-        J[i, :, 3:] = -skew(x[i])
+    J[:, :, 3:] = -skew(x)
     F = np.einsum("nki,nkl,nlj->ij", J, W, J)
     return _sym(F)
 
@@ -327,12 +323,6 @@ def error_bounds(cov_xi: np.ndarray, T_planned_actual: np.ndarray) -> tuple[np.n
     return _sym(G @ C @ G.T), _sym(C[3:, 3:])
 
 
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
-
-
 def pose_errors(T_true: np.ndarray, T_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Errors of estimates against the truth.
 
@@ -356,7 +346,7 @@ def pose_errors(T_true: np.ndarray, T_hat: np.ndarray) -> tuple[np.ndarray, np.n
         T_hat = T_hat[None]
     T_true = np.asarray(T_true, dtype=float)
     Rd = T_true[:3, :3] @ np.transpose(T_hat[:, :3, :3], (0, 2, 1))
-    e_r = _rotvec(Rd)
+    e_r = log_so3(Rd)
     t_hat = T_hat[:, :3, 3]
     e_t = t_hat - T_true[:3, 3]
     rho = T_true[:3, 3] - np.einsum("mij,mj->mi", Rd, t_hat)

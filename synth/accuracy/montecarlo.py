@@ -16,47 +16,52 @@ measurement chain, each estimator on the same draws. Two levels of realism:
     Every trial renders both sessions' images with :func:`synth.generate.generate`
     (pyrender) and runs the real extraction of :mod:`pipeline.run`'s stages
     (:func:`pipeline.vision.blobs.extract_blob`, :func:`pipeline.vision.points.camera_points`
-    with the blob's own area noise, :func:`pipeline.vision.points.encoder_points`), then
+    with the blob's own area noise, :func:`pipeline.robot.encoders.encoder_points`), then
     the library estimators. About 2.2 s a trial here (36 frames), so a few
     hundred trials a level; the difference from the measurement level is what
     the images and the extraction add.
 
-The six estimators (:data:`ESTIMATORS`), as ``basecal run`` reports them:
+The estimators are the registered ones (:data:`pipeline.estimation.estimators.ESTIMATORS`):
+each contributes its rows (:attr:`~pipeline.estimation.estimators.Estimator.sweep`:
+which data it runs on), collected by :func:`sweep_rows` in registration order;
+an estimator registered later (one class) appears in the sweeps too. The six
+rows of the built-in ones (:data:`ESTIMATORS` lists the current rows), as
+``basecal run`` reports them:
 
 ``camera``, ``encoders``
-    :func:`pipeline.estimation.estimators.estimate_weighted` (robust ML, library
-    defaults) on one sensor's pairs.
+    ``"weighted"``, :func:`pipeline.estimation.estimators.estimate_weighted` (robust
+    ML, library defaults) on one sensor's pairs.
 ``fused``
-    :func:`pipeline.estimation.fusion.kalman_fuse` over both sensors' pairs, in the
-    arrival order of ``basecal run``. At the measurement level in its
-    batch-equivalent form (the filter's final estimate minimises the same
+    ``"kalman"``, :func:`pipeline.estimation.fusion.kalman_fuse` over both sensors'
+    pairs, in the arrival order of ``basecal run``. At the measurement level in
+    its batch-equivalent form (the filter's final estimate minimises the same
     Mahalanobis cost; see :mod:`pipeline.estimation.fusion`): weighted least squares over
     SE(3) on all pairs, every weight at the final rotation. The filter folds
     its first measurements with weights at an intermediate rotation; the two
     agree to ~0.002 sigma on the median draw, but on about one draw in 300
     (default rig, 0.1 px) by 0.3-0.7 sigma (tested: median < 0.02, all < 1).
 ``weighted``
-    The Gaussian maximum-likelihood estimate from both sensors:
-    :func:`pipeline.estimation.estimators.estimate_weighted` (``loss="linear"``, no outlier
-    rejection: the noise is Gaussian by construction) on one pair a grid
+    ``"weighted-gaussian"``, the Gaussian maximum-likelihood estimate from both
+    sensors: the weighted estimator with ``loss="linear"`` and no outlier
+    rejection (the noise is Gaussian by construction) on one pair a grid
     point, each the information-weighted mean of the two sensors' points
     (what both sensors say about the same point; the Kalman filter instead
     takes the two sensors' pairs as independent measurements).
 ``paper``
-    :func:`pipeline.estimation.estimators.estimate_paper_gauss_newton` (eqs 4-6), unweighted,
-    on the baseline sensor's pairs (the camera by default).
+    ``"paper"``, :func:`pipeline.estimation.estimators.estimate_paper_gauss_newton`
+    (eqs 4-6), unweighted, on the baseline sensor's pairs (the camera by default).
 ``closed_form``
-    Unweighted Kabsch (:func:`pipeline.estimation.estimators.estimate_closed_form`; scipy's
-    ``Rotation.align_vectors`` is the peer implementation, tested equal) on the
-    baseline sensor's pairs.
+    ``"closed-form"``, unweighted Kabsch (:func:`pipeline.estimation.estimators.estimate_closed_form`;
+    scipy's ``Rotation.align_vectors`` is the peer implementation, tested
+    equal) on the baseline sensor's pairs.
 
-At the measurement level the library estimators are replaced by vectorised
-equivalents (:func:`kabsch_batch`, :func:`paper_gauss_newton_batch`,
-:func:`weighted_ml_batch`) that give the same answers (tested on draws: to
-1e-10 for the closed form and the paper's method; within 0.1 sigma, mostly
-1e-6, for the robust weighted one, whose library Levenberg-Marquardt stops a
-little short of the IRLS fixed point that the batch solves to);
-``backend="library"`` runs the library ones trial by trial instead.
+At the measurement level every row runs its estimator's vectorised
+``estimate_batch`` over the trials (the same core functions as the single
+estimate; tested on draws: to 1e-10 for the closed form and the paper's
+method; within 0.1 sigma, mostly 1e-6, for the robust weighted one, whose
+single-problem Levenberg-Marquardt stops a little short of the IRLS fixed
+point that the batch solves to); ``backend="library"`` runs ``estimate``
+trial by trial instead.
 
 Each estimator is scored against the Cramér-Rao bound (:mod:`synth.accuracy.crlb`)
 of the data it uses: camera, encoders, or both (fused).
@@ -79,16 +84,27 @@ import math
 import os
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from cameras.transforms import apply_T, exp_se3, invert_T, log_se3, make_T, skew
-from synth.accuracy import crlb
+from cameras.silhouette import area_law_constant, disc_ellipse, disc_from_ellipse, sphere_ellipse, sphere_from_ellipse
+from cameras.transforms import apply_T, exp_se3, invert_T, log_se3, make_T, vec6_from_T
 from pipeline import defaults
+from pipeline.estimation.estimators import ESTIMATORS as REGISTRY
+from pipeline.estimation.estimators import estimate_weighted, get_estimator, inverse_sym3
+from pipeline.io.dataset import DatasetWarning, load_dataset
 from pipeline.robot import robot_from_dataset
+from pipeline.robot.encoders import encoder_points
+from pipeline.robot.kinematics import IKError, ik, zebra_zero_like
+from pipeline.run import run_pipeline
+from pipeline.vision.blobs import BlobParams, BlobRejected, extract_blob
+from pipeline.vision.points import AREA_STD_REL_FLOOR, CameraModel, camera_points, default_area_std
+from synth.accuracy import crlb
+from synth.generate import GeneratorConfig, generate
 
 __all__ = [
     "ESTIMATORS",
@@ -111,11 +127,8 @@ __all__ = [
     "MeasurementDraws",
     "draw_measurements",
     "camera_points_batch",
-    "encoder_points_batch",
-    "kabsch_batch",
-    "closed_form_batch",
-    "paper_gauss_newton_batch",
-    "weighted_ml_batch",
+    "SweepRow",
+    "sweep_rows",
     "estimate_all_batch",
     "estimate_all_library",
     "ChunkTask",
@@ -123,19 +136,6 @@ __all__ = [
     "summarise_level",
     "run_sweeps",
 ]
-
-#: The estimators compared, in report order.
-ESTIMATORS = ("camera", "encoders", "fused", "weighted", "paper", "closed_form")
-
-#: Label, data used (``camera``, ``encoders``, ``both`` or ``baseline``) of every estimator.
-ESTIMATOR_INFO = {
-    "camera": {"label": "camera only (weighted ML)", "data": "camera"},
-    "encoders": {"label": "encoders only (weighted ML)", "data": "encoders"},
-    "fused": {"label": "fused (Kalman)", "data": "both"},
-    "weighted": {"label": "weighted ML, both sensors fused per point", "data": "per_point"},
-    "paper": {"label": "paper's Gauss-Newton (eqs 4-6)", "data": "baseline"},
-    "closed_form": {"label": "closed form, unweighted (Kabsch)", "data": "baseline"},
-}
 
 #: The bound each data source is scored against.
 SENSOR_BOUNDS = {"camera": "camera", "encoders": "encoders", "both": "fused", "per_point": "fused"}
@@ -163,20 +163,6 @@ DEFAULT_CHUNK_SIZE = 1000
 #: Trials a chunk at the image level.
 DEFAULT_IMAGE_CHUNK_SIZE = 4
 
-#: Iterations of the vectorised estimators (fixed, so that every trial's
-#: arithmetic is independent of the others in its chunk).
-WEIGHTED_ITERATIONS = 3
-RESOLVE_ITERATIONS = 3
-FUSED_ITERATIONS = 3
-PAPER_ITERATIONS = 30
-#: Trials go on iterating (robust loss: IRLS converges linearly) while their step exceeds
-#: this (mm and rad together, as the library's ``tol``), up to ``GN_MAX_ITER`` steps.
-GN_TOL = 1e-9
-GN_MAX_ITER = 30
-#: IRLS steps (robust far from the solution) before Newton's Huber curvature is used.
-NEWTON_AFTER = 2
-
-
 # =========================================================================== rigs
 @dataclass(frozen=True, eq=False)
 class Rig:
@@ -194,7 +180,8 @@ class Rig:
     radius : float, mm
     A0, z0 : float
         Area-law constant (px² at mm) for :class:`pipeline.vision.points.CameraModel`.
-    robot : pipeline.robot.kinematics.DHRobot
+    robot : pipeline.robot.kinematics.SerialRobot
+        A DH or URDF robot.
     grid : (N, 3) float, mm, planned frame
         True target positions.
     R_planned_tool : (N, 3, 3) float
@@ -247,15 +234,11 @@ class Rig:
 
     def camera_model(self):
         """The :class:`pipeline.vision.points.CameraModel` of this rig (no distortion)."""
-        from pipeline.vision.points import CameraModel
-
         return CameraModel(K=self.K, dist=None, T_base_camera=self.T_base_camera, shape=self.shape,
                            radius=float(self.radius), A0=float(self.A0), z0=float(self.z0))
 
     def to_json(self) -> dict:
         """A description for the report (plain lists and numbers)."""
-        from cameras.transforms import vec6_from_T
-
         x = vec6_from_T(self.T_planned_actual)
         return {
             "name": self.name,
@@ -276,8 +259,6 @@ class Rig:
 
 def _solve_joints(robot, grid, R_tool, T_base_planned, seeds=None) -> np.ndarray:
     """Joints reaching ``T_base_planned @ (R_tool_i, grid_i)`` for every point, path-seeded."""
-    from pipeline.robot.kinematics import IKError, ik
-
     qs = []
     q_prev = None
     for i, p in enumerate(grid):
@@ -293,8 +274,6 @@ def _solve_joints(robot, grid, R_tool, T_base_planned, seeds=None) -> np.ndarray
 
 
 def _preset_base(name: str) -> dict:
-    from cameras.silhouette import area_law_constant
-
     base = dict(
         K=defaults.DEFAULT_K.copy(), T_base_camera=defaults.DEFAULT_T_BASE_CAMERA.copy(),
         image_size=tuple(defaults.DEFAULT_IMAGE_SIZE), shape="sphere", radius=defaults.DEFAULT_TARGET_RADIUS,
@@ -327,8 +306,6 @@ def preset_rig(name: str = "default") -> Rig:
     """
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
-    from pipeline.robot.kinematics import zebra_zero_like
-
     b = _preset_base(name)
     robot = zebra_zero_like()
     grid = defaults.default_grid(b["n_points"])
@@ -349,9 +326,9 @@ def rig_from_dataset(path: str | os.PathLike, *, area_std_rel: float | None = No
     """The rig of a recorded dataset folder, for studying one's own set-up.
 
     Camera (``K``, ``T_base_camera``, image size; distortion is not
-    simulated), target, robot (``robot.dh``) and noise figures come from the
-    manifest (``noise.pixel_std`` / ``noise.joint_std``, or the defaults of
-    :mod:`pipeline.run`). The grid is the manifest's ``grid``, else the
+    simulated), target, robot (DH rows or a URDF, :func:`pipeline.robot.robot_from_dataset`)
+    and noise figures come from the manifest (``noise.pixel_std`` / ``noise.joint_std``,
+    or :mod:`pipeline.defaults`). The grid is the manifest's ``grid``, else the
     forward kinematics of the planned session's joints; the tool orientation
     at every point is that of the planned joints. The displacement is
     *estimated* from the recording: the weighted estimate from the encoder
@@ -371,20 +348,11 @@ def rig_from_dataset(path: str | os.PathLike, *, area_std_rel: float | None = No
     Raises
     ------
     pipeline.io.dataset.DatasetError, ValueError
-        Not a dataset, no DH robot, fewer than 3 points, unreachable points.
+        Not a dataset, an unusable robot, fewer than 3 points, unreachable points.
     """
-    import warnings
-
-    from pipeline.io.dataset import DatasetWarning, load_dataset
-    from pipeline.estimation.estimators import estimate_weighted
-    from pipeline.robot.kinematics import DHRobot, fk_batch
-    from pipeline.vision.points import AREA_STD_REL_FLOOR, CameraModel, encoder_points
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DatasetWarning)
         ds = load_dataset(path, on_bad_frame="drop")
-    if ds.robot.dh is None:
-        raise ValueError("the dataset's robot has no DH table (robot.dh); the simulation needs one")
     robot = robot_from_dataset(ds)
     model = CameraModel.from_dataset(ds)
     noise = ds.noise or {}
@@ -412,7 +380,7 @@ def rig_from_dataset(path: str | os.PathLike, *, area_std_rel: float | None = No
     for p in idx:
         q = q_rec["planned"].get(p)
         if q is not None:
-            T = fk_batch(robot, np.asarray(q, float)[None])[0]
+            T = robot.fk(np.asarray(q, float))
             R_tool.append(T[:3, :3])
             grid.append(grid_all[p] if grid_all is not None else T[:3, 3])
             seeds_p.append(np.asarray(q, float))
@@ -431,8 +399,6 @@ def rig_from_dataset(path: str | os.PathLike, *, area_std_rel: float | None = No
         T = estimate_weighted(pp, pa, cp, ca).T_planned_actual
         how = f"estimated from {len(both)} encoder pairs"
     else:
-        from pipeline.run import run_pipeline
-
         T = np.asarray(run_pipeline(path).best()["T_planned_actual"], float)
         how = "basecal run's estimate"
 
@@ -597,8 +563,6 @@ def true_blobs(rig: Rig) -> dict:
         ``uv`` (2, N, 2) px and ``area`` (2, N) px² of the exact silhouettes,
         session 0 planned and 1 actual; ``c_camera`` (2, N, 3) mm; ``q`` (2, N, n) rad.
     """
-    from cameras.silhouette import disc_ellipse, sphere_ellipse
-
     T_cb = invert_T(rig.T_base_camera)
     x_actual = apply_T(invert_T(rig.T_planned_actual), rig.grid)
     c = np.stack([apply_T(T_cb, rig.grid), apply_T(T_cb, x_actual)])
@@ -630,57 +594,8 @@ def rig_bounds(rig: Rig) -> dict:
     return out
 
 
-# =========================================================================== batched linear algebra
-def _inv3(A: np.ndarray) -> np.ndarray:
-    """Inverse of (..., 3, 3) matrices by cofactors."""
-    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
-    d, e, f = A[..., 1, 0], A[..., 1, 1], A[..., 1, 2]
-    g, h, i = A[..., 2, 0], A[..., 2, 1], A[..., 2, 2]
-    co = np.empty_like(A)
-    co[..., 0, 0] = e * i - f * h
-    co[..., 0, 1] = c * h - b * i
-    co[..., 0, 2] = b * f - c * e
-    co[..., 1, 0] = f * g - d * i
-    co[..., 1, 1] = a * i - c * g
-    co[..., 1, 2] = c * d - a * f
-    co[..., 2, 0] = d * h - e * g
-    co[..., 2, 1] = b * g - a * h
-    co[..., 2, 2] = a * e - b * d
-    det = a * co[..., 0, 0] + b * co[..., 1, 0] + c * co[..., 2, 0]
-    return co / det[..., None, None]
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) cross-product matrices."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula, (M, 3) rad -> (M, 3, 3)."""
-    th2 = np.einsum("mi,mi->m", w, w)
-    th = np.sqrt(th2)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    A = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
-    B = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / np.where(small, 1.0, th2))
-    W = _skew(w)
-    return np.eye(3) + A[:, None, None] * W + B[:, None, None] * (W @ W)
-
-
 def _sym(C: np.ndarray) -> np.ndarray:
     return 0.5 * (C + np.swapaxes(C, -1, -2))
-
-
-def _T_batch(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.zeros(R.shape[:-2] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = t
-    T[..., 3, 3] = 1.0
-    return T
 
 
 # =========================================================================== points (vectorised pipeline.vision.points)
@@ -732,8 +647,6 @@ def camera_points_batch(rig: Rig, uv: np.ndarray, area: np.ndarray, pixel_std: f
     p_base : (P, 3) float, mm
     cov_base : (P, 3, 3) float, mm²
     """
-    from cameras.silhouette import disc_from_ellipse, sphere_from_ellipse
-
     K = rig.K
     fx, sk, fy = K[0, 0], K[0, 1], K[1, 1]
     R0 = float(rig.radius)
@@ -765,61 +678,6 @@ def camera_points_batch(rig: Rig, uv: np.ndarray, area: np.ndarray, pixel_std: f
     return c @ Rb.T + rig.T_base_camera[:3, 3], cov
 
 
-def _fk_position_jacobian(robot, Q: np.ndarray):
-    """Tool origins and position Jacobians by an element-wise DH chain.
-
-    Returns
-    -------
-    p : list of 3 (P,) arrays, mm
-    J : 3 x n nested list of (P,) arrays, mm/rad
-    """
-    Q = np.asarray(Q, float)
-    P = len(Q)
-    T0 = robot.T_base_link0
-    one = np.ones(P)
-    Rm = [[T0[i, k] * one for i in range(3)] for k in range(3)]  # Rm[k] = column k (x, y, z axes)
-    p = [T0[i, 3] * one for i in range(3)]
-    zs, os_ = [], []
-    for j, row in enumerate(robot.rows):
-        zs.append(Rm[2])
-        os_.append(p)
-        th = Q[:, j] + row.offset
-        ct, st = np.cos(th), np.sin(th)
-        ca, sa = math.cos(row.alpha), math.sin(row.alpha)
-        x0 = [Rm[0][i] * ct + Rm[1][i] * st for i in range(3)]
-        y0 = [Rm[1][i] * ct - Rm[0][i] * st for i in range(3)]
-        p = [p[i] + row.a * x0[i] + row.d * Rm[2][i] for i in range(3)]
-        Rm = [x0, [y0[i] * ca + Rm[2][i] * sa for i in range(3)], [Rm[2][i] * ca - y0[i] * sa for i in range(3)]]
-    tt = robot.T_flange_tool[:3, 3]
-    p = [p[i] + Rm[0][i] * tt[0] + Rm[1][i] * tt[1] + Rm[2][i] * tt[2] for i in range(3)]
-    J = [[None] * len(zs) for _ in range(3)]
-    for j, (z, o) in enumerate(zip(zs, os_)):
-        dx, dy, dz = p[0] - o[0], p[1] - o[1], p[2] - o[2]
-        J[0][j] = z[1] * dz - z[2] * dy
-        J[1][j] = z[2] * dx - z[0] * dz
-        J[2][j] = z[0] * dy - z[1] * dx
-    return p, J
-
-
-def encoder_points_batch(robot, Q: np.ndarray, joint_std: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorised :func:`pipeline.vision.points.encoder_points` (same numbers, tested).
-
-    Parameters
-    ----------
-    robot : pipeline.robot.kinematics.DHRobot
-    Q : (P, n) float, rad
-    joint_std : float, rad
-
-    Returns
-    -------
-    p_base : (P, 3) float, mm
-    cov_base : (P, 3, 3) float, mm²
-    """
-    p, J = _fk_position_jacobian(robot, Q)
-    n = len(J[0])
-    return np.stack(p, axis=1), _soa_cov(J, [joint_std**2] * n)
-
-
 def _fuse_points(p1, C1, p2, C2):
     """Information-weighted mean of two independent measurements of the same points.
 
@@ -834,8 +692,8 @@ def _fuse_points(p1, C1, p2, C2):
     C : (..., 3, 3) float, mm²
         ``(C1^-1 + C2^-1)^-1``.
     """
-    I1, I2 = _inv_sym3(C1), _inv_sym3(C2)
-    C = _inv_sym3(I1 + I2)
+    I1, I2 = inverse_sym3(C1), inverse_sym3(C2)
+    C = inverse_sym3(I1 + I2)
     b = (I1 @ p1[..., None] + I2 @ p2[..., None])
     return (C @ b)[..., 0], _sym(C)
 
@@ -917,7 +775,7 @@ def draw_measurements(rig: Rig, n_trials: int, rng: np.random.Generator, *, trut
     s_A = rig.area_std_rel * area  # what the pipeline assumes: a fraction of the measured area
     p_c, C_c = camera_points_batch(rig, uv.reshape(-1, 2), area.reshape(-1), rig.pixel_std, s_A.reshape(-1))
     Q = tb["q"][None] + rig.joint_std * z_q
-    p_e, C_e = encoder_points_batch(rig.robot, Q.reshape(-1, nj), rig.joint_std)  # noqa: E501
+    p_e, C_e = encoder_points(rig.robot, Q.reshape(-1, nj), rig.joint_std)
     p_c, C_c = p_c.reshape(M, 2, N, 3), C_c.reshape(M, 2, N, 3, 3)
     p_e, C_e = p_e.reshape(M, 2, N, 3), C_e.reshape(M, 2, N, 3, 3)
     return MeasurementDraws(
@@ -926,384 +784,79 @@ def draw_measurements(rig: Rig, n_trials: int, rng: np.random.Generator, *, trut
     )
 
 
-# =========================================================================== batched estimators
-def kabsch_batch(pp: np.ndarray, pa: np.ndarray, w: np.ndarray | None = None):
-    """Vectorised (weighted) Kabsch: the rigid ``(R, t)`` minimising ``sum w |pp - R pa - t|²``.
+# =========================================================================== the estimators (the registry)
+@dataclass(frozen=True)
+class SweepRow:
+    """One row of a sweep: a registered estimator on one kind of data.
 
-    Parameters
+    Attributes
     ----------
-    pp, pa : (M, N, 3) float, mm
-    w : (M, N) float, optional
-        Non-negative weights; uniform by default.
-
-    Returns
-    -------
-    R : (M, 3, 3) float
-    t : (M, 3) float, mm
-    ok : (M,) bool
-        False where the weighted cross-covariance has rank < 2 (the library raises).
+    name : str
+        The row's name in the results (``camera``, ``fused``, ...).
+    estimator : str
+        The name in :data:`pipeline.estimation.estimators.ESTIMATORS`.
+    data : str
+        ``camera``, ``encoders``, ``both``, ``per_point`` or ``baseline``.
+    label : str
+    options : dict
+        For the estimator's ``estimate_batch`` / ``estimate``.
     """
-    M, N = pp.shape[:2]
-    ws = np.ones((M, N)) if w is None else np.asarray(w, float)
-    ws = ws / ws.sum(axis=1, keepdims=True)
-    ca = np.einsum("mn,mni->mi", ws, pa)
-    cp = np.einsum("mn,mni->mi", ws, pp)
-    H = np.einsum("mn,mni,mnj->mij", ws, pa - ca[:, None], pp - cp[:, None])
-    U, S, Vt = np.linalg.svd(H)
-    V = np.transpose(Vt, (0, 2, 1))
-    Ut = np.transpose(U, (0, 2, 1))
-    d = np.sign(np.linalg.det(V @ Ut))
-    d = np.where(d == 0, 1.0, d)
-    D = np.zeros((M, 3, 3))
-    D[:, 0, 0] = D[:, 1, 1] = 1.0
-    D[:, 2, 2] = d
-    R = V @ D @ Ut
-    t = cp - np.einsum("mij,mj->mi", R, ca)
-    ok = (S[:, 1] >= 1e-6 * S[:, 0]) & (S[:, 0] > 0)
-    return R, t, ok
+
+    name: str
+    estimator: str
+    data: str
+    label: str
+    options: dict = field(default_factory=dict)
+
+    def source(self, baseline_sensor: str) -> str:
+        """The data this row runs on, with ``baseline`` resolved."""
+        return baseline_sensor if self.data == "baseline" else self.data
 
 
-def _unit_weight_cov(R, t, pp, pa) -> np.ndarray:
-    """``sigma² (sum J^T J)^-1`` of the unweighted fit, ``sigma² = sum |r|² / (3N - 6)``."""
-    N = pp.shape[1]
-    q = np.einsum("mij,mnj->mni", R, pa) + t[:, None]
-    r = pp - q
-    sq = q.sum(1)
-    H = np.zeros((len(R), 6, 6))
-    H[:, :3, :3] = N * np.eye(3)
-    H[:, :3, 3:] = -_skew(sq)
-    H[:, 3:, :3] = _skew(sq)
-    qq = np.einsum("mni,mnj->mij", q, q)
-    H[:, 3:, 3:] = np.trace(qq, axis1=1, axis2=2)[:, None, None] * np.eye(3) - qq
-    sigma2 = np.einsum("mni,mni->m", r, r) / (3 * N - 6)
-    return _sym(sigma2[:, None, None] * np.linalg.inv(H))
+def sweep_rows() -> tuple[SweepRow, ...]:
+    """The rows of the accuracy sweeps: every registered estimator's (:attr:`Estimator.sweep`), in
+    registration order. Registering an estimator (one class) adds its rows."""
+    rows = []
+    for est in REGISTRY.values():
+        for name, data, label, options in est.sweep_rows():
+            if data not in SENSOR_BOUNDS and data != "baseline":
+                raise ValueError(f"estimator {est.name!r}: sweep data {data!r} is not one of "
+                                 f"{sorted(SENSOR_BOUNDS) + ['baseline']}")
+            rows.append(SweepRow(name, est.name, data, label, dict(options)))
+    names = [r.name for r in rows]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two sweep rows share a name: {names}")
+    return tuple(rows)
 
 
-def closed_form_batch(pp: np.ndarray, pa: np.ndarray):
-    """Vectorised :func:`pipeline.estimation.estimators.estimate_closed_form` without weights.
-
-    Returns
-    -------
-    T : (M, 4, 4) float
-    cov : (M, 6, 6) float
-        The library's ``sigma² (sum J^T J)^-1`` (unit-weight variance from the residuals).
-    ok : (M,) bool
-    """
-    R, t, ok = kabsch_batch(pp, pa)
-    return _T_batch(R, t), _unit_weight_cov(R, t, pp, pa), ok
+def __getattr__(name: str):
+    # ESTIMATORS and ESTIMATOR_INFO follow the registry (an estimator registered later appears)
+    if name == "ESTIMATORS":
+        return tuple(r.name for r in sweep_rows())
+    if name == "ESTIMATOR_INFO":
+        return {r.name: {"label": r.label, "data": r.data, "estimator": r.estimator} for r in sweep_rows()}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def _euler_partials_batch(ang: np.ndarray):
-    a, b, c = ang[:, 0], ang[:, 1], ang[:, 2]
-    M = len(ang)
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    Rz = np.zeros((M, 3, 3)); Ry = np.zeros((M, 3, 3)); Rx = np.zeros((M, 3, 3))  # noqa: E702
-    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = ca, -sa, sa, ca, 1.0
-    Ry[:, 0, 0], Ry[:, 0, 2], Ry[:, 1, 1], Ry[:, 2, 0], Ry[:, 2, 2] = cb, sb, 1.0, -sb, cb
-    Rx[:, 0, 0], Rx[:, 1, 1], Rx[:, 1, 2], Rx[:, 2, 1], Rx[:, 2, 2] = 1.0, cc, -sc, sc, cc
-    RyRx = Ry @ Rx
-    R = Rz @ RyRx
-    ez, ey, ex = skew([0, 0, 1.0]), skew([0, 1.0, 0]), skew([1.0, 0, 0])
-    return R, ez @ R, Rz @ ey @ RyRx, R @ ex
-
-
-def paper_gauss_newton_batch(pp: np.ndarray, pa: np.ndarray, *, beta: float = 0.75, n_iter: int = PAPER_ITERATIONS):
-    """Vectorised :func:`pipeline.estimation.estimators.estimate_paper_gauss_newton` (eqs 4-6).
-
-    ``x(k+1) = x(k) - beta pinv(J_f) f`` from ``x = 0``, with ``pinv(J_f) f``
-    formed from the normal equations, whose sums reduce to the point sets'
-    moments (``sum pa``, ``sum pa pa^T``, ``sum pp pa^T``); a fixed number of
-    iterations (the error contracts by ``1 - beta`` each).
-
-    Returns
-    -------
-    T : (M, 4, 4) float
-    cov : (M, 6, 6) float
-        ``sigma² (J^T J)^-1`` mapped to ``xi`` as the library does.
-    ok : (M,) bool
-    """
-    M, N = pp.shape[:2]
-    S1 = pa.sum(1)
-    Sp = pp.sum(1)
-    S2 = np.einsum("mni,mnj->mij", pa, pa)
-    X = np.einsum("mni,mnj->mij", pp, pa)
-    x = np.zeros((M, 6))
-    ok = np.ones(M, bool)
-
-    def normal(x):
-        R, *dR = _euler_partials_batch(x[:, 3:])
-        D = np.stack(dR, axis=1)  # (M, 3, 3, 3): D[:, k] = dR / d angle_k
-        t = x[:, :3]
-        JtJ = np.empty((M, 6, 6))
-        JtJ[:, :3, :3] = N * np.eye(3)
-        B = np.einsum("mkij,mj->mik", D, S1)  # column k = dR_k S1
-        JtJ[:, :3, 3:] = B
-        JtJ[:, 3:, :3] = np.swapaxes(B, 1, 2)
-        DS2 = D @ S2[:, None]  # dR_k S2
-        JtJ[:, 3:, 3:] = np.einsum("mkji,mlji->mkl", D, DS2)  # trace(dR_k^T dR_l S2)
-        Jtf = np.empty((M, 6))
-        Jtf[:, :3] = -(Sp - N * t - np.einsum("mij,mj->mi", R, S1))
-        Jtf[:, 3:] = -(np.einsum("mkij,mij->mk", D, X - R @ S2) - np.einsum("mi,mik->mk", t, B))
-        return JtJ, Jtf
-
-    for _ in range(n_iter):
-        JtJ, Jtf = normal(x)
-        step = beta * np.linalg.solve(JtJ, Jtf[..., None])[..., 0]
-        x = x - step
-    ok &= np.all(np.isfinite(x), axis=1)
-    R, *_ = _euler_partials_batch(x[:, 3:])
-    t = x[:, :3]
-    JtJ, _ = normal(x)
-    r = pp - np.einsum("mij,mnj->mni", R, pa) - t[:, None]
-    sigma2 = np.einsum("mni,mni->m", r, r) / (3 * N - 6)
-    cov_x = sigma2[:, None, None] * np.linalg.inv(JtJ)
-    # euler_cov_to_xi_cov, batched: xi = [[I, skew(t) E], [0, E]] dx
-    a, b = x[:, 3], x[:, 4]
-    E = np.zeros((M, 3, 3))
-    E[:, 0, 1], E[:, 0, 2] = -np.sin(a), np.cos(a) * np.cos(b)
-    E[:, 1, 1], E[:, 1, 2] = np.cos(a), np.sin(a) * np.cos(b)
-    E[:, 2, 0], E[:, 2, 2] = 1.0, -np.sin(b)
-    Mx = np.tile(np.eye(6), (M, 1, 1))
-    Mx[:, :3, 3:] = _skew(t) @ E
-    Mx[:, 3:, 3:] = E
-    cov = _sym(Mx @ cov_x @ np.transpose(Mx, (0, 2, 1)))
-    return _T_batch(R, t), cov, ok
-
-
-def _rotate_covs(R: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """``R C_n R^T`` for (M, 3, 3) rotations and (M, N, 3, 3) covariances (one matmul a trial)."""
-    M, N = C.shape[:2]
-    A = (R @ np.swapaxes(C, 1, 2).reshape(M, 3, 3 * N)).reshape(M, 3, N, 3).transpose(0, 2, 1, 3)
-    return (A.reshape(M, N * 3, 3) @ np.swapaxes(R, 1, 2)).reshape(M, N, 3, 3)
-
-
-def _inv_sym3(S: np.ndarray) -> np.ndarray:
-    """Inverse of symmetric (..., 3, 3) matrices by cofactors."""
-    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 0, 2]
-    e, f, i = S[..., 1, 1], S[..., 1, 2], S[..., 2, 2]
-    A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
-    out = np.empty(S.shape)
-    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = A, B, C
-    out[..., 1, 0], out[..., 2, 0] = B, C
-    out[..., 1, 1] = a * i - c * c
-    out[..., 1, 2] = out[..., 2, 1] = c * b - a * f
-    out[..., 2, 2] = a * e - b * b
-    out /= (a * A + b * B + c * C)[..., None, None]
-    return out
-
-
-def _normal_equations(pp, pa, cp, ca, R, t, mask, loss, f2, newton=False):
-    """Whitened normal equations of the weighted cost at ``(R, t)``.
-
-    ``S_n = cp_n + R ca_n R^T`` evaluated at ``R`` and held (IRLS), the
-    residual Jacobian ``[-I, skew(q_n)]`` with ``q_n = R pa_n + t``.
-
-    With ``newton`` (Huber loss), trials whose pairs lie mostly in the loss's
-    quadratic zone get Newton's curvature instead of IRLS's (below).
-
-    Returns
-    -------
-    H : (M, 6, 6), g : (M, 6), d2 : (M, N) squared Mahalanobis distances.
-    """
-    M, N = pp.shape[:2]
-    W = _inv_sym3(cp + _rotate_covs(R, ca))
-    q = pa @ np.swapaxes(R, 1, 2) + t[:, None]
-    r = pp - q
-    Wr = (W @ r[..., None])[..., 0]
-    d2 = np.einsum("mni,mni->mn", r, Wr)
-    lin = None
-    if loss == "huber":
-        z = d2 / f2
-        w = np.where(z > 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)), 1.0)
-        w = w * mask
-        lin = (z > 1.0) & (mask > 0)
-    else:
-        w = mask
-    Ww = W * w[..., None, None]
-    Wwr = Wr * w[..., None]
-    Q = _skew(q)
-    WQ = Ww @ Q
-    H = np.empty((M, 6, 6))
-    H[:, :3, :3] = Ww.sum(1)
-    Htr = -WQ.sum(1)
-    H[:, :3, 3:] = Htr
-    H[:, 3:, :3] = np.swapaxes(Htr, 1, 2)
-    Qs = np.swapaxes(Q.reshape(M, N * 3, 3), 1, 2)  # (M, 3, 3N): sum_n Q_n^T X_n = Qs @ X stacked
-    H[:, 3:, 3:] = Qs @ WQ.reshape(M, N * 3, 3)
-    g = np.empty((M, 6))
-    g[:, :3] = -Wwr.sum(1)
-    g[:, 3:] = (Qs @ Wwr.reshape(M, N * 3, 1))[..., 0]
-    if newton and lin is not None and lin.any():
-        # Newton's curvature of the Huber loss, not just IRLS's: where the loss is linear
-        # (z > 1) it has none along the residual, H_n -= rho'/d² u u^T with u = J^T W r.
-        # Same stationary point as the library's IRLS, reached quadratically near it; only
-        # where at most a third of the pairs are in the linear zone (H stays well positive).
-        k = np.flatnonzero(lin.any(1) & (lin.sum(1) * 3 <= mask.sum(1)))
-        lk = lin[k]
-        c = np.where(lk, w[k] / np.where(lk, d2[k], 1.0), 0.0)
-        u = np.concatenate([-Wr[k], -np.cross(q[k], Wr[k])], axis=2)  # (K, N, 6)
-        H[k] -= np.einsum("mn,mni,mnj->mij", c, u, u)
-    return H, g, d2
-
-
-def _gauss_newton(pp, pa, cp, ca, R, t, mask, loss, f2, n_iter, tol=GN_TOL, max_iter=GN_MAX_ITER):
-    """``n_iter`` Gauss-Newton (IRLS) steps for every trial, then more, up to ``max_iter``, for
-    the trials whose last step (mm and rad together) is still above ``tol``."""
-    R, t = R.copy(), t.copy()
-    active = np.arange(len(R))
-    for it in range(max_iter):
-        if it >= n_iter and len(active) == 0:
-            break
-        newton = it >= NEWTON_AFTER
-        if len(active) == len(R):
-            H, g, _ = _normal_equations(pp, pa, cp, ca, R, t, mask, loss, f2, newton)
-        else:
-            H, g, _ = _normal_equations(pp[active], pa[active], cp[active], ca[active], R[active], t[active],
-                                        mask[active], loss, f2, newton)
-        delta = -np.linalg.solve(H, g[..., None])[..., 0]
-        Rd = _exp_so3(delta[:, 3:])
-        R[active] = Rd @ R[active]
-        t[active] = np.einsum("mij,mj->mi", Rd, t[active]) + delta[:, :3]
-        if it + 1 >= n_iter:
-            big = ~(np.linalg.norm(delta, axis=1) <= tol)
-            active = active[big]
-    return R, t
-
-
-def weighted_ml_batch(
-    pp: np.ndarray,
-    pa: np.ndarray,
-    cp: np.ndarray,
-    ca: np.ndarray,
-    *,
-    loss: str = "huber",
-    f_scale: float | None = None,
-    outlier_threshold: float | None | str = "default",
-    n_iter: int = WEIGHTED_ITERATIONS,
-    resolve_iter: int = RESOLVE_ITERATIONS,
-):
-    """Vectorised :func:`pipeline.estimation.estimators.estimate_weighted`.
-
-    Start: the closed form weighted by ``1 / trace(S_i)``; then ``n_iter``
-    IRLS Gauss-Newton steps on the left perturbation (``S_i = cp_i + R ca_i R^T``
-    re-evaluated each step; Huber weights on the squared Mahalanobis
-    distance); then, where some pair's Mahalanobis distance exceeds
-    ``outlier_threshold``, ``resolve_iter`` more steps without those pairs.
-    Covariance: the inverse of the un-robustified whitened normal matrix of
-    the inliers at the solution.
-
-    Parameters
-    ----------
-    pp, pa : (M, N, 3) float, mm
-    cp, ca : (M, N, 3, 3) float, mm²
-    loss : {"huber", "linear"}
-    f_scale : float, optional
-        Default :data:`pipeline.estimation.estimators.DEFAULT_F_SCALE`.
-    outlier_threshold : float or None
-        Default :data:`pipeline.estimation.estimators.OUTLIER_THRESHOLD`; None: no rejection.
-    n_iter, resolve_iter : int
-
-    Returns
-    -------
-    T : (M, 4, 4) float
-    cov : (M, 6, 6) float
-    ok : (M,) bool
-    n_outliers : (M,) int
-    """
-    from pipeline.estimation.estimators import DEFAULT_F_SCALE, OUTLIER_THRESHOLD
-
-    if loss not in ("huber", "linear"):
-        raise ValueError(f"loss must be 'huber' or 'linear', got {loss!r}")
-    f2 = (DEFAULT_F_SCALE if f_scale is None else float(f_scale)) ** 2
-    thr = OUTLIER_THRESHOLD if outlier_threshold == "default" else outlier_threshold
-    M, N = pp.shape[:2]
-    tr = np.trace(cp, axis1=2, axis2=3) + np.trace(ca, axis1=2, axis2=3)
-    R, t, ok = kabsch_batch(pp, pa, 1.0 / tr)
-    mask = np.ones((M, N))
-    R, t = _gauss_newton(pp, pa, cp, ca, R, t, mask, loss, f2, n_iter)
-    n_out = np.zeros(M, int)
-    H, _, d2 = _normal_equations(pp, pa, cp, ca, R, t, mask, "linear", f2)
-    if thr is not None:
-        out = d2 > thr**2
-        redo = np.flatnonzero(out.any(axis=1))
-        if len(redo):
-            m2 = (~out[redo]).astype(float)
-            n_out[redo] = out[redo].sum(1)
-            ok[redo] &= m2.sum(1) >= 3
-            args = (pp[redo], pa[redo], cp[redo], ca[redo])
-            R2, t2 = _gauss_newton(*args, R[redo], t[redo], m2, loss, f2, resolve_iter)
-            R[redo], t[redo] = R2, t2
-            H[redo] = _normal_equations(*args, R2, t2, m2, "linear", f2)[0]
-    with np.errstate(all="ignore"):
-        cov = _sym(np.linalg.inv(H))
-    ok &= np.all(np.isfinite(cov), axis=(1, 2)) & np.all(np.isfinite(t), axis=1)
-    return _T_batch(R, t), cov, ok, n_out
-
-
-def estimate_all_batch(draws: MeasurementDraws, baseline_sensor: str = "camera") -> dict:
-    """The six estimators (:data:`ESTIMATORS`) on every trial of ``draws``, vectorised.
+def estimate_all_batch(draws: MeasurementDraws, baseline_sensor: str = "camera", rows=None) -> dict:
+    """Every sweep row's estimator on every trial of ``draws``, vectorised (``estimate_batch``).
 
     Returns
     -------
     dict
-        name -> ``(T (M, 4, 4), cov (M, 6, 6), ok (M,) bool, seconds)``.
+        row name -> ``(T (M, 4, 4), cov (M, 6, 6), ok (M,) bool, seconds)``.
     """
     out = {}
-    for name in ESTIMATORS:
-        data = ESTIMATOR_INFO[name]["data"]
-        data = baseline_sensor if data == "baseline" else data
-        pp, pa, cp, ca = draws.sensor(data)
+    for row in sweep_rows() if rows is None else rows:
+        pp, pa, cp, ca = draws.sensor(row.source(baseline_sensor))
         t0 = time.perf_counter()
-        if name in ("camera", "encoders"):
-            T, cov, ok, _ = weighted_ml_batch(pp, pa, cp, ca)
-        elif name == "weighted":
-            T, cov, ok, _ = weighted_ml_batch(pp, pa, cp, ca, loss="linear", outlier_threshold=None,
-                                              n_iter=FUSED_ITERATIONS)
-        elif name == "fused":
-            T, cov, ok, _ = weighted_ml_batch(pp, pa, cp, ca, loss="linear", outlier_threshold=None,
-                                              n_iter=FUSED_ITERATIONS)
-        elif name == "paper":
-            T, cov, ok = paper_gauss_newton_batch(pp, pa)
-        else:
-            T, cov, ok = closed_form_batch(pp, pa)
-        out[name] = (T, cov, ok & draws.ok, time.perf_counter() - t0)
+        res = get_estimator(row.estimator).estimate_batch(pp, pa, cp, ca, **row.options)
+        out[row.name] = (res.T_planned_actual, res.covariance, res.ok & draws.ok, time.perf_counter() - t0)
     return out
 
 
-def _library_one(name: str, pp, pa, cp, ca, cam=None, enc=None):
-    """One library estimate: ``(T, cov)``; raises on failure."""
-    from pipeline.estimation.estimators import estimate_closed_form, estimate_paper_gauss_newton, estimate_weighted
-    from pipeline.estimation.fusion import Measurement, kalman_fuse
-
-    if name in ("camera", "encoders"):
-        r = estimate_weighted(pp, pa, cp, ca)
-        return r.T_planned_actual, r.covariance
-    if name == "weighted":
-        r = estimate_weighted(pp, pa, cp, ca, loss="linear", outlier_threshold=None)
-        return r.T_planned_actual, r.covariance
-    if name == "paper":
-        r = estimate_paper_gauss_newton(pp, pa)
-        return r.T_planned_actual, r.covariance
-    if name == "closed_form":
-        r = estimate_closed_form(pp, pa)
-        return r.T_planned_actual, r.covariance
-    if name == "fused":
-        ms = []
-        # arrival order of basecal run: the pair of point i completes with its actual frame,
-        # camera measurement first, then the encoders'
-        order = sorted(set(cam[4]) | set(enc[4]))
-        for i in order:
-            for sensor, src in (("camera", cam), ("encoders", enc)):
-                if i in src[4]:
-                    k = src[4].index(i)
-                    ms.append(Measurement(src[0][k], src[1][k], src[2][k], src[3][k], sensor, int(i)))
-        r = kalman_fuse(ms)
-        return r.T_planned_actual, r.covariance
-    raise ValueError(name)
-
-
-def estimate_all_library(pairs: dict, baseline_sensor: str = "camera") -> dict:
-    """The six estimators of the library on one trial.
+def estimate_all_library(pairs: dict, baseline_sensor: str = "camera", rows=None) -> dict:
+    """Every sweep row's estimator on one trial, one problem at a time (``estimate``).
 
     Parameters
     ----------
@@ -1314,12 +867,21 @@ def estimate_all_library(pairs: dict, baseline_sensor: str = "camera") -> dict:
     Returns
     -------
     dict
-        name -> ``(T (4, 4) or None, cov (6, 6) or None, seconds)``; None where the estimator raised.
+        row name -> ``(T (4, 4) or None, cov (6, 6) or None, seconds)``; None where the estimator raised.
     """
     cam, enc = pairs["camera"], pairs["encoders"]
 
     def both():
-        return tuple(np.concatenate([cam[k], enc[k]]) for k in range(4))
+        # the arrival order of basecal run: the pair of point i completes with its actual frame,
+        # camera measurement first, then the encoders'
+        out = [[], [], [], []]
+        for i in sorted(set(cam[4]) | set(enc[4])):
+            for src in (cam, enc):
+                if i in src[4]:
+                    k = src[4].index(i)
+                    for j in range(4):
+                        out[j].append(src[j][k])
+        return tuple(np.array(o) for o in out)
 
     def per_point():
         # one pair a grid point: the information-weighted mean of the sensors that saw it
@@ -1335,20 +897,16 @@ def estimate_all_library(pairs: dict, baseline_sensor: str = "camera") -> dict:
                 out[Cj].append(C)
         return tuple(np.array(o) for o in out)
 
+    sources = {"camera": lambda: cam[:4], "encoders": lambda: enc[:4], "both": both, "per_point": per_point}
     out = {}
-    for name in ESTIMATORS:
-        data = ESTIMATOR_INFO[name]["data"]
-        data = baseline_sensor if data == "baseline" else data
+    for row in sweep_rows() if rows is None else rows:
         t0 = time.perf_counter()
         try:
-            if name == "fused":
-                T, cov = _library_one(name, None, None, None, None, cam, enc)
-            else:
-                src = {"camera": cam, "encoders": enc}.get(data) or (both() if data == "both" else per_point())
-                T, cov = _library_one(name, *src[:4])
+            r = get_estimator(row.estimator).estimate(*sources[row.source(baseline_sensor)](), **row.options)
+            T, cov = r.T_planned_actual, r.covariance
         except (ValueError, np.linalg.LinAlgError):
             T, cov = None, None
-        out[name] = (T, cov, time.perf_counter() - t0)
+        out[row.name] = (T, cov, time.perf_counter() - t0)
     return out
 
 
@@ -1364,10 +922,6 @@ def _draw_pairs(draws: MeasurementDraws, m: int) -> dict:
 # =========================================================================== image level
 def _image_trial_pairs(rig: Rig, seed: int) -> dict:
     """Render one trial (both sessions) and extract its point pairs as ``basecal run`` does."""
-    from pipeline.vision.blobs import BlobParams, BlobRejected, extract_blob
-    from pipeline.robot.kinematics import zebra_zero_like
-    from pipeline.vision.points import camera_points, default_area_std, encoder_points
-    from synth.generate import GeneratorConfig, generate
 
     if rig.robot != zebra_zero_like():
         raise ValueError("the image level renders with the generator's robot (zebra-zero-like) only")
@@ -1426,6 +980,7 @@ class ChunkTask:
     baseline_sensor: str = "camera"
     backend: str = "batch"
     key: tuple = ()
+    rows: tuple = field(default_factory=lambda: sweep_rows())
 
 
 def simulate_chunk(task: ChunkTask) -> dict:
@@ -1435,11 +990,11 @@ def simulate_chunk(task: ChunkTask) -> dict:
     -------
     dict
         ``key``; ``e`` (M, E, 6): ``[t_hat - t_true (mm), log(R_true R_hat^T) (rad)]``
-        per trial and estimator (:data:`ESTIMATORS` order); ``nees`` (M, E);
+        per trial and sweep row (``task.rows`` order); ``nees`` (M, E);
         ``ok`` (M, E) bool; ``seconds`` (E,) estimator time; ``simulate_s``.
     """
     rig = task.rig
-    M, E = task.n_trials, len(ESTIMATORS)
+    M, E = task.n_trials, len(task.rows)
     e = np.full((M, E, 6), np.nan)
     nv = np.full((M, E), np.nan)
     okm = np.zeros((M, E), bool)
@@ -1451,9 +1006,9 @@ def simulate_chunk(task: ChunkTask) -> dict:
         draws = draw_measurements(rig, M, rng)
         sim_s = time.perf_counter() - t0
         if task.backend == "batch":
-            res = estimate_all_batch(draws, task.baseline_sensor)
-            for j, name in enumerate(ESTIMATORS):
-                T, cov, ok, s = res[name]
+            res = estimate_all_batch(draws, task.baseline_sensor, task.rows)
+            for j, row in enumerate(task.rows):
+                T, cov, ok, s = res[row.name]
                 e_t, e_r, xi = crlb.pose_errors(rig.T_planned_actual, T)
                 e[:, j, :3], e[:, j, 3:] = e_t, e_r
                 nv[:, j] = crlb.nees(xi, cov)
@@ -1478,9 +1033,9 @@ def simulate_chunk(task: ChunkTask) -> dict:
 
 
 def _fill_library(task, pairs, m, e, nv, okm, secs, ok_draw=True):
-    res = estimate_all_library(pairs, task.baseline_sensor)
-    for j, name in enumerate(ESTIMATORS):
-        T, cov, s = res[name]
+    res = estimate_all_library(pairs, task.baseline_sensor, task.rows)
+    for j, row in enumerate(task.rows):
+        T, cov, s = res[row.name]
         secs[j] += s
         if T is None or not ok_draw:
             continue
@@ -1491,10 +1046,8 @@ def _fill_library(task, pairs, m, e, nv, okm, secs, ok_draw=True):
 
 
 # =========================================================================== statistics
-def _bound_key(name: str, baseline_sensor: str) -> str:
-    data = ESTIMATOR_INFO[name]["data"]
-    data = baseline_sensor if data == "baseline" else data
-    return SENSOR_BOUNDS[data]
+def _bound_key(row: SweepRow, baseline_sensor: str) -> str:
+    return SENSOR_BOUNDS[row.source(baseline_sensor)]
 
 
 def _se(eff: float, s: np.ndarray) -> float:
@@ -1505,7 +1058,7 @@ def _se(eff: float, s: np.ndarray) -> float:
 
 
 def summarise_level(rig: Rig, e: np.ndarray, nees_values: np.ndarray, ok: np.ndarray, bounds: dict,
-                    baseline_sensor: str = "camera", seconds: np.ndarray | None = None) -> dict:
+                    baseline_sensor: str = "camera", seconds: np.ndarray | None = None, rows=None) -> dict:
     """Statistics of one level: RMSE, bias, CRLB, efficiency, NEES for every estimator.
 
     Parameters
@@ -1519,6 +1072,8 @@ def summarise_level(rig: Rig, e: np.ndarray, nees_values: np.ndarray, ok: np.nda
         :func:`rig_bounds`.
     baseline_sensor : str
     seconds : (E,) float, optional
+    rows : tuple of SweepRow, optional
+        The rows of ``e``'s second axis (default :func:`sweep_rows`).
 
     Returns
     -------
@@ -1539,13 +1094,15 @@ def summarise_level(rig: Rig, e: np.ndarray, nees_values: np.ndarray, ok: np.nda
         out_b[key] = {"cov_xi": np.asarray(C).tolist(), "var_t_mm2": v[:3].tolist(), "var_r_rad2": v[3:].tolist(),
                       "rmse_t_mm": float(np.sqrt(v[:3].sum())), "rmse_r_rad": float(np.sqrt(v[3:].sum()))}
     ests = {}
-    for j, name in enumerate(ESTIMATORS):
+    rows = sweep_rows() if rows is None else rows
+    for j, row in enumerate(rows):
+        name = row.name
         good = ok[:, j]
         x = e[good, j]
         n = int(good.sum())
-        bkey = _bound_key(name, baseline_sensor)
+        bkey = _bound_key(row, baseline_sensor)
         v = var[bkey]
-        d = {"label": ESTIMATOR_INFO[name]["label"], "bound": bkey, "n_ok": n, "n_failed": int(len(good) - n)}
+        d = {"label": row.label, "bound": bkey, "n_ok": n, "n_failed": int(len(good) - n)}
         if n >= 1:
             mse = np.mean(x**2, axis=0)
             st, sr = np.sum(x[:, :3] ** 2, axis=1), np.sum(x[:, 3:] ** 2, axis=1)
@@ -1569,6 +1126,8 @@ def summarise_level(rig: Rig, e: np.ndarray, nees_values: np.ndarray, ok: np.nda
         if seconds is not None:
             d["seconds"] = float(seconds[j])
         ests[name] = d
+    if not all(k in ests for k in ("fused", "camera", "encoders")):
+        return {"crlb": out_b, "estimators": ests, "checks": {}}
     f, c, en = ests["fused"], ests["camera"], ests["encoders"]
     checks = {
         "fused_below_single_t": bool(f["rmse_t_mm"] < min(c["rmse_t_mm"], en["rmse_t_mm"])),
@@ -1735,6 +1294,7 @@ def run_sweeps(
     if reference_trials is None:
         reference_trials = 2000 if level == "image" else 0
     t_start = time.perf_counter()
+    rows = sweep_rows()
 
     # ---- levels (rigs and bounds) and tasks
     root = np.random.SeedSequence(seed)
@@ -1755,7 +1315,7 @@ def run_sweeps(
         n_chunks = -(-n // size)
         for c, cseq in enumerate(sq.spawn(n_chunks)):
             m = min(size, n - c * size)
-            tasks.append(ChunkTask(rig=r, n_trials=m, seed=cseq, level=lev, baseline_sensor=baseline_sensor,
+            tasks.append(ChunkTask(rig=r, n_trials=m, seed=cseq, level=lev, baseline_sensor=baseline_sensor, rows=rows,
                                    backend=backend if lev == "measurement" else "library", key=(tag, s, l, c)))
     bar = _progress_bar(sum(t.n_trials for t in tasks), progress, f"{level} trials")
 
@@ -1774,7 +1334,7 @@ def run_sweeps(
     for tk, res in zip(tasks, results):
         by_level.setdefault(tk.key[:3], []).append(res)
     sweeps_json, ref_json, raw = [], [], {}
-    tot_est = np.zeros(len(ESTIMATORS))
+    tot_est = np.zeros(len(rows))
     tot_sim = 0.0
     n_main = 0
     for tag in ("main", "reference"):
@@ -1794,7 +1354,7 @@ def run_sweeps(
                     tot_est += secs
                     tot_sim += sim
                     n_main += len(e)
-                summ = summarise_level(r, e, nv, ok, rig_bounds(r), baseline_sensor, secs)
+                summ = summarise_level(r, e, nv, ok, rig_bounds(r), baseline_sensor, secs, rows)
                 summ.update({"index": l, "value": v, "n_trials": int(len(e)), "rig": _level_rig_json(r),
                              "simulate_s": sim})
                 levels.append(summ)
@@ -1816,7 +1376,8 @@ def run_sweeps(
             "scheduler": _scheduler_name(scheduler),
             "backend": backend if level == "measurement" else "library",
             "baseline_sensor": baseline_sensor,
-            "estimators": {k: {**ESTIMATOR_INFO[k], "bound": _bound_key(k, baseline_sensor)} for k in ESTIMATORS},
+            "estimators": {r.name: {"label": r.label, "data": r.data, "estimator": r.estimator,
+                                    "bound": _bound_key(r, baseline_sensor)} for r in rows},
             "reference_trials": int(reference_trials) if level == "image" else 0,
         },
         "sweeps": sweeps_json,
@@ -1824,7 +1385,7 @@ def run_sweeps(
             "wall_s": wall,
             "trials": n_main,
             "simulate_s": tot_sim,
-            "estimators_s": {k: float(tot_est[j]) for j, k in enumerate(ESTIMATORS)},
+            "estimators_s": {r.name: float(tot_est[j]) for j, r in enumerate(rows)},
             "per_trial_s": (tot_sim + float(tot_est.sum())) / max(n_main, 1),
         },
     }
