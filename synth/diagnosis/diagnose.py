@@ -224,7 +224,7 @@ def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None,
 
 def _still_significant(obs, rig, effects, gaps, rng) -> bool:
     """Whether a held-out-relevant stage stays significant with ``effects`` in the simulator."""
-    after = stage_gaps(obs, rig.with_effects(effects), rng, repeats=20)
+    after = stage_gaps(obs, rig.with_effects(effects), rng, repeats=20, camera_chain=False)
     by = {g.stage: g for g in after}
     return any(by[s].significant for s in HELDOUT_STAGES)
 
@@ -235,7 +235,7 @@ def _after(obs, rig, run, gaps, verdict, rng):
     if not verdict:
         return [], 1.0, _transform(run)
     effects = [e for c in verdict for e in c.fit.effects]
-    after = stage_gaps(obs, rig.with_effects(effects), rng)
+    after = stage_gaps(obs, rig.with_effects(effects), rng, camera_chain=False)
     stage = first.stage if first.stage in HELDOUT_STAGES else verdict[0].stage
     g0 = by[stage]
     best = verdict[0]

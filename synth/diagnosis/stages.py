@@ -250,6 +250,11 @@ def _camera_fit(obs: Observations, model, uv, area, area_std):
 
 def null_statistics(obs: Observations, rig: RigModel, camera_model, rng: np.random.Generator,
                     repeats: int = NULL_REPEATS) -> dict[str, np.ndarray]:
+    """(see below; ``camera_model`` None: the camera-point stages are left out)"""
+    return _null(obs, rig, camera_model, rng, repeats)
+
+
+def _null(obs, rig, camera_model, rng, repeats):
     """Each stage's statistic on nominal simulations of this rig with its stated noise.
 
     The simulated truth: every grid point where the encoders put it at the
@@ -275,16 +280,19 @@ def null_statistics(obs: Observations, rig: RigModel, camera_model, rng: np.rand
         p_enc = truth + np.einsum("nij,nj->ni", L, rng.normal(size=(n, 3)))
         uv = true_blobs.centroid_uv + obs.pixel_std * rng.normal(size=(n, 2))
         area = true_blobs.area_px2 + obs.area_std * rng.normal(size=n)
-        p_cam, _, T_c, C_c = _camera_fit(obs, camera_model, uv, area, obs.area_std)
-        z_cam = apply_T(invert_T(camera_model.T_base_camera), p_cam)[:, 2]
-        st = stage_statistics(obs, rig, uv, area, p_enc, obs.cov_encoders, p_cam, z_cam, model=(T_c, C_c))
+        if camera_model is None:
+            p_cam, z_cam, model = p_enc, true_blobs.p_camera[:, 2], None
+        else:
+            p_cam, _, T_c, C_c = _camera_fit(obs, camera_model, uv, area, obs.area_std)
+            z_cam, model = apply_T(invert_T(camera_model.T_base_camera), p_cam)[:, 2], (T_c, C_c)
+        st = stage_statistics(obs, rig, uv, area, p_enc, obs.cov_encoders, p_cam, z_cam, model=model)
         for k, v in st.items():
             out.setdefault(k, []).append(v)
     return {k: np.array(v) for k, v in out.items()}
 
 
 def stage_gaps(obs: Observations, rig: RigModel, rng: np.random.Generator, *, repeats: int = NULL_REPEATS,
-               image_gap: StageGap | None = None) -> list[StageGap]:
+               image_gap: StageGap | None = None, camera_chain: bool = True) -> list[StageGap]:
     """Every stage's gap, noise floor and significance, in data-flow order.
 
     Parameters
@@ -297,6 +305,10 @@ def stage_gaps(obs: Observations, rig: RigModel, rng: np.random.Generator, *, re
     repeats : int
     image_gap : StageGap, optional
         The image stage (:mod:`synth.diagnosis.photometric`), computed apart.
+    camera_chain : bool
+        Include the stages built on the camera's 3-D points (depth,
+        camera_point, transform); False when ``rig`` is not the model the
+        run's camera points were made with (a simulator with effects added).
 
     Returns
     -------
@@ -304,14 +316,17 @@ def stage_gaps(obs: Observations, rig: RigModel, rng: np.random.Generator, *, re
     """
     run = obs.run
     camera_model = run.camera.model
-    est = run.estimates["camera"].result
+    est = run.estimates.get("camera")
+    model = None if est is None else (est.result.T_planned_actual, est.result.covariance)
     real = stage_statistics(obs, rig, obs.uv, obs.area, obs.p_encoders, obs.cov_encoders, obs.p_camera_base,
-                            obs.z_camera, model=(est.T_planned_actual, est.covariance), keep=True)
+                            obs.z_camera, model=model, keep=True)
     fields = real.pop("_fields")
-    null = null_statistics(obs, rig, camera_model, rng, repeats)
+    null = null_statistics(obs, rig, camera_model if camera_chain else None, rng, repeats)
     out = [image_gap] if image_gap is not None else []
     for name, chain, unit in STAGES:
-        if name == "image":
+        if name == "image" or name not in real or name not in null:  # e.g. no camera-only estimate: no transform
+            continue
+        if not camera_chain and name in ("depth", "camera_point"):
             continue
         mu, sd = float(np.mean(null[name])), float(np.std(null[name], ddof=1))
         g = StageGap(name, chain, unit, float(real[name]), mu, sd, False, fields)
