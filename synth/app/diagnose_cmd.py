@@ -19,8 +19,9 @@ from synth.app.common import (CLIError, add_output_flags, dataset_root, emit_jso
                               progress_bar, progress_enabled, refuse_inside)
 from synth.diagnosis.diagnose import PAIR_TOP, diagnose
 from synth.diagnosis.report import summary_lines, write_diagnosis
+from synth.diagnosis.suite import format_table, run_suite, suite_cases
 
-__all__ = ["add_diagnose_parser", "cmd_diagnose"]
+__all__ = ["add_diagnose_parser", "cmd_diagnose", "add_suite_parser", "cmd_suite"]
 
 
 def cmd_diagnose(args) -> int:
@@ -69,3 +70,44 @@ def add_diagnose_parser(subparsers) -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_diagnose)
     return d
 
+
+
+def cmd_suite(args) -> int:
+    """Handler of ``basecal diagnose-suite``: exit 0 when every target of issue 13 is met, 1 otherwise."""
+    out = output_path(args.out, "--out")
+    n = len(suite_cases(args.seed, args.reduced))
+    bar = progress_bar(n, "diagnose-suite", progress_enabled(args.quiet or args.json), unit="case")
+
+    def tick(row) -> None:
+        if bar is not None:
+            bar.set_postfix_str(f"{row['case']}: {'ok' if row['ok'] else 'MISS'}", refresh=False)
+            bar.update(1)
+
+    try:
+        doc = run_suite(out, seed=args.seed, reduced=args.reduced, progress=tick, keep_data=args.keep_data)
+    finally:
+        if bar is not None:
+            bar.close()
+    if args.json:
+        emit_json(doc)
+    elif not args.quiet:
+        print(format_table(doc["rows"], doc["summary"]))
+        print(f"suite written to {out / 'suite.json'} and {out / 'suite.txt'}")
+    return 0 if all(v["met"] for v in doc["summary"].values()) else 1
+
+
+def add_suite_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``diagnose-suite`` sub-command."""
+    s = subparsers.add_parser(
+        "diagnose-suite", help="check basecal diagnose on generated datasets with withheld effects",
+        description="Generate datasets with one effect of the vocabulary (3 random draws each), two effects, none, "
+                    "and effects outside the vocabulary; diagnose each blind (truth.json moved aside); print and "
+                    "write the table (suite.json, suite.txt). Exit 1 when a target of issue 13 is not met. Renders "
+                    "(needs EGL); the full suite takes several minutes.")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
+    s.add_argument("--reduced", action="store_true", help="one case of each effect at a typical size, 2 x 16 frames")
+    s.add_argument("--keep-data", action="store_true", help="keep the generated datasets under OUT/cases/")
+    add_output_flags(s, "the table")
+    s.set_defaults(func=cmd_suite)
+    return s
