@@ -177,6 +177,19 @@ specular highlight (under 10 %) is accepted.
 
 Rejections raise :class:`BlobRejected` (a ``ValueError``) with a ``reason``
 among :data:`REJECT_REASONS` and a message that says what was seen.
+
+Dark targets, many targets
+--------------------------
+``BlobParams(polarity='dark')`` measures a target darker than its surroundings
+(printed dots on white) on the inverted image, every step above unchanged.
+``limb_model='flat'`` keeps the edge fit to the flat limb (a printed disc's
+edge is a step; on 6 to 9 px dots sharpened by a real camera the shaded terms
+only take up the ringing: 9.4 % area scatter against 5.4 %).  For an image of
+many targets, :func:`detect_blobs` returns every candidate of steps 2 and 3 and
+:func:`measure_blob` measures any one of them as :func:`extract_blob` measures
+its target (steps 5 to 11 in its own window, the other candidates left out of
+its fits): :func:`pipeline.vision.dotgrid.find_dot_grid` orders a dot grid with
+them.
 """
 
 from __future__ import annotations
