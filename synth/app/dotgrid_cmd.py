@@ -54,10 +54,10 @@ def add_dotgrid_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "dotgrid",
         help="real photographs of a dot grid: dots, PnP reference, depth from area, diagnosis, HTML report",
-        description="Find and order every dot of a modified circle grid in each photograph, take PnP as the "
-                    "reference depth, compare depth from area (the paper's eq 17 and the tilted disc) with it, and "
-                    "diagnose where the model departs from the photographs and which effect explains how much "
-                    "(held-out images).",
+        description="Find and order every dot of a modified circle grid in each photograph, take PnP as the\n"
+                    "reference depth, compare depth from area (the paper's eq 17 and the tilted disc) with it,\n"
+                    "and diagnose where the model departs from the photographs and which effect explains how\n"
+                    "much (on held-out images).",
         epilog=_LAYOUT,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

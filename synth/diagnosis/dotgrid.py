@@ -97,7 +97,6 @@ from cameras.transforms import make_T
 from pipeline.vision.blobs import BlobRejected, extract_blob
 from pipeline.vision.dotgrid import (
     DOT_PARAMS,
-    DotGrid,
     GridNotFound,
     GridSpec,
     area_law_depth_mm,
@@ -133,7 +132,7 @@ SIGNIFICANT_RATIO = 1.5
 #: A candidate joins the verdict only when it removes at least this share of the remaining excess.
 MIN_STEP_SHRINK = 0.05
 _CHI2_P = 1e-3  # the chi-square test's false-alarm rate
-_CLIPPED_BG = 1.0  # a dot's surrounding paper within this of white (inverted level) is clipped
+_CLIPPED_REL = 0.005  # a dot's surrounding paper within this share of the dot's depth from white is clipped
 _SIM_DRAWS = 16  # synthetic dots a condition, for the floors and the blur bias
 _SIM_SCALES = (0.6, 0.8, 1.0, 1.25, 1.6)  # the blur bias table's radii, times an image's median dot radius
 _SS = 8  # supersampling of the synthetic dots
@@ -615,7 +614,7 @@ def _images(m: Measured) -> list[_Img]:
         small[0] = False
         plateau = g.contrast * g.noise_std
         f = np.where(plateau > 0, g.background / np.where(plateau > 0, plateau, 1.0), np.nan)
-        unclipped = ok & (g.background > _CLIPPED_BG)
+        unclipped = ok & (g.background > _CLIPPED_REL * plateau)
         noise = float(np.nanmedian(g.noise_std[unclipped])) if unclipped.any() else float(np.nanmedian(g.noise_std))
         sel = ok & small
         out.append(_Img(name=g.name, cols=g.grid.cols, p_target=g.points_target(), uv=np.asarray(g.centroid_uv),
@@ -1004,7 +1003,7 @@ def _image_stage(m: Measured, imgs: list[_Img]) -> list[dict]:
         ok = im.ok
         bl.append(np.asarray(g.edge_blur_px)[ok & np.isfinite(g.edge_blur_px)])
         co.append(np.asarray(g.contrast)[ok])
-        clipped.append(np.asarray(g.background)[ok] <= _CLIPPED_BG)
+        clipped.append((np.asarray(g.background) <= _CLIPPED_REL * np.asarray(g.contrast) * np.asarray(g.noise_std))[ok])
         rr.append(np.hypot(im.uv[ok, 0] - 0.5 * (W - 1), im.uv[ok, 1] - 0.5 * (H - 1)) / half_diag)
         paper.append(np.asarray(g.background)[ok])
     bl, co, clipped, rr, paper = (np.concatenate(x) for x in (bl, co, clipped, rr, paper))
@@ -1127,7 +1126,7 @@ def diagnose(m: Measured, *, rng: np.random.Generator | None = None, progress: C
     for stage in ("centroid", "area"):
         if stage == "area":
             # the reference: PnP under the camera the centroid stage chose, on all images
-            ref_cam = ctx.set_reference(spec)
+            ctx.set_reference(spec)
             ctx.ref_label = "nominal camera" if spec.camera_key == nominal.camera_key else (
                 "camera fitted on all images: " + ", ".join(e for e in verdict))
             res = ctx.evaluate(spec)
@@ -1173,8 +1172,8 @@ def diagnose(m: Measured, *, rng: np.random.Generator | None = None, progress: C
     say("tables")
     dist_only = replace(nominal, dist_terms=frozenset({"k1", "k2", "p1", "p2"})) if len(imgs) >= 2 else nominal
     cam_d = _fit_camera(dist_only, imgs, [im.ok for im in imgs], folder.K, m.image_size)
-    law = ctx_eval_against(ctx, nominal, nominal_refs)
-    disc = ctx_eval_against(ctx, replace(nominal, area_model="disc"), nominal_refs)
+    law = _eval_against(ctx, nominal, nominal_refs)
+    disc = _eval_against(ctx, replace(nominal, area_model="disc"), nominal_refs)
     images = []
     for k, (im, g) in enumerate(zip(imgs, m.grids)):
         p_nom = grid_pose(im.p_target, im.uv, folder.K, folder.dist, used=im.ok)
@@ -1230,7 +1229,7 @@ def diagnose(m: Measured, *, rng: np.random.Generator | None = None, progress: C
     return result
 
 
-def ctx_eval_against(ctx: _Context, spec: ModelSpec, refs: list[_Ref]) -> dict:
+def _eval_against(ctx: _Context, spec: ModelSpec, refs: list[_Ref]) -> dict:
     """Held-out residuals of ``spec`` against another reference (the nominal PnP for the depth tables)."""
     keep = ctx.refs
     ctx.refs = refs
