@@ -462,3 +462,398 @@ def sphere_coverage_flat_port(
     h, w = v1 - v0 + 1, u1 - u0 + 1
     coverage[v0 : v1 + 1, u0 : u1 + 1] = hit.reshape(h, ss, w, ss).mean(axis=(1, 3))
     return coverage
+
+
+# --------------------------------------------------------------------------- a mounted port, and blob outlines (issue 15)
+#: Outline points of a blob through a port (polar samples of a sphere's, rim samples of a disc's);
+#: the moments are integrated spectrally, so 48 points give the area to ~1e-12 relative.
+OUTLINE_POINTS = 48
+#: Absolute tolerance of an outline's radius, px.
+_OUTLINE_TOL_PX = 1e-11
+_OUTLINE_MAX_ITER = 60
+
+
+@dataclass(frozen=True)
+class CameraPort:
+    """A flat port as mounted in front of a camera: its geometry and the direction of its normal.
+
+    The port is axially symmetric about the line through the camera centre
+    along its normal, so a port whose normal is off the optical axis is the
+    perpendicular port of :class:`FlatPort` in the rotated *port frame*
+    (``p_camera = R_camera_port @ p_port``); every function below works in that
+    frame and rotates back.
+
+    Attributes
+    ----------
+    flat : FlatPort
+        ``d`` is measured along the normal, from the camera centre to the inner face.
+    normal : (float, float), rad
+        ``(rx, ry)``: the rotation vector ``(rx, ry, 0)`` of the camera frame
+        that turns the optical axis onto the port's normal (towards the water);
+        ``(0, 0)``: the port is perpendicular to the optical axis.
+    """
+
+    flat: FlatPort
+    normal: tuple = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.flat, FlatPort):
+            raise ValueError(f"CameraPort.flat must be a FlatPort, got {type(self.flat).__name__}")
+        nrm = tuple(float(x) for x in np.asarray(self.normal, dtype=float).reshape(-1))
+        if len(nrm) != 2 or not all(np.isfinite(nrm)):
+            raise ValueError(f"CameraPort.normal must be two finite numbers (rx, ry) rad, got {self.normal!r}")
+        object.__setattr__(self, "normal", nrm)
+
+    @property
+    def tilted(self) -> bool:
+        return self.normal != (0.0, 0.0)
+
+    @property
+    def R_camera_port(self) -> np.ndarray:
+        """(3, 3): the port frame's axes in the camera frame (its third column is the normal)."""
+        from .transforms import exp_so3
+
+        return exp_so3(np.array([self.normal[0], self.normal[1], 0.0]))
+
+
+def _mounted(port) -> tuple[FlatPort, np.ndarray | None]:
+    """(FlatPort, R_camera_port or None) of a FlatPort or CameraPort."""
+    if isinstance(port, CameraPort):
+        return port.flat, (port.R_camera_port if port.tilted else None)
+    if isinstance(port, FlatPort):
+        return port, None
+    raise ValueError(f"expected a FlatPort or CameraPort, got {type(port).__name__}")
+
+
+_I3 = np.eye(3)
+
+
+def project_port(K: np.ndarray, port, p_camera: np.ndarray) -> np.ndarray:
+    """Pixels of points in the water seen through a port that may be tilted.
+
+    Parameters
+    ----------
+    K : (3, 3) float, px
+        The air camera behind the port.
+    port : FlatPort or CameraPort
+    p_camera : (N, 3) or (3,) float, mm, camera frame
+        Beyond the port's outer face (along its normal).
+
+    Returns
+    -------
+    uv : (N, 2) or (2,) float, px
+        :func:`project_flat_port` for a perpendicular port; otherwise the same
+        root in the port frame (with ``K = I``) and its air ray projected by ``K``.
+    """
+    flat, R = _mounted(port)
+    if R is None:
+        return project_flat_port(K, flat, p_camera)
+    K = check_K(K)
+    p, single = _points(p_camera, 3, "p_camera")
+    m = project_flat_port(_I3, flat, p @ R)  # air ray in the port frame, normalised
+    ray = np.column_stack([m, np.ones(len(m))]) @ R.T
+    return _out(project(K, ray), single)
+
+
+def unproject_port(K: np.ndarray, port, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact rays in the water of pixels seen through a port that may be tilted.
+
+    Parameters
+    ----------
+    K : (3, 3) float, px
+    port : FlatPort or CameraPort
+    uv : (N, 2) or (2,) float, px
+
+    Returns
+    -------
+    origin_camera : (N, 3) or (3,) float, mm, camera frame
+        Where the ray leaves the port's outer face.
+    direction_camera : (N, 3) or (3,) float, unit, camera frame
+    """
+    flat, R = _mounted(port)
+    if R is None:
+        return unproject_flat_port(K, flat, uv)
+    uv2, single = _points(uv, 2, "uv")
+    b = bearings(K, uv2) @ R  # the air rays in the port frame
+    if np.any(~(b[:, 2] > 0)):
+        raise ValueError("unproject_port: a pixel's ray does not reach the port (it points away from the port's normal)")
+    o, w = unproject_flat_port(_I3, flat, b[:, :2] / b[:, 2:3])
+    return _out(o @ R.T, single), _out(w @ R.T, single)
+
+
+def _water_rays(xyz: np.ndarray, flat: FlatPort) -> tuple[np.ndarray, np.ndarray]:
+    """Water rays (origin on the outer face, unit direction) of air rays ``xyz`` (N, 3), ``z > 0``, port frame.
+
+    The closed form of :func:`unproject_flat_port` along each ray's meridional
+    plane: ``tan(theta_air) = rho``, ``q = n_air sin(theta_air)``, the radial
+    offset at the outer face ``d rho + t q / sqrt(n_glass^2 - q^2)`` and the
+    water slope ``q / sqrt(n_water^2 - q^2)``.
+    """
+    mx, my = xyz[:, 0] / xyz[:, 2], xyz[:, 1] / xyz[:, 2]
+    rho = np.hypot(mx, my)
+    q = flat.n_air * rho / np.sqrt(1.0 + rho * rho)
+    r_out = flat.d * rho + flat.t * q / np.sqrt(flat.n_glass**2 - q * q)
+    slope = q / np.sqrt(flat.n_water**2 - q * q)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ex, ey = np.where(rho > 0, mx / rho, 1.0), np.where(rho > 0, my / rho, 0.0)
+    o = np.column_stack([r_out * ex, r_out * ey, np.full(len(rho), flat.z_water)])
+    w = np.column_stack([slope * ex, slope * ey, np.ones(len(rho))]) / np.sqrt(1.0 + slope * slope)[:, None]
+    return o, w
+
+
+def _targets_beyond(port, c_camera, radius, what: str):
+    """(FlatPort, R_camera_port or None, centres (N, 3), radii (N,)), each target wholly beyond the port."""
+    flat, R = _mounted(port)
+    c, _ = _points(c_camera, 3, "c_camera")
+    rad = np.broadcast_to(np.asarray(radius, dtype=float), (len(c),))
+    if not np.all(rad > 0):
+        raise ValueError(f"{what} radius must be > 0 mm")
+    depth = c[:, 2] if R is None else c @ R[:, 2]
+    bad = ~(depth - rad > flat.z_water)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{int(bad.sum())} target(s) not wholly beyond the port (depth - radius <= d + t = "
+                         f"{flat.z_water} mm along its normal), first at index {i}")
+    return flat, R, c, rad
+
+
+def _outline_angles(n: int) -> tuple[np.ndarray, np.ndarray]:
+    phi = 2.0 * np.pi * np.arange(n) / n
+    return np.cos(phi), np.sin(phi)
+
+
+def sphere_outline_port(
+    K: np.ndarray,
+    port,
+    c_camera: np.ndarray,
+    radius,
+    n: int = OUTLINE_POINTS,
+    pole_uv: np.ndarray | None = None,
+    s_init: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The exact outline of spheres seen through a port, in polar form about a pole.
+
+    The outline is where the pixels' refracted rays (:func:`unproject_port`)
+    touch the sphere. Through a port it is not a conic: it is ray-traced. For
+    each direction ``phi_j = 2 pi j / n`` from the pole (a pixel inside the
+    silhouette: by default the projection of the centre, whose ray passes
+    through it), the radius ``s_j`` at which the ray's distance from the centre
+    equals the radius is found by a safeguarded secant (to 1e-11 px).
+
+    Parameters
+    ----------
+    K : (3, 3) float, px
+        The air camera (ideal pinhole) behind the port.
+    port : FlatPort or CameraPort
+    c_camera : (N, 3) float, mm, camera frame
+        Sphere centres, each sphere wholly beyond the port.
+    radius : float or (N,) float, mm
+    n : int
+        Outline points a sphere.
+    pole_uv : (N, 2) float, px, optional
+        Default ``project_port(K, port, c_camera)``.
+    s_init : (N, n) float, px, optional
+        Starting radii (a nearby solution); default from the image of a point
+        one radius off the centre.
+
+    Returns
+    -------
+    pole_uv : (N, 2) float, px
+    s : (N, n) float, px
+        The outline's points are ``pole_uv + s_j (cos phi_j, sin phi_j)``.
+    """
+    flat, R, c, rad = _targets_beyond(port, c_camera, radius, "sphere")
+    N = len(c)
+    pole = project_port(K, port, c) if pole_uv is None else np.asarray(pole_uv, dtype=float).reshape(N, 2)
+    cs, sn = _outline_angles(n)
+    if s_init is None:
+        side = np.cross(c, [0.0, 0.0, 1.0] if R is None else R[:, 2])
+        side_norm = np.linalg.norm(side, axis=1, keepdims=True)
+        side = np.where(side_norm > 1e-9 * np.linalg.norm(c, axis=1, keepdims=True), side / np.maximum(side_norm, 1e-300),
+                        [1.0, 0.0, 0.0])
+        r0 = np.linalg.norm(project_port(K, port, c + rad[:, None] * side) - pole, axis=1)
+        s_init = np.repeat(r0[:, None], n, axis=1)
+    s_init = np.asarray(s_init, dtype=float).reshape(N, n)
+    # everything in the port frame, where each pixel's water ray has a closed form
+    Kinv = np.linalg.inv(check_K(K))
+    if R is not None:
+        Kinv = R.T @ Kinv
+        c = c @ R
+    cc = np.repeat(c, n, axis=0)
+    rr = np.repeat(rad, n)
+    pole_f = np.repeat(pole, n, axis=0)
+    dirs = np.tile(np.column_stack([cs, sn]), (N, 1))
+
+    def g(idx: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Distance of the pixel's water ray from the centre, minus the radius (mm)."""
+        uv = pole_f[idx] + s[:, None] * dirs[idx]
+        o, w = _water_rays(uv @ Kinv[:, :2].T + Kinv[:, 2], flat)
+        oc = cc[idx] - o
+        return np.linalg.norm(np.cross(oc, w), axis=1) - rr[idx]
+
+    # secant from (0, -R) (the pole's ray passes through the centre) and the start; safeguarded by the bracket
+    x0, f0 = np.zeros(N * n), -rr.copy()
+    x1 = s_init.reshape(-1).copy()
+    every = np.arange(N * n)
+    f1 = g(every, x1)
+    lo, hi = np.where(f1 < 0, x1, 0.0), np.where(f1 > 0, x1, np.inf)
+    todo = every
+    for _ in range(_OUTLINE_MAX_ITER):
+        a0, b0, a1, b1 = x0[todo], f0[todo], x1[todo], f1[todo]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x2 = a1 - b1 * (a1 - a0) / (b1 - b0)
+        l, h = lo[todo], hi[todo]
+        fallback = np.where(np.isfinite(h), 0.5 * (l + h), 2.0 * np.maximum(a1, l))
+        x2 = np.where(np.isfinite(x2) & (x2 > l) & (x2 < h), x2, fallback)
+        f2 = g(todo, x2)
+        lo[todo] = np.where(f2 < 0, np.maximum(l, x2), l)
+        hi[todo] = np.where(f2 > 0, np.minimum(h, x2), h)
+        done = (np.abs(x2 - a1) <= _OUTLINE_TOL_PX) | (f2 == 0)
+        x0[todo], f0[todo], x1[todo], f1[todo] = a1, b1, x2, f2
+        todo = todo[~done]
+        if len(todo) == 0:
+            break
+    else:
+        raise ValueError(f"sphere_outline_port: {len(todo)} outline point(s) did not converge")
+    return pole, x1.reshape(N, n)
+
+
+def polar_region_moments(pole_uv: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids and areas of star-shaped regions given in polar form about their poles.
+
+    ``A = 1/2 integral s^2 dphi`` and ``centroid = pole + 1/(3 A) integral s^3 (cos, sin) dphi``,
+    by the trapezoidal rule over ``n`` equally spaced directions (spectrally
+    accurate for a smooth outline).
+
+    Parameters
+    ----------
+    pole_uv : (N, 2) float, px
+    s : (N, n) float, px
+        Radii in the directions ``2 pi j / n``.
+
+    Returns
+    -------
+    centroid_uv : (N, 2) float, px
+    area : (N,) float, px²
+    """
+    s = np.asarray(s, dtype=float)
+    n = s.shape[1]
+    cs, sn = _outline_angles(n)
+    area = np.pi / n * np.sum(s**2, axis=1)
+    s3 = s**3
+    m = 2.0 * np.pi / (3.0 * n) * np.column_stack([s3 @ cs, s3 @ sn])
+    return np.asarray(pole_uv, dtype=float) + m / area[:, None], area
+
+
+def curve_region_moments(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids and areas of regions bounded by smooth closed curves sampled uniformly in a parameter.
+
+    Green's theorem with spectral derivatives (FFT) of the samples: exact to
+    rounding for a curve whose coordinates are trigonometric polynomials of
+    degree below ``n / 2``, and exponentially accurate for smooth ones.
+
+    Parameters
+    ----------
+    uv : (N, n, 2) float, px
+        ``n`` points of each curve at equally spaced parameter values (either orientation).
+
+    Returns
+    -------
+    centroid_uv : (N, 2) float, px
+    area : (N,) float, px²
+    """
+    uv = np.asarray(uv, dtype=float)
+    n = uv.shape[1]
+    ref = uv.mean(axis=1, keepdims=True)
+    x, y = (uv - ref)[..., 0], (uv - ref)[..., 1]
+    k = np.fft.fftfreq(n, 1.0 / n)
+    if n % 2 == 0:
+        k[n // 2] = 0.0
+    dx = np.fft.ifft(1j * k * np.fft.fft(x, axis=1), axis=1).real
+    dy = np.fft.ifft(1j * k * np.fft.fft(y, axis=1), axis=1).real
+    a = np.pi * np.mean(x * dy - y * dx, axis=1)  # signed by the orientation
+    mx = np.pi * np.mean(x * x * dy, axis=1)
+    my = -np.pi * np.mean(y * y * dx, axis=1)
+    return ref[:, 0] + np.column_stack([mx, my]) / a[:, None], np.abs(a)
+
+
+def sphere_silhouette_port(
+    K: np.ndarray, port, c_camera: np.ndarray, radius, n: int = OUTLINE_POINTS
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid and area of the exact silhouette of spheres seen through a port (ray-traced outline).
+
+    Parameters
+    ----------
+    K : (3, 3) float, px
+        The air camera behind the port.
+    port : FlatPort or CameraPort
+    c_camera : (N, 3) or (3,) float, mm, camera frame
+    radius : float or (N,) float, mm
+    n : int
+        Outline points (:func:`sphere_outline_port`).
+
+    Returns
+    -------
+    centroid_uv : (N, 2) or (2,) float, px
+    area : (N,) or () float, px²
+    """
+    c, single = _points(c_camera, 3, "c_camera")
+    uv, area = polar_region_moments(*sphere_outline_port(K, port, c, radius, n))
+    return _out(uv, single), _out(area, single)
+
+
+def disc_outline_port(K: np.ndarray, port, c_camera: np.ndarray, radius, n: int = OUTLINE_POINTS) -> np.ndarray:
+    """Images of the rims of discs facing the camera (normal along the optical axis) through a port.
+
+    Parameters
+    ----------
+    K : (3, 3) float, px
+    port : FlatPort or CameraPort
+    c_camera : (N, 3) float, mm, camera frame
+    radius : float or (N,) float, mm
+    n : int
+
+    Returns
+    -------
+    uv : (N, n, 2) float, px
+        The rim points ``c + R (cos t_j, sin t_j, 0)``, ``t_j = 2 pi j / n``, each
+        projected exactly (:func:`project_port`).
+    """
+    _, _, c, rad = _targets_beyond(port, c_camera, radius, "disc")
+    N = len(c)
+    cs, sn = _outline_angles(n)
+    rim = c[:, None, :] + rad[:, None, None] * np.stack([cs, sn, np.zeros(n)], axis=1)[None]
+    return project_port(K, port, rim.reshape(-1, 3)).reshape(N, n, 2)
+
+
+def disc_silhouette_port(
+    K: np.ndarray, port, c_camera: np.ndarray, radius, n: int = OUTLINE_POINTS
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid and area of the images of discs facing the camera, through a port.
+
+    A flat disc's image is bounded by the image of its rim
+    (:func:`disc_outline_port`); its moments are integrated by
+    :func:`curve_region_moments`.
+
+    Returns
+    -------
+    centroid_uv : (N, 2) or (2,) float, px
+    area : (N,) or () float, px²
+    """
+    c, single = _points(c_camera, 3, "c_camera")
+    uv, area = curve_region_moments(disc_outline_port(K, port, c, radius, n))
+    return _out(uv, single), _out(area, single)
+
+
+__all__ += [
+    "OUTLINE_POINTS",
+    "CameraPort",
+    "project_port",
+    "unproject_port",
+    "sphere_outline_port",
+    "polar_region_moments",
+    "curve_region_moments",
+    "sphere_silhouette_port",
+    "disc_outline_port",
+    "disc_silhouette_port",
+]

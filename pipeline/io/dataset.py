@@ -52,6 +52,7 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
+from cameras.refraction import CameraPort, FlatPort, unproject_port
 from cameras.transforms import check_rigid
 from pipeline.io import limits
 
@@ -113,7 +114,8 @@ EXTENSION_PREFIX = "x-"
 #: documented in ``docs/dataset-format.md`` with its frame and units.
 MANIFEST_KEYS: dict[str, tuple[str, ...]] = {
     "": ("format", "version", "name", "camera", "target", "robot", "grid", "noise", "frames"),
-    "camera": ("image_size", "K", "dist", "T_base_camera"),
+    "camera": ("image_size", "K", "dist", "T_base_camera", "port"),
+    "camera.port": ("distance_mm", "glass_mm", "n_glass", "n_water", "n_air", "normal"),
     "target": ("shape", "radius", "area_law"),
     "target.area_law": ("A0", "z0"),
     "robot": ("name", "T_base_link0", "dh", "urdf", "tip", "T_flange_tool", "joint_limits"),
@@ -302,12 +304,17 @@ class CameraSpec(_ArrayEq):
         OpenCV distortion coefficients (k in 4, 5, 8, 12, 14); ``zeros(5)`` when absent.
     T_base_camera : (4, 4) float64
         Pose of the camera (optical frame) in the base frame, mm.
+    port : cameras.refraction.CameraPort or None
+        A flat refractive port in front of the lens (``camera.port``); then
+        ``K``, ``dist`` and ``T_base_camera`` are the air camera's, behind the
+        port. None: air.
     """
 
     image_size: tuple[int, int]
     K: np.ndarray
     dist: np.ndarray
     T_base_camera: np.ndarray
+    port: CameraPort | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -1186,7 +1193,62 @@ def _camera(c: _Checker, cam: dict) -> CameraSpec:
         c.bounded(limits.distortion_problem(K, dist, image_size), "camera.dist")
     T_base_camera = c.rigid(c.require(cam, "T_base_camera", "camera.T_base_camera"), "camera.T_base_camera")
     c.bounded(limits.translation_problem(T_base_camera[:3, 3]), "camera.T_base_camera")
-    return CameraSpec(image_size=image_size, K=K, dist=dist, T_base_camera=T_base_camera)
+    port = None if cam.get("port") is None else _port(c, cam["port"], K, image_size)
+    return CameraSpec(image_size=image_size, K=K, dist=dist, T_base_camera=T_base_camera, port=port)
+
+
+#: Refractive indices accepted for a port's media (``camera.port``): vacuum 1 to dense flint glass 2.
+PORT_INDEX_RANGE = (1.0, 2.0)
+#: Largest angle between a port's normal and the optical axis (``camera.port.normal``), rad (20 deg).
+PORT_NORMAL_MAX_RAD = 0.35
+
+
+def _port(c: _Checker, raw: Any, K: np.ndarray, image_size: tuple[int, int]) -> CameraPort:
+    """``camera.port``: a flat port, its indices in :data:`PORT_INDEX_RANGE`, every image corner's ray through it."""
+    p = c.obj(raw, "camera.port")
+    c.keys(p, "camera.port", "camera.port")
+    lengths = {}
+    for key in ("distance_mm", "glass_mm"):
+        path = f"camera.port.{key}"
+        lengths[key] = c.number(c.require(p, key, path), path, positive=True)
+        c.bounded(limits.length_problem(lengths[key]), path)
+    lo, hi = PORT_INDEX_RANGE
+    n = {"n_air": 1.0}
+    for key in ("n_glass", "n_water", "n_air"):
+        path = f"camera.port.{key}"
+        if key == "n_air" and p.get(key) is None:
+            continue
+        n[key] = c.number(c.require(p, key, path), path)
+        if not lo <= n[key] <= hi:
+            raise c.error(path, f"refractive index {n[key]:g} is outside [{lo:g}, {hi:g}]")
+    normal = (0.0, 0.0)
+    if p.get("normal") is not None:
+        a = c.array(p["normal"], "camera.port.normal", "[rx, ry] (rad)")
+        if a.shape != (2,):
+            raise c.error("camera.port.normal", f"expected [rx, ry] (rad), got {_shape_str(a)}")
+        if not float(np.hypot(*a)) <= PORT_NORMAL_MAX_RAD:
+            raise c.error("camera.port.normal", f"the normal is {float(np.hypot(*a)):.4g} rad off the optical axis; "
+                          f"expected a small rotation, at most {PORT_NORMAL_MAX_RAD:g} rad")
+        normal = (float(a[0]), float(a[1]))
+    port = CameraPort(FlatPort(d=lengths["distance_mm"], t=lengths["glass_mm"], **n), normal)
+    w, h = image_size
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+    try:
+        unproject_port(K, port, corners)
+    except ValueError as exc:
+        raise c.error("camera.port", f"the rays of the image corners do not pass the port ({exc})") from None
+    return port
+
+
+def port_json(port: CameraPort) -> dict:
+    """``camera.port`` of a :class:`cameras.refraction.CameraPort` (``n_air`` and ``normal`` only when not the default)."""
+    f = port.flat
+    out = {"distance_mm": float(f.d), "glass_mm": float(f.t), "n_glass": float(f.n_glass), "n_water": float(f.n_water)}
+    if f.n_air != 1.0:
+        out["n_air"] = float(f.n_air)
+    if port.tilted:
+        out["normal"] = [float(x) for x in port.normal]
+    return out
 
 
 def _target(c: _Checker, tgt: dict, camera: CameraSpec) -> TargetSpec:
@@ -1902,7 +1964,8 @@ def manifest_from_dataset(dataset: Dataset) -> dict:
         "K": cam.K.tolist(),
         "dist": cam.dist.tolist(),
         "T_base_camera": cam.T_base_camera.tolist(),
-        **{k: v for k, v in raw_cam.items() if k not in ("image_size", "K", "dist", "T_base_camera")},
+        **({} if cam.port is None else {"port": port_json(cam.port)}),
+        **{k: v for k, v in raw_cam.items() if k not in ("image_size", "K", "dist", "T_base_camera", "port")},
     }
     raw_tgt = raw.get("target") if isinstance(raw.get("target"), dict) else {}
     tgt: dict[str, Any] = {"shape": ds.target.shape, "radius": float(ds.target.radius)}

@@ -15,6 +15,13 @@ Camera (paper section 3.2, and beyond it)
         the exact model of :mod:`cameras.silhouette`: the sphere (or facing
         disc) whose silhouette has this centre and area. No off-axis bias.
 
+    Behind a flat refractive port (``camera.port``; :class:`CameraModel`'s
+    ``port``) neither model is a pinhole's: ``"silhouette"`` inverts the
+    exact forward model of the target's silhouette through the port by Newton
+    (:mod:`pipeline.vision.refractive`: the outline ray-traced, since it is no
+    conic), ``"area-law"`` puts the centre at the law's depth on the
+    centroid's exact refracted ray.
+
     Each point carries a 3x3 covariance propagated from the centroid's
     one-sigma (``pixel_std``, px, lateral) and the area's one-sigma (px², the
     depth): ``Sigma = J diag(s_u², s_v², s_A²) J^T`` with ``J = d p / d(u, v, A)``
@@ -37,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cameras.distortion import is_ideal, undistort_pixels
+from cameras.refraction import CameraPort
 from cameras.silhouette import (
     area_law_constant,
     area_law_depth,
@@ -44,6 +52,7 @@ from cameras.silhouette import (
     sphere_from_ellipse,
 )
 from cameras.transforms import apply_T, invert_T
+from pipeline.vision.refractive import centre_from_blob_port, centroid_ray_at_depth, on_axis_area
 
 __all__ = [
     "DEPTH_MODELS",
@@ -82,6 +91,11 @@ class CameraModel:
     radius : float, mm
     A0, z0 : float
         Area-law constant: area ``A0`` (px²) at depth ``z0`` (mm).
+    port : cameras.refraction.CameraPort or None
+        A flat refractive port in front of the lens (``camera.port``); then
+        ``K``, ``dist`` and ``T_base_camera`` are the air camera's behind it and
+        every blob is back-projected through the port
+        (:mod:`pipeline.vision.refractive`). None: air, the pinhole model.
     """
 
     K: np.ndarray
@@ -91,18 +105,24 @@ class CameraModel:
     radius: float
     A0: float
     z0: float
+    port: CameraPort | None = None
 
     @classmethod
     def from_dataset(cls, ds, *, A0: float | None = None, z0: float | None = None) -> "CameraModel":
         """From a loaded :class:`pipeline.io.dataset.Dataset`; the area law from the
-        manifest, or derived from the radius and K (at z0 = 1000 mm) when absent."""
+        manifest, or derived from the radius and K (at z0 = 1000 mm) when absent
+        (behind a port: the on-axis silhouette through it)."""
         law = ds.target.area_law
+        port = getattr(ds.camera, "port", None)
         if A0 is None:
             if law is not None:
                 A0, z0 = float(law.A0), float(law.z0)
             else:
                 z0 = 1000.0 if z0 is None else float(z0)
-                A0 = float(area_law_constant(ds.camera.K, ds.target.shape, ds.target.radius, z0))
+                if port is None:
+                    A0 = float(area_law_constant(ds.camera.K, ds.target.shape, ds.target.radius, z0))
+                else:
+                    A0 = on_axis_area(ds.camera.K, port, ds.target.shape, float(ds.target.radius), z0)
         return cls(
             K=np.asarray(ds.camera.K, float),
             dist=None if is_ideal(ds.camera.dist) else np.asarray(ds.camera.dist, float),
@@ -111,6 +131,7 @@ class CameraModel:
             radius=float(ds.target.radius),
             A0=float(A0),
             z0=float(z0),
+            port=port,
         )
 
 
@@ -128,6 +149,10 @@ def _undistort(model: CameraModel, uv: np.ndarray, area: np.ndarray):
 
 def _p_camera(model: CameraModel, uv: np.ndarray, area: np.ndarray, depth: str) -> np.ndarray:
     uv_i, area_i = _undistort(model, uv, area)
+    if model.port is not None:
+        if depth == "silhouette":
+            return centre_from_blob_port(model.K, model.port, model.shape, model.radius, uv_i, area_i)[0]
+        return centroid_ray_at_depth(model.K, model.port, uv_i, area_law_depth(area_i, model.A0, model.z0))
     if depth == "silhouette":
         if model.shape == "sphere":
             return sphere_from_ellipse(model.K, uv_i, area_i, model.radius)
@@ -135,6 +160,24 @@ def _p_camera(model: CameraModel, uv: np.ndarray, area: np.ndarray, depth: str) 
     z = area_law_depth(area_i, model.A0, model.z0)
     m = np.linalg.solve(model.K, np.column_stack([uv_i, np.ones(len(uv_i))]).T).T
     return m * (z / m[:, 2])[:, None]
+
+
+def _port_silhouette(model: CameraModel, uv: np.ndarray, area: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centres through the port and ``d p_camera / d(u, v, A)``: the inverse's Jacobian (the implicit-function
+    theorem on the forward model), chained with the undistortion's (central differences, as the pinhole path)."""
+    uv_i, area_i = _undistort(model, uv, area)
+    p_cam, J = centre_from_blob_port(model.K, model.port, model.shape, model.radius, uv_i, area_i)
+    if model.dist is None:
+        return p_cam, J
+    D = np.zeros((len(uv), 3, 3))  # d(u_i, v_i, A_i) / d(u, v, A)
+    for k in range(2):
+        d = np.zeros((len(uv), 2))
+        d[:, k] = FD_STEP_PX
+        (up, Ap), (um, Am) = _undistort(model, uv + d, area), _undistort(model, uv - d, area)
+        D[:, :2, k] = (up - um) / (2 * FD_STEP_PX)
+        D[:, 2, k] = (Ap - Am) / (2 * FD_STEP_PX)
+    D[:, 2, 2] = area_i / area  # the undistorted area is the area times the local scale
+    return p_cam, J @ D
 
 
 def default_area_std(area_px2: np.ndarray, noise_std: float | np.ndarray | None = None,
@@ -205,22 +248,25 @@ def camera_points(
         raise ValueError("centroids and areas must be finite, areas > 0 px²")
     s_uv = np.broadcast_to(np.asarray(pixel_std, float), (n,))
     s_A = default_area_std(area) if area_std_px2 is None else np.broadcast_to(np.asarray(area_std_px2, float), (n,))
-    p_cam = _p_camera(model, uv, area, depth)
-    # Jacobian d p_camera / d(u, v, A) by central differences
-    J = np.empty((n, 3, 3))
-    steps = [FD_STEP_PX, FD_STEP_PX]
-    for k in range(3):
-        if k < 2:
-            d = np.zeros((n, 2))
-            d[:, k] = steps[k]
-            plus = _p_camera(model, uv + d, area, depth)
-            minus = _p_camera(model, uv - d, area, depth)
-            J[:, :, k] = (plus - minus) / (2 * steps[k])
-        else:
-            hA = FD_STEP_PX * 2.0 * np.sqrt(np.pi * area)
-            plus = _p_camera(model, uv, area + hA, depth)
-            minus = _p_camera(model, uv, area - hA, depth)
-            J[:, :, k] = (plus - minus) / (2 * hA)[:, None]
+    if model.port is not None and depth == "silhouette":
+        p_cam, J = _port_silhouette(model, uv, area)
+    else:
+        p_cam = _p_camera(model, uv, area, depth)
+        # Jacobian d p_camera / d(u, v, A) by central differences
+        J = np.empty((n, 3, 3))
+        steps = [FD_STEP_PX, FD_STEP_PX]
+        for k in range(3):
+            if k < 2:
+                d = np.zeros((n, 2))
+                d[:, k] = steps[k]
+                plus = _p_camera(model, uv + d, area, depth)
+                minus = _p_camera(model, uv - d, area, depth)
+                J[:, :, k] = (plus - minus) / (2 * steps[k])
+            else:
+                hA = FD_STEP_PX * 2.0 * np.sqrt(np.pi * area)
+                plus = _p_camera(model, uv, area + hA, depth)
+                minus = _p_camera(model, uv, area - hA, depth)
+                J[:, :, k] = (plus - minus) / (2 * hA)[:, None]
     Jl, Ja = J[:, :, :2], J[:, :, 2:]
     cov_lat = (Jl * (s_uv**2)[:, None, None]) @ np.transpose(Jl, (0, 2, 1))
     cov_area = (Ja * (s_A**2)[:, None, None]) @ np.transpose(Ja, (0, 2, 1))
@@ -395,12 +441,12 @@ def measure_camera_points(model: CameraModel, blobs, *, pixel_std: float, depth:
         raise ValueError(f"depth model must be one of {DEPTH_MODELS}, got {depth!r}")
     s_px = max(float(pixel_std), 1e-3)
     acc = blobs.accepted
-    keep, rejected = [], []
+    keep, rejected, whole = [], [], None
     if acc:
         uv, A = blobs.centroid_uv, blobs.area_px2
         s_A = _area_std([t.blob for t in acc])
         try:
-            camera_points(model, uv, A, pixel_std=s_px, area_std_px2=s_A, depth=depth)
+            whole = camera_points(model, uv, A, pixel_std=s_px, area_std_px2=s_A, depth=depth, components=True)
             keep = list(range(len(acc)))
         except ValueError:  # find the blobs that fail and refuse those alone
             for k, t in enumerate(acc):
@@ -413,7 +459,9 @@ def measure_camera_points(model: CameraModel, blobs, *, pixel_std: float, depth:
     uv = blobs.centroid_uv[keep] if n else np.zeros((0, 2))
     A = blobs.area_px2[keep] if n else np.zeros(0)
     s_A = _area_std([acc[k].blob for k in keep]) if n else np.zeros(0)
-    if n:
+    if whole is not None:  # every blob gave a point: the first computation stands
+        p, C, C_lat, C_area = whole
+    elif n:
         p, C, C_lat, C_area = camera_points(model, uv, A, pixel_std=s_px, area_std_px2=s_A, depth=depth, components=True)
     else:
         p, C_lat, C_area = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
