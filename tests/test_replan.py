@@ -28,7 +28,6 @@ from pipeline.replanning.replan import (
     KP,
     PathProblem,
     TrajectoryError,
-    _quat_error_vec,
     assemble_DM,
     batch_grid_estimate,
     damped_pinv,
@@ -48,6 +47,7 @@ from pipeline.replanning.replan import (
     velocity_space_step,
     virtual_grid,
 )
+from pipeline.replanning.control import _quat_error_vec
 from synth.app.replan_cmd import ReplanError, add_replan_parser, grid_from_dataset, main
 from pipeline.replanning.trajectory import CircleTrajectory, default_circle
 from pipeline.defaults import default_grid
@@ -289,9 +289,9 @@ def test_velocity_space_matches_batch_least_squares_and_the_fused_estimate(demo_
     d = log_se3(T_vs @ invert_T(np.array(fused["T_planned_actual"])))
     sigma = np.sqrt(np.diag(np.array(fused["covariance"])))
     assert np.all(np.abs(d) <= 3 * sigma), (d / sigma).round(2)
-    # T_c runs from the planned base to the actual one
-    np.testing.assert_allclose(cal.T_c(np.array([0.0]))[0], np.eye(4), atol=1e-12)
-    np.testing.assert_allclose(cal.T_c(np.array([5.0]))[0], T_vs, atol=1e-9)
+    # the calibration frame T_planned_c (the paper's T_c) runs from the planned base to the actual one
+    np.testing.assert_allclose(cal.T_planned_c(np.array([0.0]))[0], np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(cal.T_planned_c(np.array([5.0]))[0], T_vs, atol=1e-9)
 
 
 def test_velocity_space_noisy_virtual_grid_agrees_with_batch():
@@ -321,12 +321,12 @@ def test_reproduces_the_papers_simulation_section_6_2(robot):
     assert np.all(sim.error_mm[sim.t >= 5.5] < 0.1) and m["steady_state_error_mm"] < 0.1
     assert m["peak_joint_rate_rad_s"] < 1.0
     # the calibration signal: constant rates carry the 0.38 rad yaw over the 5 s
-    np.testing.assert_allclose(sim.v_c[sim.t < 5.0, 5], -0.38 / 5.0, atol=1e-9)
-    assert np.all(sim.v_c[sim.t >= 5.0] == 0)
+    np.testing.assert_allclose(sim.calibration_signal[sim.t < 5.0, 5], -0.38 / 5.0, atol=1e-9)
+    assert np.all(sim.calibration_signal[sim.t >= 5.0] == 0)
     # the simulation's inner loop is eq 44 through the public function
     S = default_circle().sample(np.array([0.0]))
-    Tc, Vc = cal.twist_c(np.array([0.0]))
-    qd = pose_rates(robot, sim.q[0], Tc[0], S.T[0], np.r_[S.v[0], S.w[0]], V_c=Vc[0])
+    T_planned_c, V_planned_c = cal.twist_planned_c(np.array([0.0]))
+    qd = pose_rates(robot, sim.q[0], T_planned_c[0], S.T[0], np.r_[S.v[0], S.w[0]], V_planned_c=V_planned_c[0])
     np.testing.assert_allclose(sim.q_dot[0], qd, rtol=1e-9, atol=1e-12)
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cameras.transforms import T_from_vec6, exp_so3, make_T, quat_to_R
-from pipeline.robot.kinematics import DHRobot, fk, jacobian, zebra_zero_like
+from cameras.transforms import T_from_vec6, exp_so3, quat_to_R
+from pipeline.robot.kinematics import fk, jacobian, zebra_zero_like
 from pipeline.replanning.trajectory import (
     CIRCLE_OMEGA_RAD_S,
     CIRCLE_RADIUS_MM,
@@ -18,7 +18,6 @@ from pipeline.replanning.trajectory import (
     check_reachable,
     conditioning,
     default_circle,
-    fk_jacobian,
     load_trajectory_csv,
     singularity_kind,
     write_trajectory_csv,
@@ -105,18 +104,6 @@ def test_conditioning_names_singularities(robot):
     assert c < 1e-10 and singularity_kind(v).startswith("elbow")
     c, _ = conditioning(robot, jacobian(robot, np.array([0.0, 1.2, -1.6, np.pi, -1.5, 0.0])))
     assert c > 0.1
-
-
-def test_fast_fk_jacobian_matches_kinematics():
-    rng = np.random.default_rng(3)
-    base = zebra_zero_like()
-    r2 = DHRobot("offset", base.rows, T_base_link0=make_T(exp_so3([0.1, 0.2, 0.3]), [1, 2, 3]),
-                 T_flange_tool=make_T(exp_so3([0.3, -0.2, 0.1]), [10, 0, 40]))
-    for robot in (base, r2):
-        for q in rng.uniform(-np.pi, np.pi, (20, 6)):
-            T, J = fk_jacobian(robot, q)
-            np.testing.assert_allclose(T, fk(robot, q), atol=1e-12)
-            np.testing.assert_allclose(J, jacobian(robot, q), atol=1e-10)
 
 
 def test_csv_cartesian_layouts(tmp_path):

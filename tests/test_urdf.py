@@ -313,3 +313,64 @@ def test_dh_run_does_not_import_yourdfpy():
     code = ("import sys, pipeline.run, pipeline.robot.urdf, pipeline.vision.points; "
             "sys.exit(1 if 'yourdfpy' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code], cwd=REPO).returncode == 0
+
+
+# --------------------------------------------------------------------------- one robot interface
+#: A URDF robot through the IK, the replanning and the sweeps against the same arm as DH rows: the
+#: kinematics agree to ~1e-13 mm, the IK solutions (mm / rad) and the simulated tracking to this.
+IFACE_TOL = 1e-7
+
+
+def _zebra_urdf(tmp_path, limits: bool = True) -> URDFRobot:
+    text = dh_to_urdf(kin.zebra_zero_like())
+    if not limits:  # continuous joints: no limits, as the DH arm
+        text = text.replace('type="revolute"', 'type="continuous"')
+    return load_urdf_robot(write(tmp_path, text), "flange")
+
+
+def test_urdf_robot_through_the_inverse_kinematics(tmp_path):
+    from pipeline.defaults import DEFAULT_R_PLANNED_TOOL, default_grid
+
+    r, dh = _zebra_urdf(tmp_path), kin.zebra_zero_like()
+    assert r.reach_mm == pytest.approx(dh.reach_mm, abs=1e-9)
+    for p in default_grid()[:6]:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = DEFAULT_R_PLANNED_TOOL, p
+        a = kin.ik(r, T, q0=np.array([0.0, 1.2, -1.6, 3.0, -1.5, 0.0]))
+        b = kin.ik(dh, T, q0=np.array([0.0, 1.2, -1.6, 3.0, -1.5, 0.0]))
+        lim = r.joint_limits
+        assert a.converged and np.all(a.q >= lim[:, 0]) and np.all(a.q <= lim[:, 1])  # the URDF's limits hold
+        np.testing.assert_allclose(r.fk(a.q), T, atol=1e-6)
+        if np.all(b.q >= lim[:, 0]) and np.all(b.q <= lim[:, 1]):  # the DH arm (no limits) found the same branch
+            np.testing.assert_allclose(a.q, b.q, atol=IFACE_TOL)
+
+
+def test_urdf_robot_replans_and_simulates_as_the_dh_one(tmp_path):
+    from pipeline.defaults import DEFAULT_T_PLANNED_ACTUAL
+    from pipeline.replanning.replan import simulate
+    from pipeline.replanning.trajectory import check_reachable, default_circle, default_seed
+
+    r, dh = _zebra_urdf(tmp_path, limits=False), kin.zebra_zero_like()
+    np.testing.assert_array_equal(default_seed(r), default_seed(dh))  # recognised by its kinematics
+    circle = default_circle()
+    a = check_reachable(r, circle, DEFAULT_T_PLANNED_ACTUAL, dt=0.5)
+    b = check_reachable(dh, circle, DEFAULT_T_PLANNED_ACTUAL, dt=0.5)
+    np.testing.assert_allclose(a.q, b.q, atol=IFACE_TOL)
+    sa = simulate(r, circle, "pose", DEFAULT_T_PLANNED_ACTUAL, t_end=0.5, precheck=False)
+    sb = simulate(dh, circle, "pose", DEFAULT_T_PLANNED_ACTUAL, t_end=0.5, precheck=False)
+    np.testing.assert_allclose(sa.q, sb.q, atol=IFACE_TOL)
+    np.testing.assert_allclose(sa.error_mm, sb.error_mm, atol=IFACE_TOL)
+
+
+def test_urdf_rig_runs_the_accuracy_sweeps_as_the_dh_one(tmp_path):
+    from synth.accuracy import montecarlo as mc
+
+    ru = mc.rig_from_dataset(urdf_copy_of_demo(tmp_path))
+    rd = mc.rig_from_dataset(DEMO)
+    assert isinstance(ru.robot, URDFRobot)
+    np.testing.assert_allclose(ru.q_actual, rd.q_actual, atol=IFACE_TOL)
+    sw = [mc.Sweep("pixel_std", (0.3,))]
+    a = mc.run_sweeps(ru, sw, trials=30, seed=2).raw[(0, 0)]
+    b = mc.run_sweeps(rd, sw, trials=30, seed=2).raw[(0, 0)]
+    assert a["ok"].all() and b["ok"].all()
+    np.testing.assert_allclose(a["e"], b["e"], atol=1e-6)

@@ -1,7 +1,7 @@
-"""Planned tool trajectories in the planned (world) frame, and their reachability.
+"""Planned tool trajectories in the planned frame, and their reachability.
 
-A trajectory is the pose ``T_planned_tool(t)`` the tool must follow in the
-world, which during planning is the ``planned`` base frame (the paper's
+A trajectory is the pose ``T_planned_desired(t)`` the tool must follow, in the
+``planned`` base frame (the world frame during planning; the paper's
 ``p_bd(t)``, ``R_bd(t)``), together with its velocity: the tool-origin
 velocity ``v`` (mm/s) and the angular velocity ``omega`` (rad/s), both in
 planned coordinates (the twist order ``[v, omega]`` of the conventions).
@@ -39,8 +39,8 @@ from typing import Callable
 
 import numpy as np
 
-from cameras.transforms import R_to_quat, invert_T, quat_to_R
-from pipeline.robot.kinematics import DHRobot, IKError, ik, ik_position, reach_mm, wrap_angles, zebra_zero_like
+from cameras.transforms import R_to_quat, invert_T, make_T
+from pipeline.robot.kinematics import IKError, SerialRobot, ik, ik_position, wrap_angles, zebra_zero_like
 
 __all__ = [
     "CIRCLE_RADIUS_MM",
@@ -58,7 +58,6 @@ __all__ = [
     "load_trajectory_csv",
     "write_trajectory_csv",
     "default_seed",
-    "fk_jacobian",
     "conditioning",
     "singularity_kind",
     "PathCheck",
@@ -124,7 +123,7 @@ class TrajectoryError(ValueError):
 # --------------------------------------------------------------------------- #
 @dataclass(frozen=True)
 class TrajectorySamples:
-    """A trajectory evaluated at K times, in the planned (world) frame.
+    """A trajectory evaluated at K times, in the planned frame.
 
     Attributes
     ----------
@@ -151,13 +150,8 @@ class TrajectorySamples:
 
     @property
     def T(self) -> np.ndarray:
-        """(K, 4, 4) ``T_planned_tool`` desired."""
-        K = len(self.t)
-        T = np.zeros((K, 4, 4))
-        T[:, :3, :3] = self.R
-        T[:, :3, 3] = self.p
-        T[:, 3, 3] = 1.0
-        return T
+        """(K, 4, 4) ``T_planned_desired``: the desired tool pose in the planned frame."""
+        return make_T(self.R, self.p)
 
     @property
     def quat(self) -> np.ndarray:
@@ -367,7 +361,7 @@ class JointTrajectory(Trajectory):
 
     Parameters
     ----------
-    robot : DHRobot
+    robot : SerialRobot
     t : (K,) float, s
         Strictly increasing; shifted so that the first is 0.
     q : (K, n) float, rad
@@ -375,7 +369,7 @@ class JointTrajectory(Trajectory):
         Where the arm stood during planning (default identity: the planned base).
     """
 
-    robot: DHRobot
+    robot: SerialRobot
     t: np.ndarray
     q: np.ndarray
     T_planned_base: np.ndarray | None = None
@@ -403,17 +397,12 @@ class JointTrajectory(Trajectory):
         Q = self._qs(tc)  # type: ignore[attr-defined]
         Qd = self._qs(tc, 1) * moving  # type: ignore[attr-defined]
         T0 = self.T_planned_base
-        p = np.empty((len(t), 3))
-        R = np.empty((len(t), 3, 3))
-        V = np.empty((len(t), 6))
-        for k in range(len(t)):
-            T, J = fk_jacobian(self.robot, Q[k])
-            p[k] = T0[:3, :3] @ T[:3, 3] + T0[:3, 3]
-            R[k] = T0[:3, :3] @ T[:3, :3]
-            V[k] = J @ Qd[k]
+        T_base_tool, J = self.robot.fk_jacobian_batch(Q)
+        T = T0 @ T_base_tool  # eq 18
+        V = (J @ Qd[..., None])[..., 0]  # eq 19, base frame
         v = V[:, :3] @ T0[:3, :3].T
         w = V[:, 3:] @ T0[:3, :3].T
-        return TrajectorySamples(t, p, R, v, w, q=Q)
+        return TrajectorySamples(t, T[:, :3, 3].copy(), T[:, :3, :3].copy(), v, w, q=Q)
 
 
 # --------------------------------------------------------------------------- #
@@ -433,7 +422,7 @@ def _find(header: list[str], names) -> int | None:
 
 def load_trajectory_csv(
     path: str | Path,
-    robot: DHRobot | None = None,
+    robot: SerialRobot | None = None,
     *,
     R_planned_tool: np.ndarray = DEFAULT_R_PLANNED_TOOL,
 ) -> Trajectory:
@@ -452,7 +441,7 @@ def load_trajectory_csv(
     Parameters
     ----------
     path : str or Path
-    robot : DHRobot, optional
+    robot : SerialRobot, optional
         Needed for joint-space files (default the Zebra-Zero-like preset).
     R_planned_tool : (3, 3) float
         Orientation of a Cartesian trajectory without quaternions.
@@ -553,88 +542,14 @@ def write_trajectory_csv(path: str | Path, samples: TrajectorySamples, *, joints
 
 
 # --------------------------------------------------------------------------- #
-# Kinematics helpers: a fast single-configuration FK + Jacobian, conditioning
+# Conditioning, singularities, reachability
 # --------------------------------------------------------------------------- #
-def _dh_cache(robot: DHRobot) -> tuple:
-    c = getattr(robot, "_replan_dh_cache", None)
-    if c is None:
-        dh = robot.dh_array
-        c = (
-            dh[:, 0].tolist(),
-            [math.cos(a) for a in dh[:, 1]],
-            [math.sin(a) for a in dh[:, 1]],
-            dh[:, 2].tolist(),
-            dh[:, 3].tolist(),
-            np.array(robot.T_base_link0, float).tolist(),
-            np.array(robot.T_flange_tool, float),
-            not np.allclose(robot.T_flange_tool, np.eye(4)),
-        )
-        object.__setattr__(robot, "_replan_dh_cache", c)
-    return c
-
-
-def fk_jacobian(robot: DHRobot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tool pose and geometric Jacobian of one configuration, fast.
-
-    The same quantities as :func:`pipeline.robot.kinematics.fk` and
-    :func:`pipeline.robot.kinematics.jacobian` (tested equal), computed with less
-    array overhead for the 1 ms simulation loops.
-
-    Parameters
-    ----------
-    robot : DHRobot
-    q : (n,) float, rad
-
-    Returns
-    -------
-    T_base_tool : (4, 4) float, mm
-    J : (6, n) float
-        Rows ``[v; omega]`` (mm/rad, rad/rad) of the tool origin, base frame.
-    """
-    a, ca, sa, d, off, T0, Tft, has_tool = _dh_cache(robot)
-    n = len(a)
-    qs = q.tolist() if isinstance(q, np.ndarray) else list(q)
-    # the chain with plain floats: columns X, Y, Z and origin P of the current frame
-    X = [T0[0][0], T0[1][0], T0[2][0]]
-    Y = [T0[0][1], T0[1][1], T0[2][1]]
-    Z = [T0[0][2], T0[1][2], T0[2][2]]
-    P = [T0[0][3], T0[1][3], T0[2][3]]
-    Zs, Os = [], []
-    for i in range(n):
-        Zs.append(Z)
-        Os.append(P)
-        th = qs[i] + off[i]
-        c, s = math.cos(th), math.sin(th)
-        X1 = [c * X[0] + s * Y[0], c * X[1] + s * Y[1], c * X[2] + s * Y[2]]  # Rz(theta)
-        Y1 = [c * Y[0] - s * X[0], c * Y[1] - s * X[1], c * Y[2] - s * X[2]]
-        di, ai, cai, sai = d[i], a[i], ca[i], sa[i]
-        P = [P[0] + di * Z[0] + ai * X1[0], P[1] + di * Z[1] + ai * X1[1], P[2] + di * Z[2] + ai * X1[2]]  # Tz(d) Tx(a)
-        Y, Z = (
-            [cai * Y1[0] + sai * Z[0], cai * Y1[1] + sai * Z[1], cai * Y1[2] + sai * Z[2]],  # Rx(alpha)
-            [cai * Z[0] - sai * Y1[0], cai * Z[1] - sai * Y1[1], cai * Z[2] - sai * Y1[2]],
-        )
-        X = X1
-    T = np.array([[X[0], Y[0], Z[0], P[0]], [X[1], Y[1], Z[1], P[1]], [X[2], Y[2], Z[2], P[2]], [0.0, 0.0, 0.0, 1.0]])
-    if has_tool:
-        T = T @ Tft
-    p = T[:3, 3].tolist()
-    J = [[0.0] * n for _ in range(6)]
-    for i in range(n):
-        z, o = Zs[i], Os[i]
-        dx, dy, dz = p[0] - o[0], p[1] - o[1], p[2] - o[2]
-        J[0][i] = z[1] * dz - z[2] * dy  # z_i x (p - o_i)
-        J[1][i] = z[2] * dx - z[0] * dz
-        J[2][i] = z[0] * dy - z[1] * dx
-        J[3][i], J[4][i], J[5][i] = z[0], z[1], z[2]
-    return T, np.array(J)
-
-
-def _scale_length(robot: DHRobot) -> float:
+def _scale_length(robot: SerialRobot) -> float:
     """Length (mm) that makes the angular Jacobian rows comparable to the linear ones."""
-    return max(0.5 * reach_mm(robot), 1.0)
+    return max(0.5 * robot.reach_mm, 1.0)
 
 
-def conditioning(robot: DHRobot, J: np.ndarray) -> tuple[float, np.ndarray]:
+def conditioning(robot: SerialRobot, J: np.ndarray) -> tuple[float, np.ndarray]:
     """Conditioning of a Jacobian and its weakest joint direction.
 
     The angular rows (when present) are scaled by half the arm's reach so
@@ -643,7 +558,7 @@ def conditioning(robot: DHRobot, J: np.ndarray) -> tuple[float, np.ndarray]:
 
     Parameters
     ----------
-    robot : DHRobot
+    robot : SerialRobot
     J : (6, n) or (3, n) float
         Geometric Jacobian (or its position rows).
 
@@ -689,11 +604,25 @@ def singularity_kind(v_min: np.ndarray) -> str:
     return "rank-deficient Jacobian"
 
 
-def default_seed(robot: DHRobot) -> np.ndarray | None:
+#: Joint configurations (rad) at which :func:`default_seed` compares a robot's
+#: kinematics with the Zebra-Zero-like arm's.
+_RECOGNITION_Q = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.3, -0.7, 1.1, 0.4, -0.9, 0.2],
+                           [-1.2, 0.5, -0.4, 2.0, 0.8, -1.5]])
+
+
+def default_seed(robot: SerialRobot) -> np.ndarray | None:
     """A preferred IK start for ``robot``: :data:`ZEBRA_ELBOW_UP_SEED` for the
-    Zebra-Zero-like arm (recognised by its DH table), else None."""
+    Zebra-Zero-like arm, else None.
+
+    The arm is recognised by its kinematics, whatever describes it (DH rows or
+    a URDF): the flange pose ``T_base_link0^-1 fk(q) T_flange_tool^-1`` equals
+    the Zebra-Zero-like arm's at a few configurations, to 1e-6 mm / rad.
+    """
+    if robot.n_joints != 6 or not np.all(robot.revolute):
+        return None
     z = zebra_zero_like()
-    if robot.n_joints == 6 and np.allclose(robot.dh_array, z.dh_array):
+    T = invert_T(robot.T_base_link0) @ robot.fk_batch(_RECOGNITION_Q) @ invert_T(robot.T_flange_tool)
+    if np.allclose(T, z.fk_batch(_RECOGNITION_Q), rtol=0, atol=1e-6):
         return ZEBRA_ELBOW_UP_SEED.copy()
     return None
 
@@ -722,7 +651,7 @@ class PathCheck:
 
 
 def check_reachable(
-    robot: DHRobot,
+    robot: SerialRobot,
     traj: Trajectory | TrajectorySamples,
     T_planned_base: np.ndarray | Callable[[np.ndarray], np.ndarray] | None = None,
     *,
@@ -746,7 +675,7 @@ def check_reachable(
 
     Parameters
     ----------
-    robot : DHRobot
+    robot : SerialRobot
     traj : Trajectory or TrajectorySamples
         Desired tool poses in the planned frame.
     T_planned_base : (4, 4) float, or callable ``t (K,) -> (K, 4, 4)``, optional
@@ -807,7 +736,7 @@ def check_reachable(
             dist = float(np.linalg.norm(T_b[:3, 3] - robot.T_base_link0[:3, 3]))
             raise TrajectoryError(
                 f"the tool pose at p_{base} = {np.round(T_b[:3, 3], 1).tolist()} mm ({dist:.0f} mm from the "
-                f"arm's first joint; reach {reach_mm(robot):.0f} mm) is out of reach: IK stayed "
+                f"arm's first joint; reach {robot.reach_mm:.0f} mm) is out of reach: IK stayed "
                 f"{exc.result.position_error_mm:.3g} mm / {exc.result.orientation_error_rad:.3g} rad away",
                 t_s=S.t[k], reason="unreachable", base=base,
             ) from None
@@ -822,7 +751,7 @@ def check_reachable(
                     t_s=S.t[k], reason="branch jump", base=base,
                 )
         Q[k] = q
-        T, J = fk_jacobian(robot, q)
+        _, J = robot.fk_jacobian(q)
         Jr = J[rows]
         C[k], vmin = conditioning(robot, Jr)
         dets[k] = np.linalg.det(Jr) if Jr.shape[0] == Jr.shape[1] else 1.0
@@ -855,7 +784,7 @@ def _bisect_sign_change(robot, traj, T_planned_base, t0, t1, q0, rows, solve, ta
         TB = T_planned_base(np.array([t]))[0] if callable(T_planned_base) else (
             np.eye(4) if T_planned_base is None else np.asarray(T_planned_base, float))
         r = solve(target(TB, S.T[0]), q_start)
-        _, J = fk_jacobian(robot, r.q)
+        _, J = robot.fk_jacobian(r.q)
         return float(np.linalg.det(J[rows])), r.q
 
     d0, q_a = det_at(t0, q0)
@@ -868,19 +797,3 @@ def _bisect_sign_change(robot, traj, T_planned_base, t0, t1, q0, rows, solve, ta
         else:
             b = m
     return 0.5 * (a + b)
-
-
-def quat_array_to_R(q: np.ndarray) -> np.ndarray:
-    """(K, 4) ``[w, x, y, z]`` to (K, 3, 3) rotation matrices."""
-    return quat_to_R(np.asarray(q, float))
-
-
-def make_T_batch(R: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """(K, 4, 4) transforms from (K, 3, 3) rotations and (K, 3) translations (mm)."""
-    K = len(p)
-    T = np.zeros((K, 4, 4))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = p
-    T[:, 3, 3] = 1.0
-    return T
-

@@ -422,9 +422,9 @@ def write_outputs(outcome: ReplanOutcome, out_dir: str | os.PathLike, *, sample_
                     "vc_x_mm_s", "vc_y_mm_s", "vc_z_mm_s", "wc_x_rad_s", "wc_y_rad_s", "wc_z_rad_s"])
         for k in idx:
             w.writerow([f"{sim.t[k]:.6f}"] + [f"{x:.9f}" for x in sim.desired.p[k]]
-                       + [f"{x:.9f}" for x in sim.T_world_tool[k, :3, 3]]
+                       + [f"{x:.9f}" for x in sim.T_planned_tool[k, :3, 3]]
                        + [f"{sim.error_mm[k]:.6e}", f"{sim.orientation_error_rad[k]:.6e}",
-                          f"{sim.controller_error_mm[k]:.6e}"] + [f"{x:.9g}" for x in sim.v_c[k]])
+                          f"{sim.controller_error_mm[k]:.6e}"] + [f"{x:.9g}" for x in sim.calibration_signal[k]])
     files["tracking"] = str(path)
     if plots:
         files["path_world_png"] = str(plot_path_world(sim, out / "path_world.png"))
@@ -463,7 +463,7 @@ def plot_path_world(sim, path: str | os.PathLike, title: str | None = None) -> P
     import matplotlib.pyplot as plt
 
     pd = sim.desired.p
-    pe = sim.T_world_tool[:, :3, 3]
+    pe = sim.T_planned_tool[:, :3, 3]
     T = sim.T_planned_actual_true
     pn = pd @ T[:3, :3].T + T[:3, 3]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.6))
@@ -517,8 +517,8 @@ def plot_vc_error(sim, path: str | os.PathLike, title: str | None = None) -> Pat
     if has_vc:
         tv = sim.t <= sim.calibration.horizon_s + 1.0
         for c, lab in enumerate(("x", "y", "z")):
-            ax[0].plot(sim.t[tv], sim.v_c[tv, c], label=f"$v_{{c,{lab}}}$")
-            ax[1].plot(sim.t[tv], sim.v_c[tv, 3 + c], label=rf"$\omega_{{c,{lab}}}$")
+            ax[0].plot(sim.t[tv], sim.calibration_signal[tv, c], label=f"$v_{{c,{lab}}}$")
+            ax[1].plot(sim.t[tv], sim.calibration_signal[tv, 3 + c], label=rf"$\omega_{{c,{lab}}}$")
         ax[0].set_ylabel("mm/s")
         ax[1].set_ylabel("rad/s")
         ax[0].set_title("(a) calibration signal, linear part")
