@@ -31,79 +31,10 @@ twists ``[v, omega]``; the glossary of the paper's symbols is in
 
 from __future__ import annotations
 
-from pipeline.replanning.control import (
-    DAMPING_EPS_REL,
-    KO,
-    KP,
-    damped_pinv,
-    hybrid_from_spatial,
-    pose_rates,
-    position_rates,
-    quat_left,
-    quat_right,
-    quaternion_error,
-    replan_position,
-    spatial_from_hybrid,
-)
-from pipeline.replanning.simulation import MAX_JOINT_RATE, MODES, Simulation, settling_time, simulate
+from pipeline.replanning import control, simulation, velocity_space
+from pipeline.replanning.control import *  # noqa: F401,F403
+from pipeline.replanning.simulation import *  # noqa: F401,F403
 from pipeline.replanning.trajectory import TrajectoryError
-from pipeline.replanning.velocity_space import (
-    BETA,
-    NewtonPathResult,
-    PathProblem,
-    VelocitySpaceCalibration,
-    assemble_DM,
-    batch_grid_estimate,
-    grid_poses,
-    grid_state,
-    jbar,
-    linearise,
-    newton_path,
-    propagate,
-    velocity_space_calibration,
-    velocity_space_problem,
-    velocity_space_step,
-    virtual_grid,
-)
+from pipeline.replanning.velocity_space import *  # noqa: F401,F403
 
-__all__ = [
-    "KP",
-    "KO",
-    "BETA",
-    "MODES",
-    "DAMPING_EPS_REL",
-    "MAX_JOINT_RATE",
-    "TrajectoryError",
-    # position replanning
-    "replan_position",
-    "damped_pinv",
-    "position_rates",
-    # pose control
-    "quat_left",
-    "quat_right",
-    "quaternion_error",
-    "spatial_from_hybrid",
-    "hybrid_from_spatial",
-    "pose_rates",
-    # continuous-Newton path solver
-    "PathProblem",
-    "NewtonPathResult",
-    "propagate",
-    "linearise",
-    "assemble_DM",
-    "newton_path",
-    # velocity-space calibration
-    "grid_state",
-    "grid_poses",
-    "jbar",
-    "velocity_space_step",
-    "velocity_space_problem",
-    "VelocitySpaceCalibration",
-    "velocity_space_calibration",
-    "batch_grid_estimate",
-    "virtual_grid",
-    # simulation
-    "Simulation",
-    "simulate",
-    "settling_time",
-]
+__all__ = ["TrajectoryError"] + list(control.__all__) + list(velocity_space.__all__) + list(simulation.__all__)
