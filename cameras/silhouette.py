@@ -303,16 +303,6 @@ def disc_ellipse(K: np.ndarray, c_camera: np.ndarray, radius, normal_camera=None
 
 
 # --------------------------------------------------------------------------- closed form and inverses
-def _sphere_forward(K: np.ndarray, c: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closed-form (centre_uv (N, 2), area (N,)) of the sphere silhouette."""
-    X, Y, Z = c.T
-    q = Z**2 - R**2
-    m = np.column_stack([Z * X / q, Z * Y / q])
-    a_n = np.pi * R**2 * np.sqrt(np.sum(c * c, axis=1) - R**2) / q**1.5
-    uv = m @ K[:2, :2].T + K[:2, 2]
-    return uv, a_n * K[0, 0] * K[1, 1]
-
-
 def sphere_ellipse_jacobian(K: np.ndarray, c_camera: np.ndarray, radius) -> np.ndarray:
     """Analytic Jacobian of the silhouette's (centre, area) with respect to the sphere centre.
 

@@ -136,13 +136,6 @@ def efficiency_table(results: dict, sweep_index: int = 0, which: str = "t") -> t
     return header, rows
 
 
-def _fmt_table(header, rows) -> str:
-    w = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
-    lines = ["  ".join(str(h).rjust(k) for h, k in zip(header, w))]
-    lines += ["  ".join(str(c).rjust(k) for c, k in zip(r, w)) for r in rows]
-    return "\n".join(lines)
-
-
 def _at(v, u: str) -> str:
     return f"{v:.4g} {u}".rstrip()
 
