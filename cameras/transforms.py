@@ -56,6 +56,7 @@ __all__ = [
     "log_se3",
     "adjoint",
     "rotation_angle",
+    "nearest_rotation",
     "kabsch",
 ]
 
@@ -407,6 +408,19 @@ def rotation_angle(R: np.ndarray) -> float | np.ndarray:
     # the norm of the rotation vector: arccos of the trace loses precision near 0
     a = np.linalg.norm(log_so3(R), axis=-1)
     return float(a) if np.ndim(a) == 0 else a
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest to each (..., 3, 3) matrix in the Frobenius norm (its polar factor, by SVD).
+
+    ``R = U diag(1, 1, d) V^T`` with ``M = U S V^T`` and ``d = sign(det(U V^T))``
+    (a reflection is turned into the nearest proper rotation; ``det = 0`` counts as +1).
+    """
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=float))
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.ones(d.shape + (3,))
+    D[..., 2] = np.where(d == 0, 1.0, d)
+    return (U * D[..., None, :]) @ Vt
 
 
 def kabsch(p_a: np.ndarray, p_b: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -21,6 +21,7 @@ from cameras.transforms import (
     log_se3,
     log_so3,
     make_T,
+    nearest_rotation,
     quat_conjugate,
     quat_left,
     quat_multiply,
@@ -363,3 +364,16 @@ def test_kabsch_gives_a_rotation_not_a_reflection():
     line = np.outer(np.linspace(-1, 1, 5), [1.0, 2.0, 3.0])
     _, _, s = kabsch(line, line)
     assert s[1] < 1e-12 * s[0]
+
+
+def test_nearest_rotation():
+    rng = np.random.default_rng(56)
+    R = exp_so3(rng.normal(size=(5, 3)))
+    np.testing.assert_allclose(nearest_rotation(R), R, rtol=0, atol=1e-14)  # a rotation is its own
+    M = R + rng.normal(0, 1e-3, R.shape)  # rounded entries
+    Rn = nearest_rotation(M)
+    np.testing.assert_allclose(np.swapaxes(Rn, 1, 2) @ Rn, np.broadcast_to(np.eye(3), Rn.shape), rtol=0, atol=R_TOL)
+    np.testing.assert_allclose(np.linalg.det(Rn), 1.0, rtol=0, atol=R_TOL)
+    assert np.all(np.linalg.norm(Rn - M, axis=(1, 2)) <= np.linalg.norm(R - M, axis=(1, 2)) + 1e-15)
+    # a reflection goes to the nearest proper rotation
+    assert np.linalg.det(nearest_rotation(np.diag([1.0, 1.0, -1.0]))) == pytest.approx(1.0)

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cameras.transforms import exp_so3, make_T, skew, vec6_from_T
+from cameras.transforms import exp_so3, left_jacobian_so3, make_T, nearest_rotation, skew, vec6_from_T
 
 __all__ = ["Measurement", "FilterStep", "FusionResult", "KalmanFusion", "kalman_fuse", "so3_left_jacobian"]
 
@@ -71,23 +71,8 @@ SETTLE_UPDATES = 6
 FREEZE_ROT_STD = 1.0e-4
 
 
-def so3_left_jacobian(w: np.ndarray) -> np.ndarray:
-    """Left Jacobian of SO(3): ``exp(w + dw) = exp(J_l(w) dw) exp(w)`` to first order.
-
-    Parameters
-    ----------
-    w : (3,) float, rad
-
-    Returns
-    -------
-    (3, 3) float
-    """
-    w = np.asarray(w, dtype=float)
-    th = np.linalg.norm(w)
-    W = skew(w)
-    if th < 1e-6:
-        return np.eye(3) + 0.5 * W + W @ W / 6.0
-    return np.eye(3) + (1 - np.cos(th)) / th**2 * W + (th - np.sin(th)) / th**3 * (W @ W)
+#: Left Jacobian of SO(3), ``exp(w + dw) = exp(J_l(w) dw) exp(w)`` (:func:`cameras.transforms.left_jacobian_so3`).
+so3_left_jacobian = left_jacobian_so3
 
 
 @dataclass(frozen=True)
@@ -205,12 +190,6 @@ def _dtheta_dxi(T: np.ndarray) -> np.ndarray:
     return M
 
 
-def _project_so3(Rm: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(Rm)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
 class KalmanFusion:
     """Information filter on the linear embedding ``[vec(R), t]`` of ``T_planned_actual``.
 
@@ -317,7 +296,7 @@ class KalmanFusion:
             th, *_ = np.linalg.lstsq(self.A, self.b, rcond=None)
             Rm = th[:9].reshape(3, 3, order="F")
             if np.all(np.isfinite(Rm)) and np.linalg.norm(Rm) > 0:
-                starts.append(make_T(_project_so3(Rm), th[9:]))
+                starts.append(make_T(nearest_rotation(Rm), th[9:]))
         best, best_it, best_f = None, 0, np.inf
         for T0 in starts:
             T, it = self._solve(T0)

@@ -93,7 +93,7 @@ import cv2
 import numpy as np
 
 from cameras.distortion import distort_pixels, undistort_pixels
-from cameras.transforms import make_T
+from cameras.transforms import kabsch, make_T
 from pipeline.vision.blobs import BlobRejected, extract_blob
 from pipeline.vision.dotgrid import (
     DOT_PARAMS,
@@ -1042,11 +1042,8 @@ def _pose_consistency(imgs: list[_Img], refs: list[_Ref]) -> dict | None:
         t_g.append(T[:3, 3])
         # the target pose in the camera from the reference (its dots' camera coordinates)
         P, Q = imgs[k].p_target[imgs[k].ok], refs[k].p_camera[imgs[k].ok]
-        Pc, Qc = P - P.mean(0), Q - Q.mean(0)
-        U, _, Vt = np.linalg.svd(Qc.T @ Pc)
-        D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-        R = U @ D @ Vt
-        T_ct.append(make_T(R, Q.mean(0) - R @ P.mean(0)))
+        R, t, _ = kabsch(Q, P)  # Q ~ R P + t
+        T_ct.append(make_T(R, t))
         R_t.append(R)
         t_t.append(T_ct[-1][:3, 3])
     try:
