@@ -65,11 +65,12 @@ __all__ = [
 
 #: Export formats.
 FORMATS = ("urdf", "tf", "yaml", "csv")
-#: Top-level keys of ``result.json`` version 1 (others are listed as warnings).
+#: Top-level keys of ``result.json`` version 1 (others are listed as warnings). Keep in step with
+#: ``pipeline.io.result.result_to_json``.
 RESULT_KEYS = ("format", "version", "dataset", "name", "source", "T_planned_actual", "translation_mm",
                "euler_zyx_rad", "quaternion_wxyz", "covariance", "covariance_parameterisation", "std",
                "sensors", "frames", "depth_model", "area_law", "noise", "online", "warnings", "timing_s",
-               "trusted", "consistency")
+               "trusted", "consistency", "model")
 #: Keys of ``result.json``'s ``sensors``.
 SENSOR_NAMES = ("camera", "encoders", "fused")
 RESULT_FORMAT = "basecal-result"

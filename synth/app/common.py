@@ -18,8 +18,8 @@ __all__ = ["CLIError", "DEMO_DATASET", "parse_vec", "dataset_root", "refuse_insi
 DEMO_DATASET = Path(__file__).resolve().parents[2] / "datasets" / "demo"
 
 
-class CLIError(Exception):
-    """A user-facing failure: printed as one line, exit status 2."""
+class CLIError(ValueError):
+    """A user-facing failure (bad input): printed as one line, exit status 2."""
 
 
 def parse_vec(text: str, n: int, what: str) -> np.ndarray:

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.robot import robot_from_dataset
+from synth.app.common import dataset_root, input_path, output_path, refuse_inside
 
 __all__ = [
     "ReplanError",
@@ -45,6 +46,7 @@ __all__ = [
     "add_replan_parser",
     "cmd_replan",
     "load_result_transform",
+    "dataset_of",
     "grid_from_dataset",
     "replan",
     "write_outputs",
@@ -106,34 +108,43 @@ def load_result_transform(path: str | os.PathLike, sensor: str | None = None) ->
     ------
     ReplanError
     """
-    from cameras.transforms import check_rigid
+    from pipeline.io.export import ResultError, load_result
 
-    p = Path(path)
-    if p.is_dir():
-        p = p / "result.json"
-    if not p.is_file():
-        raise ReplanError(f"{p}: no such result file (run `basecal run DATASET` first)")
-    try:
-        doc = json.loads(p.read_text())
-    except (OSError, ValueError) as exc:
-        raise ReplanError(f"{p}: not a readable JSON file ({exc})") from None
-    if not isinstance(doc, dict) or "T_planned_actual" not in doc:
-        raise ReplanError(f"{p}: no T_planned_actual: not a basecal result.json")
-    entry = doc
-    if sensor is not None:
-        sensors = doc.get("sensors") or {}
-        if sensor not in sensors:
-            raise ReplanError(f"{p}: no {sensor!r} estimate (has {', '.join(sorted(sensors)) or 'none'})")
-        entry = sensors[sensor]
-    try:
-        T = check_rigid(np.array(entry["T_planned_actual"], dtype=float), "T_planned_actual")
-    except (ValueError, TypeError, KeyError) as exc:
-        raise ReplanError(f"{p}: {exc}") from None
+    try:  # checks every estimate's transform and covariance, names the field
+        res = load_result(path, sensor)
+    except ResultError as exc:
+        raise ReplanError(str(exc)) from None
+    doc = res.doc
+    entry = doc if sensor is None else doc["sensors"][sensor]
     info = dict(entry)
     info["dataset"] = doc.get("dataset")
+    info["dataset_resolved"] = None if res.dataset is None else str(res.dataset)
     info["source"] = entry.get("source", sensor or doc.get("source"))
-    info["file"] = str(p)
-    return T, info
+    info["file"] = str(res.path)
+    info["warnings"] = list(res.warnings)
+    return res.T_planned_actual, info
+
+
+def dataset_of(info: dict, dataset: str | os.PathLike | None) -> Path:
+    """The dataset a replan needs (its robot, grid and truth): ``dataset`` when given, else the one
+    the result names (absolute, or relative to the result's folder); never a preset in its place.
+
+    Raises
+    ------
+    ReplanError
+        When neither is given or found.
+    """
+    if dataset is not None:
+        if not str(dataset).strip():
+            raise ReplanError("--dataset is empty; give the dataset folder the result was estimated from")
+        return Path(dataset)
+    if info.get("dataset_resolved"):
+        return Path(info["dataset_resolved"])
+    named = info.get("dataset")
+    raise ReplanError(f"{info['file']}: field 'dataset': the dataset this result was estimated from "
+                      + (f"({named!r}) cannot be found (absolute, or relative to the result's folder)" if named
+                         else "is not named")
+                      + "; pass --dataset DIR: the replanner takes its robot from it (there is no preset fallback)")
 
 
 def grid_from_dataset(dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -209,7 +220,8 @@ def replan(
     dataset : path-like, optional
         The dataset: its robot, its grid (``grid="measured"``) and its
         ``truth.json`` (the true actual base). Default: the result's own
-        ``dataset`` entry when that folder exists.
+        ``dataset`` entry (absolute, or relative to the result's folder);
+        refused when neither is found (no preset robot stands in).
     trajectory : str or pipeline.replanning.trajectory.Trajectory
         ``"circle"`` (the paper's, :func:`pipeline.replanning.trajectory.default_circle`),
         a CSV file (:func:`pipeline.replanning.trajectory.load_trajectory_csv`) or a
@@ -242,7 +254,7 @@ def replan(
     """
     from cameras.transforms import invert_T, log_se3, rotation_angle, vec6_from_T
     from pipeline.io.dataset import DatasetError, load_dataset, load_truth
-    from pipeline.robot.kinematics import DHRobot, zebra_zero_like
+    from pipeline.robot.kinematics import DHRobot
     from pipeline.replanning.replan import TrajectoryError, simulate, velocity_space_calibration, virtual_grid
     from pipeline.replanning.trajectory import Trajectory, default_circle, load_trajectory_csv
 
@@ -250,22 +262,13 @@ def replan(
     if mode not in MODES_CLI:
         raise ReplanError(f"unknown mode {mode!r}; choose from {', '.join(MODES_CLI)}")
     T_est, info = load_result_transform(result, sensor)
-    ds = None
-    ds_path = None
-    if dataset is not None:
-        ds_path = Path(dataset)
-    elif info.get("dataset") and (Path(str(info["dataset"])) / "dataset.json").is_file():
-        ds_path = Path(str(info["dataset"]))
-    if ds_path is not None:
-        try:
-            ds = load_dataset(ds_path, check_images=False, on_bad_frame="drop")
-        except DatasetError as exc:
-            raise ReplanError(f"--dataset: {str(exc).splitlines()[0]}") from None
-    robot = zebra_zero_like()
-    robot_source = "preset zebra-zero-like"
-    if ds is not None and ds.robot.dh is not None:
-        robot = robot_from_dataset(ds)
-        robot_source = f"dataset {ds_path}"
+    ds_path = dataset_of(info, dataset)
+    try:
+        ds = load_dataset(ds_path, check_images=False, on_bad_frame="drop")
+        robot = robot_from_dataset(ds)  # the dataset's own robot: no preset stands in for it
+    except DatasetError as exc:
+        raise ReplanError(f"--dataset {ds_path}: {str(exc).splitlines()[0]}") from None
+    robot_source = f"dataset {ds_path}"
     T_true, robot_true, truth_source = T_est, None, "the estimate itself (no truth.json)"
     notes = []
     if ds_path is not None and (ds_path / "truth.json").is_file():
@@ -642,7 +645,10 @@ def cmd_replan(args) -> int:
         raise ReplanError(f"--dt must be in (0, 0.001] s, got {args.dt}")
     if args.horizon <= 0 or args.intervals < 1:
         raise ReplanError("--horizon must be positive and --intervals at least 1")
-    out = Path(args.out) if args.out else Path("out") / "replan"
+    out = output_path(args.out, "--out", Path("out") / "replan")
+    T_est, info = load_result_transform(input_path(args.result, "RESULT"), args.sensor)
+    ds_path = dataset_of(info, args.dataset)
+    refuse_inside(out, dataset_root(ds_path))  # the input dataset is never written to
     outcome = replan(
         args.result,
         dataset=args.dataset,

@@ -20,9 +20,13 @@ The simulation lives in :mod:`synth.accuracy.montecarlo`, imported inside the ha
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
 import time
 from pathlib import Path
+
+from synth.app.common import CLIError, output_path, refuse_inside
 
 __all__ = ["add_report_parser", "cmd_report", "DEFAULT_SWEEP", "DEFAULT_POINTS", "DEFAULT_TRIALS"]
 
@@ -31,6 +35,13 @@ DEFAULT_SWEEP = "pixel_std=0.1:3:8"
 DEFAULT_POINTS = "6,12,18,50"
 #: Trials a level by default, by level.
 DEFAULT_TRIALS = {"measurement": 10_000, "image": 200}
+#: Largest number of levels of one sweep, unless --max-levels raises it.
+MAX_SWEEP_LEVELS = 1000
+#: Largest number of trials of a whole report (levels x trials), by level, unless --max-trials raises it
+#: (about 10 minutes on one core either way: ~0.1 ms a measurement-level trial, ~1.5 s an image-level one).
+MAX_TOTAL_TRIALS = {"measurement": 5_000_000, "image": 400}
+#: Seconds to wait for a dask scheduler (--scheduler tcp://...) before giving up.
+SCHEDULER_TIMEOUT_S = 5.0
 
 
 def add_report_parser(subparsers) -> argparse.ArgumentParser:
@@ -75,6 +86,13 @@ def add_report_parser(subparsers) -> argparse.ArgumentParser:
                    help="the data of the unweighted baselines (paper's Gauss-Newton, closed form); default camera")
     r.add_argument("--reference-trials", type=int,
                    help="image level: measurement-level trials a level to compare with (default 2000; 0: none)")
+    r.add_argument("--scheduler-timeout", type=float, default=SCHEDULER_TIMEOUT_S, metavar="S",
+                   help=f"seconds to wait for --scheduler tcp://... to answer (default {SCHEDULER_TIMEOUT_S:g})")
+    r.add_argument("--max-levels", type=int, default=MAX_SWEEP_LEVELS, metavar="N",
+                   help=f"refuse a sweep of more levels (default {MAX_SWEEP_LEVELS})")
+    r.add_argument("--max-trials", type=int, default=None, metavar="N",
+                   help="refuse a report of more trials in all, levels x trials (default "
+                        + ", ".join(f"{v:,} {k}" for k, v in MAX_TOTAL_TRIALS.items()) + " level)")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     r.add_argument("--out", required=True, metavar="DIR", help="output folder")
     r.set_defaults(func=cmd_report)
@@ -92,11 +110,13 @@ def cmd_report(args) -> int:
     from synth.accuracy.report import efficiency_table, summary_lines, write_report
     from synth.accuracy import montecarlo as mc
 
-    out = Path(args.out)
+    out = output_path(args.out)
+    _check_numbers(args)
+    specs = [*args.sweep] + ([f"n_points={args.points}"] if args.points else [])
+    for spec in specs:
+        _check_sweep_size(spec, args.max_levels)
     if args.dataset is not None:
-        ds = Path(args.dataset).resolve()
-        if out.resolve() == ds or ds in out.resolve().parents:
-            raise ValueError(f"--out {out} lies inside the input dataset; the input folder is never written to")
+        refuse_inside(out, Path(args.dataset))
         rig = mc.rig_from_dataset(args.dataset)
     else:
         rig = mc.preset_rig(args.preset or "default")
@@ -106,12 +126,17 @@ def cmd_report(args) -> int:
     if not sweeps:
         sweeps = [mc.parse_sweep(DEFAULT_SWEEP), mc.parse_points(DEFAULT_POINTS)]
     trials = args.trials if args.trials is not None else DEFAULT_TRIALS[args.level]
-    scheduler = None if args.scheduler in ("inprocess", "none", "sync") else args.scheduler
+    cap = args.max_trials if args.max_trials is not None else MAX_TOTAL_TRIALS[args.level]
+    total = trials * sum(len(sw.values) for sw in sweeps)
+    if total > cap:
+        raise CLIError(f"--trials {trials} over {sum(len(sw.values) for sw in sweeps)} levels is {total:,} trials, "
+                       f"beyond the cap of {cap:,} at the {args.level} level (raise it with --max-trials N)")
     progress = (not args.quiet) and sys.stderr.isatty()
     t0 = time.perf_counter()
-    res = mc.run_sweeps(rig, sweeps, trials=trials, level=args.level, seed=args.seed, scheduler=scheduler,
-                        chunk_size=args.chunk_size, baseline_sensor=args.baseline,
-                        reference_trials=args.reference_trials, progress=progress)
+    with _scheduler(args.scheduler, args.scheduler_timeout) as scheduler:
+        res = mc.run_sweeps(rig, sweeps, trials=trials, level=args.level, seed=args.seed, scheduler=scheduler,
+                            chunk_size=args.chunk_size, baseline_sensor=args.baseline,
+                            reference_trials=args.reference_trials, progress=progress)
     paths = write_report(res.data, out)
     if not args.quiet:
         for k, sw in enumerate(res.data["sweeps"]):
@@ -129,3 +154,83 @@ def cmd_report(args) -> int:
               f"({1e3 * tm['per_trial_s']:.3g} ms a trial of compute)")
         print(f"report written to {paths['html']}")
     return 0
+
+
+def _check_numbers(args) -> None:
+    """Counts and times on the command line: refused with the flag when out of range."""
+    for flag, v, lo in (("--trials", args.trials, 1), ("--chunk-size", args.chunk_size, 1),
+                        ("--reference-trials", args.reference_trials, 0), ("--max-levels", args.max_levels, 1),
+                        ("--max-trials", args.max_trials, 1)):
+        if v is not None and v < lo:
+            raise CLIError(f"{flag} must be at least {lo}, got {v}")
+    t = args.scheduler_timeout
+    if not (t > 0 and t < float("inf")):
+        raise CLIError(f"--scheduler-timeout must be a positive number of seconds, got {t}")
+
+
+def _check_sweep_size(spec: str, max_levels: int) -> None:
+    """Refuse a sweep of more than ``max_levels`` levels before any array is made."""
+    rhs = spec.partition("=")[2].strip()
+    if ":" in rhs:
+        parts = rhs.split(":")
+        try:
+            n = int(parts[2]) if len(parts) in (3, 4) else None
+        except ValueError:
+            return  # parse_sweep names the malformed spec
+    else:
+        n = len([v for v in rhs.split(",") if v.strip()])
+    if n is not None and n > max_levels:
+        raise CLIError(f"--sweep {spec}: {n:,} levels exceed the cap of {max_levels:,} (raise it with --max-levels N)")
+
+
+@contextlib.contextmanager
+def _sigint_held():
+    """SIGINT blocked while worker processes start: they inherit the blocked signal (a Ctrl-C
+    never reaches their Python, so none prints a KeyboardInterrupt traceback), and this process
+    receives a Ctrl-C pressed meanwhile as soon as the block ends, then shuts the workers down."""
+    if not hasattr(signal, "pthread_sigmask"):  # pragma: no cover - not POSIX
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+@contextlib.contextmanager
+def _scheduler(spec: str, timeout_s: float):
+    """The ``scheduler`` of :func:`synth.accuracy.montecarlo.run_sweeps` for ``--scheduler``:
+    None in-process, else a ``distributed.Client`` (a LocalCluster, or a scheduler reached
+    within ``timeout_s``), closed afterwards."""
+    if spec in ("inprocess", "none", "sync"):
+        yield None
+        return
+    from synth.accuracy import montecarlo as mc
+
+    if spec == "local":
+        import warnings
+
+        with _sigint_held(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "Port 8787 is already in use": not the user's concern
+            client, close = mc._client_for("local")
+    elif spec.startswith(("tcp://", "tls://", "ws://", "wss://")):
+        from distributed import Client
+
+        try:
+            client = Client(spec, timeout=f"{timeout_s}s")
+        except (OSError, TimeoutError) as exc:
+            raise CLIError(f"--scheduler {spec}: no dask scheduler answered within {timeout_s:g} s "
+                           f"({type(exc).__name__}); start one (`dask scheduler`), raise --scheduler-timeout, or use "
+                           "--scheduler local") from None
+        except Exception as exc:  # something answered, but not a dask scheduler (garbage sizes, bad handshake)
+            raise CLIError(f"--scheduler {spec}: what answered there is not a dask scheduler "
+                           f"({type(exc).__name__}); check the address, or use --scheduler local") from None
+        close = client.close
+    else:
+        raise CLIError(f"--scheduler {spec!r}: expected local, inprocess or tcp://HOST:PORT")
+    try:
+        yield client
+    finally:
+        with contextlib.suppress(Exception):
+            close()
