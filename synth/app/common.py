@@ -74,7 +74,7 @@ def output_path(text: str | None, flag: str = "--out", default: Path | None = No
             raise CLIError(f"{flag} is required")
         return default
     if not text.strip():
-        raise CLIError(f"{flag} is empty; give a path (e.g. {flag} out/mine)")
+        raise CLIError(f"{flag} is empty; give a path" + (f" (e.g. {flag} out/mine)" if flag.startswith("--") else ""))
     if "\0" in text:
         raise CLIError(f"{flag} contains a NUL character")
     return Path(text)

@@ -16,7 +16,7 @@ import numpy as np
 from cameras.transforms import rotation_angle, vec6_from_T
 from pipeline.io.dataset import load_truth
 from pipeline.run import run_pipeline, write_result
-from synth.app.common import DEMO_DATASET, refuse_inside
+from synth.app.common import DEMO_DATASET, output_path, refuse_inside
 from synth.app.run_cmd import format_summary
 from synth.app.replan_cmd import format_replan_summary, replan, write_outputs
 
@@ -68,8 +68,9 @@ def run_demo(dataset: Path, out: Path) -> int:
 
 def cmd_demo(args) -> int:
     """Handler of ``basecal demo``."""
-    refuse_inside(Path(args.out), DEMO_DATASET)
-    return run_demo(DEMO_DATASET, out=Path(args.out))
+    out = output_path(args.out)
+    refuse_inside(out, DEMO_DATASET)
+    return run_demo(DEMO_DATASET, out=out)
 
 
 def add_demo_parser(subparsers) -> argparse.ArgumentParser:

@@ -9,12 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import defaults
-from synth.app.common import CLIError, parse_vec
+from synth.app.common import CLIError, output_path, parse_vec
 
 __all__ = ["add_generate_parser", "cmd_generate"]
 
 
 def cmd_generate(args) -> int:
+    output_path(args.out, "OUT")  # an empty path is refused, never a default
     from cameras.transforms import T_from_vec6
     from synth.effects import EffectError, load_effects_file, parse_effect
     from synth.generate import GeneratorConfig, generate_to_folder
