@@ -85,8 +85,12 @@ def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """
     R = np.asarray(R, dtype=float)
     t = np.asarray(t, dtype=float)
-    if R.ndim == 2 and t.size == 3:
-        t = t.reshape(3)
+    if R.ndim == 2 and t.size == 3:  # one transform
+        T = np.zeros((4, 4))
+        T[:3, :3] = R
+        T[:3, 3] = t.reshape(3)
+        T[3, 3] = 1.0
+        return T
     lead = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
     T = np.zeros(lead + (4, 4))
     T[..., :3, :3] = R

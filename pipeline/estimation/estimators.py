@@ -619,7 +619,7 @@ class WeightedML(Estimator):
                 f"pairs {np.flatnonzero(tr <= 0)[:10].tolist()} have zero covariance in both sets; "
                 "give every pair a positive definite covariance"
             )
-        T = _closed_form_T(pp, pa, 1.0 / tr) if T0 is None else check_rigid(T0, "T0")
+        T = _closed_form_T(pp, pa, (1.0 / tr) / (1.0 / tr).max()) if T0 is None else check_rigid(T0, "T0")
         _residual_cholesky(T[:3, :3], Cp, Ca)  # every S_i positive definite, or say which is not
         f2 = f_scale**2
         problem = (pp[None], pa[None], Cp[None], Ca[None])
@@ -979,7 +979,7 @@ class PaperGaussNewton(Estimator):
 
 def _closed_form_T(pp: np.ndarray, pa: np.ndarray, w: np.ndarray) -> np.ndarray:
     """The weighted Kabsch transform of one problem; raises when the weighted geometry has rank < 2."""
-    R, t, S = kabsch(pp, pa, w / w.max())
+    R, t, S = kabsch(pp, pa, w)
     if S[1] < BATCH_RANK_RTOL * S[0] or S[0] <= 0:
         raise DegenerateGeometryError(
             "the weighted cross-covariance of the point sets has rank < 2 "
