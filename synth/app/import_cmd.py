@@ -19,13 +19,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.io import importers as imp
 from pipeline.io.dataset import DatasetError
 from pipeline.io.limits import joint_bounds
 from synth.app.common import (
     CLIError,
+    add_max_frames_flag,
     add_output_flags,
     emit_json,
+    frame_cap_of,
     input_path,
     output_path,
     parse_vec,
@@ -109,18 +113,17 @@ def cmd_import(args) -> int:
             notes.append(f"joint readings matched to images by {how}")
         T_flange_tool = None
         if args.tool_offset is not None:
-            import numpy as np
-
             T_flange_tool = np.eye(4)
             T_flange_tool[:3, 3] = parse_vec(args.tool_offset, 3, "--tool-offset")
         bar = progress_bar(len(images) + 2 + (urdf is not None), "importing", progress_enabled(args.quiet or args.json))
         try:
-            report = imp.import_dataset(
-                out, images=images, camera=camera, T_base_camera=T_base_camera, target_shape=args.target,
-                target_radius=args.radius, joints=joints, matched_by=how, dh=dh_rows, urdf=urdf, tip=args.tip,
-                T_base_link0=T_base_link0, T_flange_tool=T_flange_tool, name=args.name, robot_name=robot_name,
-                noise={"pixel_std": args.pixel_std, "joint_std": args.joint_std}, link=args.link,
-                overwrite=args.overwrite, notes=notes, progress=(lambda n: bar.update(n - bar.n)) if bar else None)
+            with frame_cap_of(args):
+                report = imp.import_dataset(
+                    out, images=images, camera=camera, T_base_camera=T_base_camera, target_shape=args.target,
+                    target_radius=args.radius, joints=joints, matched_by=how, dh=dh_rows, urdf=urdf, tip=args.tip,
+                    T_base_link0=T_base_link0, T_flange_tool=T_flange_tool, name=args.name, robot_name=robot_name,
+                    noise={"pixel_std": args.pixel_std, "joint_std": args.joint_std}, link=args.link,
+                    overwrite=args.overwrite, notes=notes, progress=(lambda n: bar.update(n - bar.n)) if bar else None)
         finally:
             if bar is not None:
                 bar.close()
@@ -185,6 +188,7 @@ def add_import_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--link", action="store_true", help="hard-link the images instead of copying them "
                                                       "(same file system; the dataset then shares those files)")
     g.add_argument("--overwrite", action="store_true", help="replace OUT if it is a dataset folder")
+    add_max_frames_flag(r)
     add_output_flags(r)
     r.set_defaults(func=cmd_import)
     return r
