@@ -57,6 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from cameras.transforms import check_rigid, exp_so3
+from pipeline.io.dataset import DatasetError
 from pipeline.robot.kinematics import SerialRobot, _frozen_array
 
 __all__ = [
@@ -240,8 +241,6 @@ class URDFRobot(SerialRobot):
             field (``robot.urdf``, ``robot.tip`` or ``frames[i].joints``) and
             what is wrong; also when the robot has no ``urdf``.
         """
-        from pipeline.io.dataset import DatasetError
-
         spec = ds.robot
         if spec.urdf is None:
             raise DatasetError("dataset.json", "the robot has no URDF file", field="robot.urdf")
