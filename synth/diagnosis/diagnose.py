@@ -41,7 +41,8 @@ PRACTICAL_MAGNITUDE = 0.5
 MIN_SCORE = 10.0
 #: Least held-out shrink of the gap for the verdict.
 MIN_SHRINK = 0.3
-#: A pair enters the verdict when its score beats the best single's by this much.
+#: A pair enters the verdict when its score beats both its singles' by this much (and it explains the gap:
+#: its held-out gap within the stage's significance threshold).
 PAIR_GAIN = 10.0
 #: Pairs are formed from this many best single candidates.
 PAIR_TOP = 4
@@ -200,6 +201,7 @@ def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None,
     W, folds = whitening(obs, rig), fold_of_points(obs.points)
     nominal = predict_blobs(rig, obs.joints)
     stage = _primary_stage(gaps)
+    by_stage = {g.stage: g for g in gaps}
     singles = []
     for cls in geometric_candidates(rig):
         singles.append(_report(obs, fit_candidate(obs, rig, [cls], W, folds), stage, nominal))
@@ -207,16 +209,21 @@ def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None,
     singles.sort(key=lambda c: -c.fit.score)
     verdict = [singles[0]] if singles and singles[0].credible else []
     candidates = list(singles)
-    if verdict and _still_significant(obs, rig, verdict[0].fit.effects, gaps, rng):
-        best = verdict[0]
-        for other in [c for c in singles[1:PAIR_TOP + 1] if c.fit.score > 0]:
-            classes = [type(best.fit.effects[0]), type(other.fit.effects[0])]
-            pair = _report(obs, fit_candidate(obs, rig, classes, W, folds), stage, nominal)
-            tick(pair.fit.name)
-            candidates.append(pair)
-            if pair.fit.score > best.fit.score + PAIR_GAIN and pair.practical and pair.shrink >= MIN_SHRINK:
-                if len(verdict) == 1 or pair.fit.score > verdict[0].fit.score:
-                    verdict = [pair]
+    if not verdict or _still_significant(obs, rig, verdict[0].fit.effects, gaps, rng):
+        # one effect is not enough (none is credible, or the best leaves a significant gap): try pairs
+        top = [c for c in singles[:PAIR_TOP] if c.fit.score > 0]
+        best_score = verdict[0].fit.score if verdict else -np.inf
+        for i, a in enumerate(top):
+            for b in top[i + 1:]:
+                classes = [type(a.fit.effects[0]), type(b.fit.effects[0])]
+                pair = _report(obs, fit_candidate(obs, rig, classes, W, folds), stage, nominal)
+                tick(pair.fit.name)
+                candidates.append(pair)
+                # a pair (the flexible option) must explain the gap: its held-out gap within the noise
+                explains = pair.gap_after <= by_stage[stage].threshold
+                if pair.credible and explains and pair.fit.score > max(a.fit.score, b.fit.score) + PAIR_GAIN \
+                        and pair.fit.score > best_score:
+                    verdict, best_score = [pair], pair.fit.score
         candidates.sort(key=lambda c: -c.fit.score)
     after, unexplained, transform = _after(obs, rig, run, gaps, verdict, rng)
     return Diagnosis(gaps, first, candidates, verdict, after, unexplained, transform, run, notes, obs, rig)

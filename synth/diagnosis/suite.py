@@ -48,6 +48,11 @@ NONES = 5
 OOV_DRAWS = 2
 #: The "done when" figures of issue 13.
 TARGETS = {"top1_single": 0.90, "empty_none": 0.90, "median_shrink": 0.70, "top2_pairs": 0.70, "oov_unexplained": 1.0}
+#: Sizes of the out-of-vocabulary effects in the suite, ``|value|`` ranges (random sign): large enough to
+#: leave a gap the stages see (an effect too small to see tests nothing), from a strongly decentred lens and a
+#: visibly skewed sensor.
+OOV_SIZES = {"decentred_lens": {"p1": (5e-3, 1e-2), "p2": (5e-3, 1e-2)}, "sensor_skew": {"angle": (0.0070, 0.0175)}}
+
 #: The camera of the suite's rig: 600 mm above the base plane, looking down (depths 400-540 mm).
 SUITE_T_BASE_CAMERA = make_T(np.diag([1.0, -1.0, -1.0]), [270.0, 0.0, 600.0])
 
@@ -80,6 +85,11 @@ def typical(cls) -> Effect:
     return cls(**{p.name: 0.5 * sum(p.realistic) for p in cls.params})
 
 
+def _draw_oov(name: str, rng: np.random.Generator) -> Effect:
+    sizes = OOV_SIZES[name]
+    return OUT_OF_VOCABULARY[name](**{k: float(rng.uniform(*v) * rng.choice([-1.0, 1.0])) for k, v in sizes.items()})
+
+
 @dataclass(frozen=True)
 class SuiteCase:
     """One dataset of the suite."""
@@ -101,7 +111,8 @@ def suite_cases(seed: int = 0, reduced: bool = False) -> list[SuiteCase]:
         out.append(SuiteCase("pair-camera_tilt+target_radius_error", "pair",
                              (typical(VOCABULARY["camera_tilt"]), typical(VOCABULARY["target_radius_error"])), 2000))
         out.append(SuiteCase("none-0", "none", (), 3000))
-        out.append(SuiteCase("oov-sensor_skew", "oov", (typical(OUT_OF_VOCABULARY["sensor_skew"]),), 4000))
+        skew = OUT_OF_VOCABULARY["sensor_skew"](angle=float(np.mean(OOV_SIZES["sensor_skew"]["angle"])))
+        out.append(SuiteCase("oov-sensor_skew", "oov", (skew,), 4000))
         return out
     for name in vocab:
         for k in range(DRAWS):
@@ -114,7 +125,7 @@ def suite_cases(seed: int = 0, reduced: bool = False) -> list[SuiteCase]:
         out.append(SuiteCase(f"none-{k}", "none", (), int(rng.integers(1 << 30))))
     for name in sorted(OUT_OF_VOCABULARY):
         for k in range(OOV_DRAWS):
-            out.append(SuiteCase(f"oov-{name}-{k}", "oov", (OUT_OF_VOCABULARY[name].draw(rng),), int(rng.integers(1 << 30))))
+            out.append(SuiteCase(f"oov-{name}-{k}", "oov", (_draw_oov(name, rng),), int(rng.integers(1 << 30))))
     return out
 
 
