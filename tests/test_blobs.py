@@ -28,7 +28,6 @@ from pipeline.vision.blobs import (
     BlobRejected,
     detect_blobs,
     extract_blob,
-    extract_blobs,
     measure_blob,
     to_grey,
 )
@@ -579,18 +578,6 @@ def test_blob_rejected_is_a_value_error():
 
 
 # ---------------------------------------------------------------- batch, speed
-
-
-def test_extract_blobs_mixed_inputs(rng, tmp_path):
-    shape = (96, 128)
-    good = scene(render_ellipse(shape, 60.2, 40.7, 10.0), background(shape, "flat", rng), rng, noise=1.0)
-    path = tmp_path / "frame.png"
-    rgb = np.dstack([good, good, good])
-    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    out = extract_blobs([good, np.zeros(shape, np.uint8), path])
-    assert isinstance(out[0], Blob) and isinstance(out[2], Blob)
-    assert isinstance(out[1], BlobRejected) and out[1].reason == "empty_image"
-    assert np.allclose(out[0].centroid_uv, out[2].centroid_uv, atol=1e-6)
 
 
 # ---------------------------------------------------------------- polarity, many targets, flat limb

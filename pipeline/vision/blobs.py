@@ -196,9 +196,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -214,7 +212,6 @@ __all__ = [
     "Detection",
     "detect_blobs",
     "extract_blob",
-    "extract_blobs",
     "measure_blob",
     "to_grey",
 ]
@@ -1698,58 +1695,3 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
             blob,
         )
     return blob
-
-
-def _read_image(path: str | os.PathLike) -> np.ndarray:
-    img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise OSError(f"cannot read image {os.fspath(path)!r}")
-    if img.ndim == 3 and img.shape[2] == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    elif img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
-    return img
-
-
-def extract_blobs(
-    images: Iterable[np.ndarray | str | os.PathLike],
-    *,
-    expected_area: float | Sequence[float] | None = None,
-    min_area_px2: float = 20.0,
-    params: BlobParams = BlobParams(),
-) -> list[Blob | BlobRejected]:
-    """Run :func:`extract_blob` on many images, keeping rejections as values.
-
-    Parameters
-    ----------
-    images : iterable of ndarray or path
-        Arrays, or image files (read with OpenCV, unchanged depth, colour
-        turned to RGB order).
-    expected_area : float or sequence of float, optional
-        One value for all images or one an image.
-    min_area_px2 : float
-        As for :func:`extract_blob`.
-    params : BlobParams
-        As for :func:`extract_blob`.
-
-    Returns
-    -------
-    list of Blob or BlobRejected
-        One entry an image, in order.
-    """
-    images = list(images)
-    if expected_area is None or np.isscalar(expected_area):
-        exp = [expected_area] * len(images)
-    else:
-        exp = list(expected_area)
-        if len(exp) != len(images):
-            raise ValueError(f"{len(exp)} expected areas for {len(images)} images")
-    out: list[Blob | BlobRejected] = []
-    for img, ea in zip(images, exp):
-        if isinstance(img, (str, os.PathLike)):
-            img = _read_image(img)
-        try:
-            out.append(extract_blob(img, expected_area=ea, min_area_px2=min_area_px2, params=params))
-        except BlobRejected as exc:
-            out.append(exc)
-    return out
