@@ -20,7 +20,7 @@ import sys
 
 from synth.app.common import DEMO_DATASET, CLIError
 from synth.app.demo import add_demo_parser
-from synth.app.diagnose_cmd import add_diagnose_parser
+from synth.app.diagnose_cmd import add_diagnose_parser, add_suite_parser
 from synth.app.dotgrid_cmd import add_dotgrid_parser
 from synth.app.export_cmd import add_export_parser
 from synth.app.generate_cmd import add_generate_parser
@@ -34,7 +34,8 @@ __all__ = ["main", "build_parser", "DEMO_DATASET", "CLIError", "COMMANDS"]
 
 #: The sub-commands, in the order ``basecal --help`` lists them.
 COMMANDS = (add_generate_parser, add_run_parser, add_replan_parser, add_report_parser, add_demo_parser,
-            add_import_parser, add_validate_parser, add_export_parser, add_diagnose_parser, add_dotgrid_parser)
+            add_import_parser, add_validate_parser, add_export_parser, add_diagnose_parser, add_suite_parser,
+            add_dotgrid_parser)
 
 
 class _Parser(argparse.ArgumentParser):
