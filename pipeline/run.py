@@ -39,6 +39,7 @@ from pipeline.estimation.pairs import pair_points
 from pipeline.estimation.stages import Fusion, estimate_sensor, fuse_sensors
 from pipeline.io.dataset import Dataset, load_dataset
 from pipeline.io.result import estimate_json, fusion_json, result_to_json, sensor_json, write_result
+from pipeline.model import ModelCorrection, apply_model
 from pipeline.robot import robot_from_dataset
 from pipeline.robot.encoders import EncoderPoints, measure_encoder_points
 from pipeline.vision.points import DEPTH_MODELS, CameraModel, CameraPoints, measure_camera_points, calibrate_depth_scale
@@ -131,6 +132,7 @@ class RunResult:
     fusion: Fusion | None = None
     consistency: Consistency | None = None
     requested: tuple = SENSORS
+    model: ModelCorrection | None = None
     errors: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
     timing_s: dict = field(default_factory=dict)
@@ -261,6 +263,7 @@ def run_pipeline(
     depth: str = "silhouette",
     self_calibrate: bool = False,
     reference: bool = True,
+    model=None,
 ) -> RunResult:
     """Estimate ``T_planned_actual`` from a dataset folder.
 
@@ -280,6 +283,11 @@ def run_pipeline(
         leans on the encoders for its scale.
     reference : bool
         Also run the paper's Gauss-Newton on each sensor (``paper`` entries).
+    model : pipeline.model.ModelCorrection, or callable, optional
+        Corrected camera, target and robot parameters to estimate with
+        instead of the manifest's (:func:`pipeline.model.apply_model`), or a
+        function of the loaded ``Dataset`` that returns one (``basecal run
+        --model FILE``); recorded on the result.
 
     Returns
     -------
@@ -296,11 +304,16 @@ def run_pipeline(
     clock = _Clock()
     # images are checked frame by frame by the extraction: a bad one costs the camera its frame only
     ds = load_dataset(path, check_images=False, on_bad_frame="drop")
+    correction = model(ds) if callable(model) else model
+    try:
+        ds = apply_model(ds, correction)
+    except ValueError as exc:
+        raise RunError(f"--model: {exc}") from None
     noise = noise_from_dataset(ds)
     model = CameraModel.from_dataset(ds)
     run = RunResult(dataset=str(Path(path).resolve()), name=ds.name or Path(path).name, ds=ds, depth_model=depth,
                     noise=noise, area_law=_area_law_info(ds, model), warnings=list(ds.warnings),
-                    requested=tuple(sensors))
+                    requested=tuple(sensors), model=correction)
     want_camera = "camera" in sensors or "fused" in sensors
     want_encoders = "encoders" in sensors or "fused" in sensors or self_calibrate
     clock.lap("load")

@@ -8,7 +8,9 @@ from cameras.silhouette import area_law_constant, disc_ellipse, sphere_ellipse
 from cameras.transforms import apply_T, invert_T
 from pipeline.robot.kinematics import fk_points, zebra_zero_like
 from pipeline.robot.encoders import encoder_points
+from cameras.refraction import CameraPort, FlatPort, air_camera_from_paraxial, project_port
 from pipeline.vision.points import CameraModel, camera_points, default_area_std, self_calibrate_area_law
+from pipeline.vision.refractive import blob_through_port
 from pipeline import defaults
 
 #: The exact silhouette model recovers the sphere centre to this, mm.
@@ -22,12 +24,18 @@ DISTORTED_TOL_MM = 0.05
 
 K = defaults.DEFAULT_K
 R_SPHERE = 12.0
+#: Behind a port: the air camera whose in-water paraxial pinhole is the default camera.
+PORT = CameraPort(FlatPort(d=20.0, t=10.0))
+K_AIR = air_camera_from_paraxial(K, PORT.flat)[0]
+#: Through the port the exact model recovers the centre to this, mm (Newton's tolerance is 1e-8 mm).
+PORT_TOL_MM = 1e-8
 
 
-def _model(shape="sphere", dist=None, T=None):
+def _model(shape="sphere", dist=None, T=None, port=None):
     z0 = 750.0
-    return CameraModel(K=K, dist=dist, T_base_camera=defaults.DEFAULT_T_BASE_CAMERA if T is None else T, shape=shape,
-                       radius=R_SPHERE, A0=area_law_constant(K, shape, R_SPHERE, z0), z0=z0)
+    return CameraModel(K=K if port is None else K_AIR, dist=dist,
+                       T_base_camera=defaults.DEFAULT_T_BASE_CAMERA if T is None else T, shape=shape,
+                       radius=R_SPHERE, A0=area_law_constant(K, shape, R_SPHERE, z0), z0=z0, port=port)
 
 
 def _sphere_centres(angles_deg, z=750.0):
@@ -100,6 +108,41 @@ def test_undistortion_with_declared_distortion():
     m = _model(dist=dist)
     p, _ = camera_points(m, uv_d, A_d)
     assert np.all(np.linalg.norm(p - apply_T(m.T_base_camera, c_cam), axis=1) < DISTORTED_TOL_MM)
+
+
+@pytest.mark.parametrize("shape", ["sphere", "disc"])
+def test_port_points_are_exact_and_their_covariance_matches_monte_carlo(shape):
+    rng = np.random.default_rng(7)
+    m = _model(shape, port=PORT)
+    c_cam = _sphere_centres([0.0, 10.0, 22.0]) + [0.0, 80.0, -150.0]
+    uv, A = blob_through_port(K_AIR, PORT, shape, R_SPHERE, c_cam)
+    p, C = camera_points(m, uv, A, pixel_std=0.3, area_std_px2=4.0)
+    assert np.abs(p - apply_T(m.T_base_camera, c_cam)).max() < PORT_TOL_MM
+    n = 1000
+    k = 2  # the blob farthest off the axis
+    draws, _ = camera_points(m, uv[k] + rng.normal(0, 0.3, (n, 2)), A[k] + rng.normal(0, 4.0, n), pixel_std=0.3,
+                             area_std_px2=4.0)
+    assert np.allclose(np.sqrt(np.diag(np.cov(draws.T))), np.sqrt(np.diag(C[k])), rtol=MC_STD_RTOL)
+
+
+def test_port_with_declared_distortion_and_area_law():
+    dist = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
+    m = _model(dist=dist, port=PORT)
+    c_cam = _sphere_centres([0.0, 8.0, 14.0]) + [0.0, -50.0, 0.0]
+    uv, A = blob_through_port(K_AIR, PORT, "sphere", R_SPHERE, c_cam)
+    h = 0.5
+    du = distort_pixels(K_AIR, dist, uv + [h, 0]) - distort_pixels(K_AIR, dist, uv - [h, 0])
+    dv = distort_pixels(K_AIR, dist, uv + [0, h]) - distort_pixels(K_AIR, dist, uv - [0, h])
+    A_d = A * np.abs(du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0]) / (2 * h) ** 2
+    p, C = camera_points(m, distort_pixels(K_AIR, dist, uv), A_d)
+    assert np.all(np.linalg.norm(p - apply_T(m.T_base_camera, c_cam), axis=1) < DISTORTED_TOL_MM)
+    assert np.all(np.linalg.eigvalsh(C) > 0)
+    # the area law behind a port: the centre lies on the centroid's refracted ray at the law's depth
+    p_law, _ = camera_points(_model(port=PORT), project_port(K_AIR, PORT, c_cam), A, depth="area-law")
+    z = apply_T(invert_T(m.T_base_camera), p_law)[:, 2]
+    np.testing.assert_allclose(z, 750.0 * np.sqrt(m.A0 / A))
+    np.testing.assert_allclose(project_port(K_AIR, PORT, apply_T(invert_T(m.T_base_camera), p_law)),
+                               project_port(K_AIR, PORT, c_cam), atol=1e-9)
 
 
 def test_encoder_points_covariance():

@@ -17,6 +17,7 @@ import numpy as np
 
 from cameras.transforms import R_to_quat, skew, vec6_from_T
 from pipeline.estimation.consistency import CONSISTENCY_LEVEL, PARAMETERS
+from pipeline.model import model_json
 
 __all__ = ["RESULT_FORMAT", "RESULT_VERSION", "COVARIANCE_DOC", "pose_json", "estimate_json", "sensor_json",
            "fusion_json", "consistency_json", "result_to_json", "write_result"]
@@ -156,6 +157,7 @@ def result_to_json(run) -> dict:
         "consistency": consistency_json(run.consistency),
         "frames": {"used": run.frames_used, "rejected": run.frames_rejected},
         "depth_model": run.depth_model,
+        "model": model_json(getattr(run, "model", None)),
         "area_law": run.area_law,
         "noise": run.noise.to_json(),
         "online": run.online,

@@ -10,6 +10,8 @@ import numpy as np
 
 from pipeline.io.dataset import DatasetError, DatasetWarning
 from pipeline.run import RunError, run_pipeline, write_result
+from synth.effects import EffectError
+from synth.model_from_effects import load_model
 from synth.app.common import (CLIError, add_max_frames_flag, add_output_flags, dataset_root, emit_json, frame_cap_of,
                               input_path, output_path, refuse_inside)
 
@@ -41,11 +43,22 @@ def format_summary(result) -> str:
         it = e.get("iterations", e.get("n_updates", ""))
         lines.append(f"{key:<10} {t[0]:9.3f} {t[1]:9.3f} {t[2]:9.3f} {a[0]:9.4f} {a[1]:9.4f} {a[2]:9.4f}  "
                      f"{s[0]:6.3f} {s[1]:6.3f} {s[2]:6.3f}  {it}")
+    lines += model_lines(result.model)
     if result.consistency is not None:
         lines.append(("" if result.trusted else "WARNING: ") + result.consistency.summary())
     for w in result.warnings:
         lines.append(f"warning: {w}")
     return "\n".join(lines)
+
+
+def model_lines(model) -> list[str]:
+    """What ``--model`` applied and what it left out, for the summary."""
+    if model is None:
+        return []
+    applied = ", ".join(e["effect"] for e in model.effects) or "nothing"
+    lines = [f"model {model.source}: {applied} applied ({', '.join(model.changes) or 'no parameter changed'})"]
+    lines += [f"model: {name} not applicable to estimation: {why}" for name, why in model.not_applicable]
+    return lines
 
 
 def cmd_run(args) -> int:
@@ -55,11 +68,16 @@ def cmd_run(args) -> int:
     root = dataset_root(dataset)
     out = output_path(args.out, "--out", Path("out") / (root.name or "run"))
     refuse_inside(out, root)
+    model = None
+    if args.model is not None:
+        model_file = input_path(args.model, "--model")
+        model = lambda ds: load_model(model_file, ds)  # noqa: E731 - built from the loaded dataset
     try:
         with warnings.catch_warnings(), frame_cap_of(args):  # dropped frames: in the summary, not as warnings
             warnings.simplefilter("ignore", DatasetWarning)
-            result = run_pipeline(root, sensors=sensors, depth=args.depth, self_calibrate=args.self_calibrate)
-    except (DatasetError, RunError) as exc:
+            result = run_pipeline(root, sensors=sensors, depth=args.depth, self_calibrate=args.self_calibrate,
+                                  model=model)
+    except (DatasetError, RunError, EffectError) as exc:
         raise CLIError(str(exc)) from None
     except np.linalg.LinAlgError as exc:  # numerically unusable input that the plausibility bounds let through
         raise CLIError(f"{root / 'dataset.json'}: the estimation did not converge (numpy: {exc}); check "
@@ -92,6 +110,9 @@ def run_json(result, path) -> dict:
         "sensors": {k: {"T_planned_actual": v["T_planned_actual"], "std": v["std"]} for k, v in result.sensors.items()},
         "frames_used": len(result.frames_used),
         "frames_rejected": [{k: r.get(k) for k in ("frame", "sensor", "reason")} for r in result.frames_rejected],
+        "model": None if result.model is None else {"source": result.model.source,
+                                                     "applied": [e["effect"] for e in result.model.effects],
+                                                     "not_applicable": [e for e, _ in result.model.not_applicable]},
         "warnings": list(result.warnings),
     }
 
@@ -111,6 +132,10 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:
                    help="camera depth model: the exact sphere/disc silhouette (default) or the paper's area law (eq 17)")
     r.add_argument("--self-calibrate", action="store_true",
                    help="fit the area-law constant from the planned frames' encoder points")
+    r.add_argument("--model", metavar="FILE",
+                   help="estimate with a corrected rig model: an effects file ({\"effects\": [{\"effect\": NAME, "
+                        "\"params\": {...}}]}, as basecal diagnose writes and generate --effects reads) applied to "
+                        "the manifest's camera, target and robot; recorded in result.json")
     r.add_argument("--no-timing", action="store_true",
                    help="leave timings out of result.json (timing_s empty), so that two runs compare byte for byte")
     add_max_frames_flag(r)
