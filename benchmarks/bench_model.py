@@ -15,7 +15,11 @@ for camera and target effects, encoder-only for robot effects) is compared
 with the no-effect folder's: ``ratio = max(mm ratio, deg ratio)``; the targets
 are 1.5 (true parameters) and 2 (fitted).
 
-Usage: .venv/bin/python benchmarks/bench_model.py [--points 32] [--seed 5] [--keep DIR] [--no-diagnose]
+It also times the pipeline's stages on a 2 x 50-frame folder of the default
+rig rendered through a flat port, with the port modelled (the refractive
+back-projection) and without (the pinhole), in-process (``timing_s``).
+
+Usage: .venv/bin/python benchmarks/bench_model.py [--points 32] [--seed 5] [--keep DIR] [--no-diagnose] [--no-timing]
 """
 
 from __future__ import annotations
@@ -63,6 +67,22 @@ def run_with(path: Path, effects_file: Path | None):
         return run_pipeline(path, model=model, reference=False)
 
 
+def port_timing(root: Path, repeat: int = 3) -> dict:
+    """Median stage times (s) of run_pipeline on a 2 x 50-frame port folder, the port modelled or not."""
+    from synth.effects import FlatPortRefraction, effects_to_json
+    from synth.generate import GeneratorConfig, generate_to_folder
+
+    path = root / "timing-port-50"
+    generate_to_folder(path, GeneratorConfig(n_points=50, seed=11, effects=(FlatPortRefraction(),)), overwrite=True)
+    port_file = root / "timing-port.json"
+    port_file.write_text(json.dumps(effects_to_json([FlatPortRefraction()])))
+    out = {}
+    for key, model in (("pinhole (nominal)", None), ("port modelled", port_file)):
+        runs = [run_with(path, model).timing_s for _ in range(repeat)]
+        out[key] = {s: float(np.median([r[s] for r in runs])) for s in runs[0]}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--points", type=int, default=32)
@@ -70,6 +90,7 @@ def main() -> None:
     ap.add_argument("--keep", help="write the folders here (default: a temporary folder)")
     ap.add_argument("--no-diagnose", action="store_true", help="leave out the fitted-parameters column")
     ap.add_argument("--effects", help="comma-separated subset of the effects")
+    ap.add_argument("--no-timing", action="store_true", help="leave out the 2 x 50-frame timing")
     args = ap.parse_args()
     from synth.diagnosis.suite import suite_config, typical
     from synth.effects import VOCABULARY, effects_to_json
@@ -120,12 +141,16 @@ def main() -> None:
                     row["ok_fitted"] = False
             rows.append(row)
             print(f"{name}: done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+        timing = None if args.no_timing else port_timing(root)
     cols = ["effect", "sensor", "none_mm", "none_deg", "nominal_mm", "nominal_deg", "true_mm", "true_deg",
             "ratio_true", "ok_true"]
     if not args.no_diagnose:
         cols += ["verdict", "fitted_mm", "fitted_deg", "ratio_fitted", "ok_fitted", "diagnose_s"]
-    report("model", rows, cols, {"points": args.points, "seed": args.seed, "targets": {"true": TARGET_TRUE,
-                                                                                        "fitted": TARGET_FITTED}})
+    report("model", rows, cols, {"points": args.points, "seed": args.seed, "timing": timing,
+                                 "targets": {"true": TARGET_TRUE, "fitted": TARGET_FITTED}})
+    if timing is not None:
+        for key, t in timing.items():
+            print(f"2 x 50 frames through a port, {key}: " + ", ".join(f"{s} {v:.3f} s" for s, v in t.items()))
     print(f"true parameters within {TARGET_TRUE}x: {sum(r['ok_true'] for r in rows)}/{len(rows)}")
     if not args.no_diagnose:
         print(f"fitted parameters within {TARGET_FITTED}x: {sum(r['ok_fitted'] for r in rows)}/{len(rows)}")
