@@ -15,6 +15,22 @@ DEMO = REPO / "datasets" / "demo"
 EXIT_REFUSED = 2
 
 
+#: Files larger than this are fingerprinted by size, modification time and their first and last MiB.
+LARGE_FILE_BYTES = 64 * 2**20
+
+
+def _fingerprint(q: Path) -> str:
+    st = q.stat()
+    if st.st_size <= LARGE_FILE_BYTES:
+        return hashlib.sha256(q.read_bytes()).hexdigest()
+    h = hashlib.sha256(f"{st.st_size}:{st.st_mtime_ns}".encode())
+    with open(q, "rb") as fh:
+        h.update(fh.read(2**20))
+        fh.seek(-(2**20), os.SEEK_END)
+        h.update(fh.read(2**20))
+    return h.hexdigest()
+
+
 def tree_hash(root: Path) -> dict[str, str]:
     """sha256 of every file under ``root`` (and of every symlink's target path), by relative path."""
     root = Path(root)
@@ -23,7 +39,7 @@ def tree_hash(root: Path) -> dict[str, str]:
         if q.is_symlink():
             out[q.relative_to(root).as_posix()] = "link:" + os.readlink(q)
         elif q.is_file():
-            out[q.relative_to(root).as_posix()] = hashlib.sha256(q.read_bytes()).hexdigest()
+            out[q.relative_to(root).as_posix()] = _fingerprint(q)
     return out
 
 

@@ -606,7 +606,7 @@ class _Checker:
         for k in obj:
             if k in allowed or k.startswith(EXTENSION_PREFIX):
                 continue
-            near = difflib.get_close_matches(k, allowed, n=1, cutoff=0.6)
+            near = [a for a in allowed if a.lower() == k.lower()] or difflib.get_close_matches(k, allowed, n=1, cutoff=0.6)
             hint = f"; did you mean {near[0]!r}?" if near else ""
             raise self.error(f"{path}.{k}" if path else k,
                              f"unknown key {k!r}{hint} (accepted here: {', '.join(allowed)}; "

@@ -38,7 +38,7 @@ def parse_vec(text: str, n: int, what: str) -> np.ndarray:
 def dataset_root(path: Path) -> Path:
     """The dataset folder, whether given as the folder or as its dataset.json."""
     p = Path(path).resolve()
-    return p.parent if p.is_file() or p.name == "dataset.json" else p
+    return p.parent if p.name == "dataset.json" else p
 
 
 def _inside(a: Path, b: Path) -> bool:

@@ -208,29 +208,31 @@ def _scheduler(spec: str, timeout_s: float):
         return
     from synth.accuracy import montecarlo as mc
 
-    if spec == "local":
-        import warnings
-
-        with _sigint_held(), warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "Port 8787 is already in use": not the user's concern
-            client, close = mc._client_for("local")
-    elif spec.startswith(("tcp://", "tls://", "ws://", "wss://")):
-        from distributed import Client
-
-        try:
-            client = Client(spec, timeout=f"{timeout_s}s")
-        except (OSError, TimeoutError) as exc:
-            raise CLIError(f"--scheduler {spec}: no dask scheduler answered within {timeout_s:g} s "
-                           f"({type(exc).__name__}); start one (`dask scheduler`), raise --scheduler-timeout, or use "
-                           "--scheduler local") from None
-        except Exception as exc:  # something answered, but not a dask scheduler (garbage sizes, bad handshake)
-            raise CLIError(f"--scheduler {spec}: what answered there is not a dask scheduler "
-                           f"({type(exc).__name__}); check the address, or use --scheduler local") from None
-        close = client.close
-    else:
-        raise CLIError(f"--scheduler {spec!r}: expected local, inprocess or tcp://HOST:PORT")
+    close = None
     try:
+        if spec == "local":
+            import warnings
+
+            with _sigint_held(), warnings.catch_warnings():  # a Ctrl-C meanwhile arrives as the block ends
+                warnings.simplefilter("ignore", UserWarning)  # "Port 8787 is already in use": not the user's concern
+                client, close = mc._client_for("local")
+        elif spec.startswith(("tcp://", "tls://", "ws://", "wss://")):
+            from distributed import Client
+
+            try:
+                client = Client(spec, timeout=f"{timeout_s}s")
+            except (OSError, TimeoutError) as exc:
+                raise CLIError(f"--scheduler {spec}: no dask scheduler answered within {timeout_s:g} s "
+                               f"({type(exc).__name__}); start one (`dask scheduler`), raise --scheduler-timeout, "
+                               "or use --scheduler local") from None
+            except Exception as exc:  # something answered, but not a dask scheduler (garbage sizes, bad handshake)
+                raise CLIError(f"--scheduler {spec}: what answered there is not a dask scheduler "
+                               f"({type(exc).__name__}); check the address, or use --scheduler local") from None
+            close = client.close
+        else:
+            raise CLIError(f"--scheduler {spec!r}: expected local, inprocess or tcp://HOST:PORT")
         yield client
     finally:
-        with contextlib.suppress(Exception):
-            close()
+        if close is not None:
+            with contextlib.suppress(Exception):
+                close()
