@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 
 from synth.app.common import DEMO_DATASET, CLIError
@@ -55,6 +56,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: Exceptions whose message is written for the user (the rest are internal and say so).
+_USER_ERRORS = (ValueError, OSError, RuntimeError, LookupError)
+
+
+def user_message(exc: BaseException) -> str:
+    """One line for the user: the exception's first line, object reprs (``<... at 0x...>``) removed;
+    an exception of an unexpected type is named as an internal error to report."""
+    text = re.sub(r"<[^<>]* at 0x[0-9a-fA-F]+>", "<object>", str(exc)).strip()
+    line = text.splitlines()[0] if text else type(exc).__name__
+    if not isinstance(exc, _USER_ERRORS):
+        line = (f"internal error ({type(exc).__name__}: {line}); please report it with the command line "
+                "(BASECAL_DEBUG=1 shows the traceback)")
+    return line
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``basecal`` console script."""
     parser = build_parser()
@@ -67,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # one line for the user; BASECAL_DEBUG=1 shows the traceback
         if os.environ.get("BASECAL_DEBUG"):
             raise
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        msg = user_message(exc)
         print(f"basecal: error: {msg}", file=sys.stderr)
         if getattr(args, "json", False):  # scripts get an object on stdout too
             print(json.dumps({"ok": False, "error": msg}))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -14,8 +15,31 @@ from synth.app.common import CLIError, output_path, parse_vec
 __all__ = ["add_generate_parser", "cmd_generate"]
 
 
-def cmd_generate(args) -> int:
+#: Largest image side the headless renderer is asked for, px.
+MAX_RENDER_SIDE_PX = 8192
+
+
+def _check_flags(args) -> None:
+    """Numbers on the command line refused, naming the flag, before anything is rendered."""
+    from pipeline.io import limits
+
     output_path(args.out, "OUT")  # an empty path is refused, never a default
+    for flag, v in (("--pixel-std", args.pixel_std), ("--joint-std", args.joint_std),
+                    ("--image-noise-std", args.image_noise_std), ("--radius", args.radius)):
+        if not math.isfinite(v):
+            raise CLIError(f"{flag} must be a finite number, got {v}")
+    if args.seed < 0:
+        raise CLIError(f"--seed must be a whole number >= 0, got {args.seed}")
+    if 2 * args.points > limits.MAX_FRAMES:
+        raise CLIError(f"--points {args.points}: {2 * args.points} frames exceed the dataset cap of "
+                       f"{limits.MAX_FRAMES} (basecal run refuses more)")
+    if args.image_size is not None and max(args.image_size) > MAX_RENDER_SIDE_PX:
+        raise CLIError(f"--image-size {args.image_size[0]} {args.image_size[1]}: beyond the renderer's largest "
+                       f"image side of {MAX_RENDER_SIDE_PX} px")
+
+
+def cmd_generate(args) -> int:
+    _check_flags(args)
     from cameras.transforms import T_from_vec6
     from synth.effects import EffectError, load_effects_file, parse_effect
     from synth.generate import GeneratorConfig, generate_to_folder

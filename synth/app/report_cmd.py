@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import signal
 import sys
 import time
@@ -40,6 +41,10 @@ MAX_SWEEP_LEVELS = 1000
 #: Largest number of trials of a whole report (levels x trials), by level, unless --max-trials raises it
 #: (about 10 minutes on one core either way: ~0.1 ms a measurement-level trial, ~1.5 s an image-level one).
 MAX_TOTAL_TRIALS = {"measurement": 5_000_000, "image": 400}
+#: The range of each sweep figure's levels (unit as in ``--sweep``'s help): wide, but bounded, so
+#: that a typing mistake (1e9 grid points, 1e308 for a displacement) is refused rather than run.
+SWEEP_BOUNDS = {"pixel_std": (0.0, 50.0), "joint_std": (0.0, 0.5), "area_std_rel": (0.0, 1.0),
+                "n_points": (3, 10_000), "displacement": (0.0, 100.0), "image_noise_std": (0.0, 1.0)}
 #: Seconds to wait for a dask scheduler (--scheduler tcp://...) before giving up.
 SCHEDULER_TIMEOUT_S = 5.0
 
@@ -114,7 +119,7 @@ def cmd_report(args) -> int:
     _check_numbers(args)
     specs = [*args.sweep] + ([f"n_points={args.points}"] if args.points else [])
     for spec in specs:
-        _check_sweep_size(spec, args.max_levels)
+        _check_sweep_spec(spec, args.max_levels)
     if args.dataset is not None:
         refuse_inside(out, Path(args.dataset))
         rig = mc.rig_from_dataset(args.dataset)
@@ -123,6 +128,11 @@ def cmd_report(args) -> int:
     sweeps = [mc.parse_sweep(s) for s in args.sweep]
     if args.points:
         sweeps.append(mc.parse_points(args.points))
+    for spec, sw in zip(specs, sweeps):
+        lo, hi = SWEEP_BOUNDS.get(sw.param, (-float("inf"), float("inf")))
+        bad = [v for v in sw.values if not lo <= v <= hi]
+        if bad:
+            raise CLIError(f"--sweep {spec}: {sw.param} level {bad[0]:g} is outside the accepted {lo:g} to {hi:g}")
     if not sweeps:
         sweeps = [mc.parse_sweep(DEFAULT_SWEEP), mc.parse_points(DEFAULT_POINTS)]
     trials = args.trials if args.trials is not None else DEFAULT_TRIALS[args.level]
@@ -163,22 +173,32 @@ def _check_numbers(args) -> None:
                         ("--max-trials", args.max_trials, 1)):
         if v is not None and v < lo:
             raise CLIError(f"{flag} must be at least {lo}, got {v}")
+    if args.seed < 0:
+        raise CLIError(f"--seed must be a whole number >= 0, got {args.seed}")
     t = args.scheduler_timeout
     if not (t > 0 and t < float("inf")):
         raise CLIError(f"--scheduler-timeout must be a positive number of seconds, got {t}")
 
 
-def _check_sweep_size(spec: str, max_levels: int) -> None:
-    """Refuse a sweep of more than ``max_levels`` levels before any array is made."""
+def _check_sweep_spec(spec: str, max_levels: int) -> None:
+    """Refuse a sweep of non-finite numbers, or of more than ``max_levels`` levels, before any array is made."""
     rhs = spec.partition("=")[2].strip()
+    parts = rhs.split(":") if ":" in rhs else [v for v in rhs.split(",") if v.strip()]
+    numbers = parts[:2] if ":" in rhs else parts
+    for v in numbers:
+        try:
+            x = float(v)
+        except ValueError:
+            continue  # parse_sweep names the malformed spec
+        if not math.isfinite(x):
+            raise CLIError(f"--sweep {spec}: {v.strip()!r} is not a finite number")
     if ":" in rhs:
-        parts = rhs.split(":")
         try:
             n = int(parts[2]) if len(parts) in (3, 4) else None
         except ValueError:
-            return  # parse_sweep names the malformed spec
+            return
     else:
-        n = len([v for v in rhs.split(",") if v.strip()])
+        n = len(parts)
     if n is not None and n > max_levels:
         raise CLIError(f"--sweep {spec}: {n:,} levels exceed the cap of {max_levels:,} (raise it with --max-levels N)")
 
