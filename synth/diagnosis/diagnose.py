@@ -31,6 +31,7 @@ from pipeline.run import run_pipeline
 from synth.diagnosis.candidates import CandidateFit, fit_candidate, fold_of_points, geometric_candidates, whitening
 from synth.diagnosis.forward import RigModel, predict_blobs
 from synth.diagnosis.stages import StageGap, observe, stage_gaps
+from synth.model_from_effects import model_from_effects
 
 __all__ = ["Diagnosis", "CandidateReport", "diagnose", "PRACTICAL_MAGNITUDE", "MIN_SCORE", "MIN_SHRINK",
            "PAIR_GAIN", "PAIR_TOP"]
@@ -225,7 +226,7 @@ def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None,
                         and pair.fit.score > best_score:
                     verdict, best_score = [pair], pair.fit.score
         candidates.sort(key=lambda c: -c.fit.score)
-    after, unexplained, transform = _after(obs, rig, run, gaps, verdict, rng)
+    after, unexplained, transform = _after(obs, rig, run, gaps, verdict, rng, path)
     return Diagnosis(gaps, first, candidates, verdict, after, unexplained, transform, run, notes, obs, rig)
 
 
@@ -236,17 +237,37 @@ def _still_significant(obs, rig, effects, gaps, rng) -> bool:
     return any(by[s].significant for s in HELDOUT_STAGES)
 
 
-def _after(obs, rig, run, gaps, verdict, rng):
+def _after(obs, rig, run, gaps, verdict, rng, path):
+    """Every stage with the verdict's effects in the model, the unexplained share, the transform before/after.
+
+    The stages after are those of ``basecal run --model`` with the verdict's
+    effects (fitted on all frames): the camera points, the encoder points and
+    both single-sensor estimates made with the corrected model, compared with
+    the corrected simulator. The unexplained share is held out (the
+    candidates' cross-validated predictions).
+    """
     by = {g.stage: g for g in gaps}
     first = next(g for g in gaps if g.significant)
     if not verdict:
         return [], 1.0, _transform(run)
     effects = [e for c in verdict for e in c.fit.effects]
-    after = stage_gaps(obs, rig.with_effects(effects), rng, camera_chain=False)
+    transform = _transform(run)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DatasetWarning)
+            fixed = run_pipeline(path, reference=False, model=lambda ds: model_from_effects(ds, effects))
+        obs2 = observe(fixed)
+        after = stage_gaps(obs2, RigModel.nominal(fixed.ds), rng)
+        c = fixed.consistency
+        transform.update({"camera_after_sigma": None if c is None else c.sigma,
+                          "camera_after": None if "camera" not in fixed.estimates
+                          else fixed.estimates["camera"].result.T_planned_actual.tolist()})
+    except (ValueError, RuntimeError):  # the corrected model cannot run (e.g. an image effect only): predictions only
+        after = stage_gaps(obs, rig.with_effects(effects), rng, camera_chain=False)
     stage = first.stage if first.stage in HELDOUT_STAGES else verdict[0].stage
     g0 = by[stage]
     best = verdict[0]
     excess_before = max(best.gap_before - g0.noise_floor, 1e-300)
     excess_after = max(best.gap_after - g0.noise_floor, 0.0)
     unexplained = float(min(1.0, excess_after / excess_before))
-    return after, unexplained, _transform(run)
+    return after, unexplained, transform

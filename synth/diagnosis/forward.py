@@ -23,7 +23,7 @@ import numpy as np
 
 from cameras.distortion import distort_pixels, is_ideal
 from cameras.pinhole import unproject
-from cameras.refraction import project_flat_port
+from cameras.refraction import project_port
 from cameras.silhouette import disc_ellipse, sphere_ellipse
 from cameras.transforms import apply_T, invert_T
 from pipeline.robot import robot_from_dataset
@@ -43,7 +43,8 @@ class RigModel:
     Attributes
     ----------
     camera : TrueCamera
-        ``K`` (px), ``dist`` (OpenCV), ``T_base_camera`` (mm), ``port`` (or None).
+        ``K`` (px), ``dist`` (OpenCV), ``T_base_camera`` (mm), ``port`` (a
+        ``FlatPort`` or ``CameraPort``, or None).
     robot : DHRobot or URDFRobot
     encoder_bias : (n,) float, rad
         Reading minus true joint angle.
@@ -66,8 +67,9 @@ class RigModel:
         cam = ds.camera
         dist = np.zeros(5) if is_ideal(cam.dist) else np.asarray(cam.dist, float)
         robot = robot_from_dataset(ds)
-        return cls(TrueCamera(K=np.asarray(cam.K, float), dist=dist, T_base_camera=np.asarray(cam.T_base_camera, float)),
-                   robot, np.zeros(robot.n_joints), ds.target.shape, float(ds.target.radius))
+        true = TrueCamera(K=np.asarray(cam.K, float), dist=dist, T_base_camera=np.asarray(cam.T_base_camera, float),
+                          port=cam.port)
+        return cls(true, robot, np.zeros(robot.n_joints), ds.target.shape, float(ds.target.radius))
 
     def with_effects(self, effects) -> "RigModel":
         """This model with effects applied in order (each through its stage hooks)."""
@@ -172,7 +174,7 @@ def project_targets(rig: RigModel, p_base: np.ndarray) -> Prediction:
     flat = b.reshape(-1, 2)
     if cam.port is not None:
         z = np.repeat(p_camera[:, 2], M)
-        flat = project_flat_port(cam.K, cam.port, unproject(cam.K, flat, z))
+        flat = project_port(cam.K, cam.port, unproject(cam.K, flat, z))
     if not is_ideal(cam.dist):
         flat = distort_pixels(cam.K, cam.dist, flat)
     uv, area = _polygon(flat.reshape(n, M, 2))
