@@ -345,7 +345,28 @@ CLI = [
     ("report --out empty", None, ["report", "--out", ""], "refused", ["--out is empty"]),
     ("report --out inside its dataset", None, ["report", "--dataset", "{ds}", "--trials", "5", "--out", "{ds}/r"],
      "refused", ["inside the input dataset"]),
+    ("report --points nan", None, ["report", "--points", "nan", "--out", "{out}"], "refused", ["'nan' is not a finite"]),
+    ("report a billion grid points", None, ["report", "--points", "1e9", "--out", "{out}"], "refused",
+     ["n_points level 1e+09 is outside"]),
+    ("report an infinite sweep bound", None, ["report", "--sweep", "pixel_std=1:inf:3", "--out", "{out}"], "refused",
+     ["'inf' is not a finite number"]),
+    ("report displacement 1e308", None, ["report", "--sweep", "displacement=1e308", "--out", "{out}"], "refused",
+     ["displacement level 1e+308 is outside"]),
+    ("report --seed -1", None, ["report", "--seed", "-1", "--out", "{out}"], "refused", ["--seed must be"]),
     ("generate OUT empty", None, ["generate", ""], "refused", ["OUT is empty"]),
+    ("generate a 100000 px image", None, ["generate", "{out}", "--image-size", "100000", "100000"], "refused",
+     ["--image-size", "renderer's largest image side"]),
+    ("generate --joint-std inf", None, ["generate", "{out}", "--joint-std", "inf"], "refused",
+     ["--joint-std must be a finite number"]),
+    ("generate a million points", None, ["generate", "{out}", "--points", "1000000"], "refused",
+     ["exceed the dataset cap"]),
+    ("generate --seed -5", None, ["generate", "{out}", "--seed", "-5"], "refused", ["--seed must be"]),
+    ("diagnose --out inside the dataset", None, ["diagnose", "{ds}", "--out", "{ds}/d"], "refused",
+     ["inside the input dataset"]),
+    ("diagnose --out empty", None, ["diagnose", "{ds}", "--out", ""], "refused", ["--out is empty"]),
+    ("diagnose no arguments", None, ["diagnose"], "refused", ["required: dataset"]),
+    ("diagnose-suite no arguments", None, ["diagnose-suite"], "refused", ["required: --out"]),
+    ("dotgrid no arguments", None, ["dotgrid"], "refused", ["required"]),
     ("generate existing folder", None, ["generate", "{ds}"], "refused", ["exists; pass --overwrite"]),
     ("generate --points 0", None, ["generate", "{out}", "--points", "0"], "refused", ["points"]),
     ("generate --displacement letters", None, ["generate", "{out}", "--displacement", "a,b"], "refused",
@@ -429,7 +450,8 @@ def test_catalogue_counts(capsys):
     counts = {k: sum(1 for c in CATALOGUE if c[3] == k) for k in ("refused", "dropped", "accepted")}
     commands = {c[2][0] for c in CLI}
     assert len(CATALOGUE) >= 60 and min(len(MANIFEST), len(NUMBERS), len(IMAGES), len(CLI)) >= 10
-    assert commands >= {"run", "validate", "export", "replan", "report", "generate", "demo", "import"}
+    assert commands >= {"run", "validate", "export", "replan", "report", "generate", "demo", "import", "diagnose",
+                        "diagnose-suite", "dotgrid"}
     with capsys.disabled():
         print(f"\nhostile catalogue: {len(CATALOGUE)} tried: {counts['refused']} refused cleanly, "
               f"{counts['dropped']} dropped and listed, {counts['accepted']} accepted")
