@@ -386,3 +386,12 @@ def test_ik_with_partly_infinite_limits(robot):
     res = ik(r, fk(robot, q_true))
     assert res.converged and np.all(res.q >= lim[:, 0]) and np.all(res.q <= lim[:, 1])
     np.testing.assert_allclose(fk(robot, res.q), fk(robot, q_true), atol=1e-6)
+
+
+def test_fk_points_covariance_is_J_sigma_J_transposed(robot, random_q):
+    s = np.array([1e-4, 2e-4, 3e-4, 4e-4, 5e-4, 6e-4])
+    p, C = robot.fk_points_covariance(random_q, s)
+    J = robot.position_jacobian_batch(random_q)
+    np.testing.assert_allclose(p, robot.fk_points(random_q), rtol=0, atol=EXACT_TOL)
+    np.testing.assert_allclose(C, (J * s**2) @ np.transpose(J, (0, 2, 1)), rtol=1e-12, atol=1e-18)
+    assert np.array_equal(C, np.swapaxes(C, 1, 2))  # exactly symmetric

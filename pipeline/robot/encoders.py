@@ -30,12 +30,7 @@ def encoder_points(robot, Q: np.ndarray, joint_std: float | np.ndarray) -> tuple
     p_base : (N, 3) float, mm
     cov_base : (N, 3, 3) float, mm²
     """
-    Q = np.atleast_2d(np.asarray(Q, dtype=float))
-    s = np.broadcast_to(np.asarray(joint_std, dtype=float), (Q.shape[1],))
-    T, J = robot.fk_jacobian_batch(Q)  # one pass of the chain for both
-    p, J = T[:, :3, 3], J[:, :3]
-    cov = (J * (s**2)[None, None, :]) @ np.transpose(J, (0, 2, 1))
-    return p, cov
+    return robot.fk_points_covariance(np.atleast_2d(np.asarray(Q, dtype=float)), joint_std)
 
 
 @dataclass(frozen=True, eq=False)

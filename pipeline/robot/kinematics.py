@@ -9,7 +9,8 @@ the replanning use without asking which kind it is:
 * ``fk_points(Q)``: tool origins, (M, 3) or (3,);
 * ``jacobian(q)`` (6, n), ``jacobian_batch(Q)`` (M, 6, n), ``position_jacobian(q)``,
   ``position_jacobian_batch(Q)`` (M, 3, n), and ``fk_jacobian(q)``,
-  ``fk_jacobian_batch(Q)`` (pose and Jacobian in one pass);
+  ``fk_jacobian_batch(Q)`` (pose and Jacobian in one pass), ``fk_points_covariance(Q, joint_std)``
+  (tool origins and the joint noise propagated to them);
 * ``n_joints``, ``joint_limits`` ((n, 2) or None), ``revolute`` ((n,) bool),
   ``reach_mm``, ``T_base_link0``, ``T_flange_tool``.
 
@@ -177,11 +178,15 @@ class SerialRobot:
         """
         return self.fk_jacobian_batch(Q)[1]
 
-    def fk_jacobian_batch(self, Q) -> tuple[np.ndarray, np.ndarray]:
-        """``T_base_tool`` (M, 4, 4) and the geometric Jacobians (M, 6, n) of Q (M, n), in one pass."""
+    def fk_jacobian_batch(self, Q, position_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """``T_base_tool`` (M, 4, 4) and the geometric Jacobians (M, 6, n) of Q (M, n), in one pass.
+
+        With ``position_only`` the Jacobians' position rows only, (M, 3, n) (what ``J Sigma_q J^T`` needs).
+        """
         Q, _ = self._batch(Q)
         T, zs, os_ = self._chain(Q)
-        return T, _assemble(self._jacobian(zs, os_, [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]]), Q.shape[0])
+        J = self._jacobian(zs, os_, [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]])
+        return T, _assemble(J[:3] if position_only else J, Q.shape[0])
 
     def jacobian(self, q) -> np.ndarray:
         """Geometric Jacobian ``[v; omega]`` (6, n) at one configuration q (n,)."""
@@ -192,9 +197,28 @@ class SerialRobot:
         T, zs, os_ = self._chain_one(self._one(q))
         return T, np.array(self._jacobian(zs, os_, T[:3, 3].tolist()))
 
+    def fk_points_covariance(self, Q, joint_std) -> tuple[np.ndarray, np.ndarray]:
+        """Tool origins (M, 3) mm and the covariance ``J_p diag(joint_std^2) J_p^T`` (M, 3, 3) mm^2
+        of independent joint noise propagated through the position Jacobian, in one pass.
+
+        ``joint_std``: float or (n,), rad (mm for a prismatic joint).
+        """
+        Q, _ = self._batch(Q)
+        s2 = (np.broadcast_to(np.asarray(joint_std, dtype=float), (self.n_joints,)) ** 2).tolist()
+        T, zs, os_ = self._chain(Q)
+        J = self._jacobian(zs, os_, [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]])[:3]
+        C = [[None] * 3 for _ in range(3)]
+        for i in range(3):
+            for j in range(i, 3):
+                acc = J[i][0] * J[j][0] * s2[0]
+                for k in range(1, self.n_joints):
+                    acc = acc + J[i][k] * J[j][k] * s2[k]
+                C[i][j] = C[j][i] = acc
+        return T[:, :3, 3], _assemble(C, Q.shape[0])
+
     def position_jacobian_batch(self, Q) -> np.ndarray:
         """``d p_base_tool / d q``: Q (M, n) -> (M, 3, n), mm/rad (e.g. for ``J Sigma_q J^T``)."""
-        return self.jacobian_batch(Q)[:, :3]
+        return self.fk_jacobian_batch(Q, position_only=True)[1]
 
     def position_jacobian(self, q) -> np.ndarray:
         """``d p_base_tool / d q`` (3, n) at one configuration, mm/rad."""
@@ -586,11 +610,18 @@ def _dh_chain(robot: DHRobot, qs: list, cos, sin, frames: list | None = None):
         c, s = cos(th), sin(th)
         X1 = [c * X[0] + s * Y[0], c * X[1] + s * Y[1], c * X[2] + s * Y[2]]  # Rz(theta)
         Y1 = [c * Y[0] - s * X[0], c * Y[1] - s * X[1], c * Y[2] - s * X[2]]
-        P = [P[0] + d * Z[0] + a * X1[0], P[1] + d * Z[1] + a * X1[1], P[2] + d * Z[2] + a * X1[2]]  # Tz(d) Tx(a)
-        Y, Z = (
-            [ca * Y1[0] + sa * Z[0], ca * Y1[1] + sa * Z[1], ca * Y1[2] + sa * Z[2]],  # Rx(alpha)
-            [ca * Z[0] - sa * Y1[0], ca * Z[1] - sa * Y1[1], ca * Z[2] - sa * Y1[2]],
-        )
+        # a term with an exactly zero coefficient (a = 0, d = 0, alpha = 0) adds exactly nothing: skipped
+        if d != 0.0:
+            P = [P[0] + d * Z[0], P[1] + d * Z[1], P[2] + d * Z[2]]  # Tz(d)
+        if a != 0.0:
+            P = [P[0] + a * X1[0], P[1] + a * X1[1], P[2] + a * X1[2]]  # Tx(a)
+        if sa == 0.0 and ca == 1.0:
+            Y = Y1
+        else:
+            Y, Z = (
+                [ca * Y1[0] + sa * Z[0], ca * Y1[1] + sa * Z[1], ca * Y1[2] + sa * Z[2]],  # Rx(alpha)
+                [ca * Z[0] - sa * Y1[0], ca * Z[1] - sa * Y1[1], ca * Z[2] - sa * Y1[2]],
+            )
         X = X1
         if frames is not None:
             frames.append((X, Y, Z, P))
