@@ -7,7 +7,7 @@ random sizes in its realistic range, 6 pairs, 5 folders without an effect and
 the wall time of ``basecal diagnose`` on one 2 x 32-frame folder, as a whole
 process (target: under 3 minutes).
 
-Usage: .venv/bin/python benchmarks/bench_diagnose.py [--reduced] [--seed 0] [--skip-suite]
+Usage: .venv/bin/python benchmarks/bench_diagnose.py [--reduced] [--seed 0] [--skip-suite] [--workers 2]
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ def main() -> None:
     ap.add_argument("--reduced", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-suite", action="store_true")
+    ap.add_argument("--workers", type=int, default=2, help="cases in parallel (default 2: this machine's cores)")
     args = ap.parse_args()
     from synth.diagnosis.suite import format_table, run_suite, suite_config, typical
     from synth.effects import VOCABULARY
@@ -50,7 +51,7 @@ def main() -> None:
         rows = []
         if not args.skip_suite:
             t0 = time.perf_counter()
-            doc = run_suite(Path(tmp) / "suite", seed=args.seed, reduced=args.reduced,
+            doc = run_suite(Path(tmp) / "suite", seed=args.seed, reduced=args.reduced, workers=args.workers,
                             progress=lambda r: print(f"  {r['case']}: {'ok' if r['ok'] else 'MISS'}", flush=True))
             extra["suite_s"] = time.perf_counter() - t0
             extra["summary"] = doc["summary"]

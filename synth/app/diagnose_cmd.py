@@ -9,6 +9,7 @@ estimates with the corrected model). Never reads the dataset's ``truth.json``.
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +85,8 @@ def cmd_suite(args) -> int:
             bar.update(1)
 
     try:
-        doc = run_suite(out, seed=args.seed, reduced=args.reduced, progress=tick, keep_data=args.keep_data)
+        doc = run_suite(out, seed=args.seed, reduced=args.reduced, progress=tick, keep_data=args.keep_data,
+                        workers=args.workers)
     finally:
         if bar is not None:
             bar.close()
@@ -108,6 +110,8 @@ def add_suite_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
     s.add_argument("--reduced", action="store_true", help="one case of each effect at a typical size, 2 x 16 frames")
     s.add_argument("--keep-data", action="store_true", help="keep the generated datasets under OUT/cases/")
+    s.add_argument("--workers", type=int, default=max(1, min(4, os.cpu_count() or 1)),
+                   help="cases run in parallel (default: the cores, at most 4)")
     add_output_flags(s, "the table")
     s.set_defaults(func=cmd_suite)
     return s

@@ -208,8 +208,16 @@ def format_table(rows: list[dict], summary: dict) -> str:
     return "\n".join(lines)
 
 
+def _run_one(args) -> dict:
+    case, work, n_points, keep = args
+    row = run_case(case, Path(work), n_points)
+    if not keep:
+        shutil.rmtree(Path(work) / case.case_id, ignore_errors=True)
+    return row
+
+
 def run_suite(out: str | os.PathLike, *, seed: int = 0, reduced: bool = False, progress=None,
-              keep_data: bool = False) -> dict:
+              keep_data: bool = False, workers: int = 1) -> dict:
     """Run the suite; writes ``out/suite.json`` and ``out/suite.txt``; returns ``{"rows", "summary"}``.
 
     Parameters
@@ -221,18 +229,31 @@ def run_suite(out: str | os.PathLike, *, seed: int = 0, reduced: bool = False, p
         The CI form (one case of each effect, 2 x 16 frames).
     progress : callable, optional
         ``progress(row)`` after each case.
+    workers : int
+        Cases run in this many fresh worker processes (spawned: each has its
+        own renderer); the rows come back in the cases' order whatever the
+        scheduling, so the results do not depend on it.
     """
     out = Path(out)
     work = out / "cases"
     work.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for case in suite_cases(seed, reduced):
-        row = run_case(case, work, n_points=16 if reduced else 32)
-        rows.append(row)
-        if not keep_data:
-            shutil.rmtree(work / case.case_id, ignore_errors=True)
-        if progress is not None:
-            progress(row)
+    jobs = [(case, str(work), 16 if reduced else 32, keep_data) for case in suite_cases(seed, reduced)]
+    rows: list = [None] * len(jobs)
+    if workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(_run_one, job): k for k, job in enumerate(jobs)}
+            for fut in as_completed(futures):
+                rows[futures[fut]] = fut.result()
+                if progress is not None:
+                    progress(rows[futures[fut]])
+    else:
+        for k, job in enumerate(jobs):
+            rows[k] = _run_one(job)
+            if progress is not None:
+                progress(rows[k])
     summary = summarise(rows)
     doc = {"seed": seed, "reduced": reduced, "rows": rows, "summary": summary}
     (out / "suite.json").write_text(json.dumps(doc, indent=1) + "\n")
@@ -240,4 +261,3 @@ def run_suite(out: str | os.PathLike, *, seed: int = 0, reduced: bool = False, p
     if not keep_data:
         shutil.rmtree(work, ignore_errors=True)
     return doc
-
