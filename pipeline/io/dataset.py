@@ -994,6 +994,7 @@ def _build_dataset(
     on_bad_frame: str,
     file: str = MANIFEST_NAME,
     max_frames: int | None = None,
+    progress=None,
 ) -> tuple[Dataset, list[str]]:
     """Validate a parsed manifest; return the Dataset and its warnings."""
     if on_bad_frame not in ("raise", "drop"):
@@ -1055,6 +1056,8 @@ def _build_dataset(
     rejected: list[tuple[int, str]] = []
     rejected_joints: list[tuple[int, str]] = []
     for i, fr in enumerate(frames_raw):
+        if progress is not None and i % 1000 == 0:
+            progress(i, len(frames_raw))
         fp = f"frames[{i}]"
         raw_session = fr.get("session") if isinstance(fr, dict) else None
         raw_point = fr.get("point") if isinstance(fr, dict) else None
@@ -1467,6 +1470,7 @@ def _locate(path: str | os.PathLike) -> tuple[Path, Path]:
 def load_dataset(
     path: str | os.PathLike, *, check_images: bool = True, on_bad_frame: str = "raise",
     max_frames: int | None = None,
+    progress=None,
 ) -> Dataset:
     """Load and validate a dataset folder.
 
@@ -1489,6 +1493,9 @@ def load_dataset(
         Refuse a manifest of more frames (default
         :data:`pipeline.io.limits.MAX_FRAMES`, or what an enclosing
         :func:`frame_cap` says).
+    progress : callable, optional
+        Called as ``progress(done, total)`` every 1000 frames checked (a
+        progress bar for large manifests).
 
     Returns
     -------
@@ -1521,7 +1528,8 @@ def load_dataset(
     except OSError as e:
         raise DatasetError(MANIFEST_NAME, f"cannot be read ({e.strerror or e})") from None
     manifest = _parse_json(data, MANIFEST_NAME)
-    ds, notes = _build_dataset(manifest, root, _DiskSource(root, check_images), on_bad_frame, max_frames=max_frames)
+    ds, notes = _build_dataset(manifest, root, _DiskSource(root, check_images), on_bad_frame, max_frames=max_frames,
+                               progress=progress)
     for note in notes:
         warnings.warn(note, DatasetWarning, stacklevel=2)
     return ds

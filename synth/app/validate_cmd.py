@@ -149,13 +149,24 @@ def validate_dataset(path, *, progress: bool = False) -> ValidationReport:
     ValidationReport
     """
     rep = ValidationReport(dataset=str(dataset_root(Path(path))))
+    bars: list = []
+
+    def loading(done: int, total: int) -> None:
+        if not bars and total > 1000:
+            bars.append(progress_bar(total, "checking the manifest", progress, unit="frame"))
+        if bars and bars[0] is not None:
+            bars[0].update(done - bars[0].n)
+
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DatasetWarning)
-            ds = load_dataset(path, check_images=False, on_bad_frame="drop")  # images below, as run reads them
+            ds = load_dataset(path, check_images=False, on_bad_frame="drop", progress=loading)  # images below
     except DatasetError as exc:
         rep.problems.append(Problem.from_error(exc))
         return rep
+    finally:
+        if bars and bars[0] is not None:
+            bars[0].close()
     rep.n_frames = len(ds.manifest.get("frames", []))
     for i, reason in ds.rejected_frames:
         rep.problems.append(Problem.from_error(reason, i))
