@@ -469,10 +469,12 @@ def kabsch(p_a: np.ndarray, p_b: np.ndarray, w: np.ndarray | None = None) -> tup
     U, S, Vt = np.linalg.svd(H)
     V = np.swapaxes(Vt, -1, -2)
     Ut = np.swapaxes(U, -1, -2)
-    d = np.sign(np.linalg.det(V @ Ut))
-    d = np.where(d == 0, 1.0, d)
-    D = np.ones(d.shape + (3,))
-    D[..., 2] = d
-    R = (V * D[..., None, :]) @ Ut
+    R = V @ Ut
+    d = np.linalg.det(R)  # +-1: flip the last singular direction where V U^T is a reflection
+    flip = d < 0
+    if np.any(flip):
+        V = V.copy()
+        V[..., :, 2] = np.where(flip[..., None], -V[..., :, 2], V[..., :, 2])
+        R = V @ Ut
     t = c_a - (R @ c_b[..., None])[..., 0]
     return R, t, S

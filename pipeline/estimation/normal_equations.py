@@ -328,8 +328,9 @@ def unit_weight_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.
     qq = np.swapaxes(wq, -1, -2) @ q
     H = np.empty(q.shape[:-2] + (6, 6))
     H[..., :3, :3] = w.sum(-1)[..., None, None] * np.eye(3)
-    H[..., :3, 3:] = -skew(sq)
-    H[..., 3:, :3] = skew(sq)
+    S = skew(sq)
+    H[..., :3, 3:] = -S
+    H[..., 3:, :3] = S
     H[..., 3:, 3:] = np.trace(qq, axis1=-2, axis2=-1)[..., None, None] * np.eye(3) - qq
     n_eff = np.count_nonzero(w > 0, axis=-1)
     sigma2 = (w * (r * r).sum(-1)).sum(-1) / (3 * n_eff - 6)
