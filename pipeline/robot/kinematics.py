@@ -111,6 +111,11 @@ class SerialRobot:
         """
         raise NotImplementedError
 
+    def _chain_points(self, Q: np.ndarray) -> tuple[list, list, list]:
+        """:meth:`_chain` with the tool origin only, as three components (no pose assembled)."""
+        T, zs, os_ = self._chain(Q)
+        return [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]], zs, os_
+
     def _chain_one(self, q: np.ndarray) -> tuple[np.ndarray, list, list]:
         """:meth:`_chain` of one configuration q (n,): ``T_base_tool`` (4, 4), components as floats."""
         T, zs, os_ = self._chain(q[None])
@@ -168,7 +173,7 @@ class SerialRobot:
         Q2, single = self._batch(Q)
         if single:
             return self._chain_one(Q2[0])[0][:3, 3].copy()
-        return self._chain(Q2)[0][:, :3, 3]
+        return np.stack(np.broadcast_arrays(*self._chain_points(Q2)[0]), axis=1)
 
     def jacobian_batch(self, Q) -> np.ndarray:
         """Geometric Jacobians ``[v; omega]`` of the tool in the base frame: Q (M, n) -> (M, 6, n).
@@ -205,8 +210,8 @@ class SerialRobot:
         """
         Q, _ = self._batch(Q)
         s2 = (np.broadcast_to(np.asarray(joint_std, dtype=float), (self.n_joints,)) ** 2).tolist()
-        T, zs, os_ = self._chain(Q)
-        J = self._jacobian(zs, os_, [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]])[:3]
+        p, zs, os_ = self._chain_points(Q)
+        J = self._jacobian(zs, os_, p)[:3]
         C = [[None] * 3 for _ in range(3)]
         for i in range(3):
             for j in range(i, 3):
@@ -214,7 +219,7 @@ class SerialRobot:
                 for k in range(1, self.n_joints):
                     acc = acc + J[i][k] * J[j][k] * s2[k]
                 C[i][j] = C[j][i] = acc
-        return T[:, :3, 3], _assemble(C, Q.shape[0])
+        return np.stack(np.broadcast_arrays(*p), axis=1), _assemble(C, Q.shape[0])
 
     def position_jacobian_batch(self, Q) -> np.ndarray:
         """``d p_base_tool / d q``: Q (M, n) -> (M, 3, n), mm/rad (e.g. for ``J Sigma_q J^T``)."""
@@ -380,7 +385,11 @@ class DHRobot(SerialRobot):
         T = _assemble([[c[i] for c in cols] for i in range(3)] + [[0.0, 0.0, 0.0, 1.0]], Q.shape[0])
         return T, zs, os_
 
-    def _chain_one(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _chain_points(self, Q: np.ndarray) -> tuple[list, list, list]:
+        X, Y, Z, P, zs, os_ = _dh_chain(self, list(Q.T), np.cos, np.sin)
+        return P, zs, os_
+
+    def _chain_one(self, q: np.ndarray) -> tuple[np.ndarray, list, list]:
         X, Y, Z, P, zs, os_ = _dh_chain(self, q.tolist(), math.cos, math.sin)
         T = np.array([[X[0], Y[0], Z[0], P[0]], [X[1], Y[1], Z[1], P[1]], [X[2], Y[2], Z[2], P[2]],
                       [0.0, 0.0, 0.0, 1.0]])
