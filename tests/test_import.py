@@ -28,12 +28,10 @@ from rig_helpers import write_rig_files
 #: (entries of T_planned_actual, mm and rotation entries), and so does every estimate when the
 #: robot is the same DH table.
 SAME_T_TOL = 1e-9
-#: The fused (Kalman) estimate of a URDF robot vs the same arm's DH rows: the FK differ by ~1e-13 mm
-#: and the filter stops iterating at a step of 1e-9, so the fused estimates agree to this only
-#: (seen: 3.5e-6 mm; tests/test_urdf.py documents the same; a 1e-13 mm change of T_base_camera
-#: moves the fused estimate as much). With the DH table every estimate agrees to SAME_T_TOL.
-URDF_FUSED_TOL_MM = 1e-5
-URDF_FUSED_TOL_ROT = 1e-7
+#: The fused estimate of a URDF robot vs the same arm's DH rows (the FK differ by ~1e-13 mm): the
+#: fused estimate is the filter's objective solved in one batch, so it agrees as the others do.
+URDF_FUSED_TOL_MM = SAME_T_TOL
+URDF_FUSED_TOL_ROT = 1e-11
 #: Demo grid points kept for the fast import tests.
 FEW_POINTS = (0, 4, 8, 10, 13, 17)
 

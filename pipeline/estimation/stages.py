@@ -66,7 +66,8 @@ class Fusion:
     result : FusionResult
         The Kalman filter over both sensors' measurements in arrival order (the
         online estimate after every update), with the measurements that the
-        single-sensor robust fits flagged as outliers left out.
+        single-sensor robust fits flagged as outliers left out. Its last step
+        starts :attr:`batch`, which is the fused estimate.
     measurements : tuple of Measurement
         In arrival order.
     excluded : tuple of (Measurement, str)
@@ -81,7 +82,7 @@ class Fusion:
     consistency : Consistency or None
         Camera against encoders (None when one sensor has no estimate).
     decision : str
-        ``"kalman"`` (the filter's estimate), or ``"fallback"`` when the
+        ``"kalman"`` (the filter's, refined in one batch: :attr:`batch`), or ``"fallback"`` when the
         sensors disagree: then the estimate is ``fallback_sensor``'s, its
         covariance inflated by the disagreement (``docs/conventions.md``).
     fallback_sensor : str or None
@@ -251,7 +252,10 @@ def fuse_sensors(pairs: dict[str, PointPairs], estimates: dict | None = None,
                               np.array([m.cov_planned for m in kept]), np.array([m.cov_actual for m in kept]),
                               T0=fres.T_planned_actual, loss="linear", outlier_threshold=None)
     d = log_se3(fres.T_planned_actual @ invert_T(batch.T_planned_actual))
-    decision, chosen, T, C = "kalman", None, fres.T_planned_actual, fres.covariance
+    # the estimate is the filter's objective solved in one batch from the filter's end point: every
+    # measurement weighted at the final rotation (the filter weighs early ones at the rotation known
+    # when they arrived), so the result depends neither on the frames' order nor on rounding in the path
+    decision, chosen, T, C = "kalman", None, batch.T_planned_actual, batch.covariance
     if consistency is not None and not consistency.consistent:
         decision = "fallback"
         chosen, T, C = _fallback(estimates, consistency)
