@@ -24,20 +24,25 @@ ring profile is modelled as
 
 Per frame: the nonlinear ``(v, e)`` by Levenberg-Marquardt with the linear
 coefficients projected out (variable projection: the linear least-squares
-solve is inside the differentiated function), the Jacobian by forward-mode
-automatic differentiation (``torch.func.jvp``), all frames in one batch.
-Rings whose pixels are outliers of their ring (a speck, a rival reflection)
-are cleaned before averaging (:data:`CLIP_SIGMA`).
+solve is inside the differentiated function), its Jacobian by automatic
+differentiation (Jacobian-vector products from two reverse passes,
+:func:`jvp`), all frames in one batch, from :data:`BLUR_STARTS` (each frame
+keeps its best). Pixels far off their ring's profile (a speck, a rival
+reflection) are left out before averaging (:data:`CLIP_SIGMA`).
 
 What the photometric diagnosis takes from it (:class:`PatchFit`): the
 target's mean radiance above the background over its silhouette ``M`` (its
 flux, which the blur keeps: the rings' sum less the background, over ``pi a
 b``; a ring off the image takes the model's value), the background ``b0``
 and the PSF variance ``v``, each with its one-sigma from the fit's
-covariance and the rings' spread. These are what an image-formation effect changes (a
-gain or transmission scales ``M`` and the background, veiling light adds to
-the background, a blur adds its variance to ``v``), whatever the target's
-shading, which stays each frame's own.
+covariance and the rings' spread. These are what an image-formation effect
+changes (a gain or transmission scales ``M`` and the background, veiling
+light adds to the background, a blur adds its variance to ``v``), whatever
+the target's shading, which stays each frame's own. On synthetic shaded
+targets (R = 8 to 20 px; ``tests``): sigma within 0.03 px from 0.3 to 1.5
+px, +2 to +3.5 % at 2.5 px (the ring model leaves out the outline's
+curvature beyond its shift), a sharp edge 0.12-0.13 px (the pixel's box is
+no Gaussian); ``M`` within 0.3 %; the background within 3e-4 of full scale.
 
 torch is imported inside the functions (``basecal run`` does not pay for it).
 """
@@ -51,14 +56,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["PatchFit", "ring_profiles", "fit_patches", "RING_PX", "PATCH_PAD_PX", "CLIP_SIGMA", "LM_ITERATIONS",
-           "PIXEL_VARIANCE"]
+__all__ = ["PatchFit", "Rings", "ring_profiles", "fit_patches", "jvp", "RING_PX", "PATCH_PAD_PX", "CLIP_SIGMA",
+           "LM_ITERATIONS", "PIXEL_VARIANCE", "BLUR_STARTS"]
 
 #: Width of the rings of distance to the outline, px.
 RING_PX = 0.25
 #: Margin outside the outline that the crop keeps: px, plus four first-guess blur sigmas.
 PATCH_PAD_PX = 6.0
-#: A pixel further than this many robust sigmas from its ring's median is left out.
+#: A pixel further than this many robust sigmas from its ring's profile is left out.
 CLIP_SIGMA = 5.0
 #: Levenberg-Marquardt iterations (the measured outline and blur are a close start).
 LM_ITERATIONS = 12
@@ -250,7 +255,7 @@ def fit_patches(rings, radius_px, blur_px, *, iterations: int = LM_ITERATIONS) -
 
     Parameters
     ----------
-    rings : sequence of (d, mean, var, count)
+    rings : sequence of Rings
         :func:`ring_profiles` of each frame.
     radius_px : (N,) float, px
         ``sqrt(a b)`` of each measured outline.

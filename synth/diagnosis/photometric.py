@@ -57,7 +57,8 @@ each frame's own scale ``sqrt(e^2 + tau^2)`` (below), combined over the
 channels (unit :data:`UNIT`, ``sigma``: brightness, background and blur
 have no common physical unit, and their noise differs by renderer). Its
 noise floor is the same statistic on nominal simulations: the nominal fit
-plus residuals drawn from the signature fit's residuals (a residual
+plus residuals drawn from the signature fit's residuals, inflated by
+``sqrt(n / (n - p))`` for the ``p`` parameters each channel fitted (a residual
 bootstrap over frames: it keeps the measured noise, texture and shading
 scatter, and draws it independently of depth and field position, so any
 trend is destroyed), repeated :data:`~synth.diagnosis.stages.NULL_REPEATS`
@@ -406,7 +407,9 @@ def image_stage(obs: Observations, rig: RigModel, ds=None, rng: np.random.Genera
     tau, S = _scales(ph)
     gap, nom, sig = _stage_statistic(ph, ph.y, S)
     k = np.flatnonzero(ph.ok)
-    res = (ph.y - sig)[k]
+    # the signature fit's residuals, each channel's inflated by sqrt(n / (n - p)) for the parameters it fitted
+    p = np.array([X.shape[1] for X in _designs(ph, signature=True)])
+    res = (ph.y - sig)[k] * np.sqrt(len(k) / np.maximum(len(k) - p, 1))
     null = []
     for _ in range(repeats):
         Y = nom.copy()
