@@ -210,6 +210,7 @@ __all__ = [
     "BlobQuality",
     "BlobRejected",
     "Detection",
+    "build_tables",
     "detect_blobs",
     "extract_blob",
     "measure_blob",
@@ -734,7 +735,7 @@ _TAB_DU2, _TAB_U1 = 0.05, 400.0  # coarse nodes on [40, 400] (the functions are 
 _TAB_NM = int(round((_TAB_UM - _TAB_U0) / _TAB_DU))  # index of the node at u = 40
 _TAB = None
 _P_EXP = (0.0, 0.5, 1.0)
-_TRAP_SIGN = np.array([1.0, -1.0, -1.0, 1.0])
+_P_EXP_ARR = np.array(_P_EXP) + 2.0  # p_j + 2
 _VAR_PIX = 1.0 / 12.0  # variance of a pixel's box along any direction
 _VAR_BILINEAR = 1.0 / 6.0  # mean variance bilinear interpolation adds (the 'gradient' rays)
 _SIG_MIN = 0.02  # least PSF sigma of the model, px
@@ -767,9 +768,10 @@ def _limb_asymptotic(u: np.ndarray) -> np.ndarray:
 
 
 def _limb_table() -> dict:
-    """Tables (n, 6) float64 of G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 on the u nodes and
-    their steps to the next node, and the same of (G2_0, G1_0) alone, keyed by their
-    width (built once, a few ms, 2.5 MB)."""
+    """Tables (6, n) float64 of G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 on the u nodes and
+    (6, n) of their steps to the next node, and the same (2, n) of (G2_0, G1_0) alone,
+    keyed by their width (built once, a few ms, 2.5 MB).  Stored a function a row, so
+    that a lookup gathers and interpolates along contiguous rows."""
     global _TAB
     if _TAB is None:
         from scipy.special import gamma, ndtr, pbdv
@@ -791,29 +793,37 @@ def _limb_table() -> dict:
             tab[near, col] = (gamma(nu + 1.0) * np.exp(-un * un / 4.0) * pbdv(-nu - 1.0, -un)[0]
                               / (math.sqrt(2.0 * math.pi) * norm))
         step = np.vstack([tab[1:] - tab[:-1], np.zeros((1, 6))])
-        _TAB = {6: (np.ascontiguousarray(tab), np.ascontiguousarray(step)),
+        _TAB = {6: (np.ascontiguousarray(tab.T), np.ascontiguousarray(step.T)),
                 # the step alone (G2_0, G1_0), for the flat model
-                2: (np.ascontiguousarray(tab[:, [0, 3]]), np.ascontiguousarray(step[:, [0, 3]]))}
+                2: (np.ascontiguousarray(tab[:, [0, 3]].T), np.ascontiguousarray(step[:, [0, 3]].T))}
     return _TAB
+
+
+def build_tables() -> None:
+    """Build the edge fit's tables now rather than at the first image (once a process,
+    a few ms): a caller that forks workers calls it first, so that they share them."""
+    _limb_table()
 
 
 def _limb_lookup(u: np.ndarray, width: int = 6) -> np.ndarray:
     """G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 (width 6) or G2_0, G1_0 (width 2) at ``u``
-    (any shape): shape u.shape + (width,)."""
+    (any shape): shape (width,) + u.shape."""
     tab, step = _limb_table()[width]
+    umax = float(u.max())
     x = (u - _TAB_U0) * (1.0 / _TAB_DU)
-    hi = x > _TAB_NM
-    if hi.any():  # the coarse nodes
-        x = np.where(hi, _TAB_NM + (u - _TAB_UM) * (1.0 / _TAB_DU2), x)
-    np.clip(x, 0.0, tab.shape[0] - 2.0, out=x)
+    if umax > _TAB_UM - 1.0:  # the coarse nodes (x > _TAB_NM only beyond u = 40)
+        hi = x > _TAB_NM
+        if hi.any():
+            x = np.where(hi, _TAB_NM + (u - _TAB_UM) * (1.0 / _TAB_DU2), x)
+    np.clip(x, 0.0, tab.shape[1] - 2.0, out=x)
     i = x.astype(np.intp)
     x -= i
-    out = tab.take(i, axis=0)  # (much faster than fancy indexing)
-    out += x[..., None] * step.take(i, axis=0)
+    out = tab.take(i, axis=1)  # (much faster than fancy indexing)
+    out += x * step.take(i, axis=1)
     lim = _TAB_U1 - 2.0 * _TAB_DU2
-    if u.max() > lim:
-        far = _limb_asymptotic(np.maximum(u, lim))
-        out = np.where((u > lim)[..., None], far if width == 6 else far[..., [0, 3]], out)
+    if umax > lim:
+        far = np.moveaxis(_limb_asymptotic(np.maximum(u, lim)), -1, 0)
+        out = np.where(u > lim, far if width == 6 else far[[0, 3]], out)
     return out
 
 
@@ -850,10 +860,11 @@ def _conic_area(q) -> float:
 def _conic_dist(X, Y, q, jac: bool = False):
     """Inside-positive distance to the ellipse q, to first order (exact for a circle),
     and with ``jac`` its derivatives with respect to q, shape (5, N)."""
-    x = X - q[0]
-    y = Y - q[1]
-    gx = q[2] * x + q[3] * y
-    gy = q[3] * x + q[4] * y
+    q0, q1, q2, q3, q4 = (float(v) for v in q)  # Python floats: cheaper scalars, the same arithmetic
+    x = X - q0
+    y = Y - q1
+    gx = q2 * x + q3 * y
+    gy = q3 * x + q4 * y
     rho = np.sqrt(np.maximum(x * gx + y * gy, 1e-12))
     gn = np.sqrt(gx * gx + gy * gy) + 1e-12
     d = (1.0 - rho) * rho / gn
@@ -863,8 +874,8 @@ def _conic_dist(X, Y, q, jac: bool = False):
     f1 = (1.0 - 2.0 * rho) / (2.0 * rho * gn)
     f2 = d / (gn * gn)
     dd = np.empty((5, x.size))
-    dd[0] = -2.0 * f1 * gx + f2 * (gx * q[2] + gy * q[3])
-    dd[1] = -2.0 * f1 * gy + f2 * (gx * q[3] + gy * q[4])
+    dd[0] = -2.0 * f1 * gx + f2 * (gx * q2 + gy * q3)
+    dd[1] = -2.0 * f1 * gy + f2 * (gx * q3 + gy * q4)
     dd[2] = x * (f1 * x - f2 * gx)
     dd[3] = 2.0 * f1 * x * y - f2 * (gx * y + gy * x)
     dd[4] = y * (f1 * y - f2 * gy)
@@ -949,47 +960,72 @@ class _LimbData:
         w = np.sqrt(1.0 - n * n)
         self.e = np.stack([0.5 * (w + n), 0.5 * (w - n), -0.5 * (w - n), -0.5 * (w + n)])  # (4, N)
         self.inv_area = 1.0 / (w * n)
+        self._rows: dict = {}
+
+    def rows(self, terms):
+        """For a limb model: its rows' basis indices (L,) and their harmonics (L, N)
+        (the background's three rows excluded), built once a model."""
+        r = self._rows.get(terms)
+        if r is None:
+            jrow = np.array([j for j, order in terms for _ in range(2 * order + 1)], dtype=np.intp)
+            hrow = np.array([k for _, order in terms for k in range(2 * order + 1)], dtype=np.intp)
+            r = self._rows[terms] = (jrow, self.H[hrow])
+        return r
 
 
-def _limb_eval(data: _LimbData, q, sig, terms):
+class _LimbGeometry:
+    """What a limb model needs at (q, sigma) whatever its terms: the edge distances and
+    their derivatives with respect to q, the pixels' trapezoid sums of the tabulated
+    bases, and the mean radius (one per fit step, shared by nested models)."""
+
+    __slots__ = ("q", "sig", "d", "dd", "rm", "S", "SU", "nb")
+
+    def __init__(self, data: _LimbData, q, sig, nb):
+        self.q, self.sig, self.nb = q, sig, nb
+        d, dd = _conic_dist(data.X, data.Y, q, jac=True)
+        rm = (q[2] * q[4] - q[3] * q[3]) ** -0.25
+        dp = d - (sig * sig + _VAR_PIX) / (2.0 * rm)  # the 2-D blur of a curved edge moves it inwards
+        u = (dp[None, :] + data.e) * (1.0 / sig)  # (4, N)
+        t = _limb_lookup(u, 6 if nb > 1 else 2)  # (6 or 2, 4, N)
+        g1 = t.shape[0] // 2  # where the G1 rows start
+        # the pixel's trapezoid (corner signs + - - +): second differences of G2 (the
+        # value) and G1 (its u-derivative)
+        self.S = t[:, 0] - t[:, 1] - t[:, 2] + t[:, 3]  # (2 g1, N)
+        su = t[g1:] * u
+        self.SU = su[:, 0] - su[:, 1] - su[:, 2] + su[:, 3]  # (g1, N)
+        self.d, self.dd, self.rm = d, dd, rm
+
+
+def _limb_eval(data: _LimbData, q, sig, terms, geo: _LimbGeometry | None = None):
     """The limb model at (q, sigma): basis rows Bt (L, N), their derivatives with respect
     to the edge distance (Dd) and to sigma (Ds), the distance's derivatives with respect
-    to q (5, N), and the mean radius."""
-    d, dd = _conic_dist(data.X, data.Y, q, jac=True)
-    rm = (q[2] * q[4] - q[3] * q[3]) ** -0.25
-    dp = d - (sig * sig + _VAR_PIX) / (2.0 * rm)  # the 2-D blur of a curved edge moves it inwards
-    u = (dp[None, :] + data.e) * (1.0 / sig)  # (4, N)
+    to q (5, N), the mean radius, and the geometry (``geo``: one already computed at
+    (q, sigma) for as many bases, reused)."""
     nb = 1 + max(j for j, _ in terms)  # bases used: their columns of the tables
-    t = _limb_lookup(u, 6 if nb > 1 else 2)  # (4, N, 6 or 2)
-    g1 = t.shape[-1] // 2  # where the G1 columns start
-    # the pixel's trapezoid: second differences of G2 (the value) and G1 (its u-derivative)
-    S = np.einsum("k,knc->nc", _TRAP_SIGN, t)
-    SU = np.einsum("k,kn,knc->nc", _TRAP_SIGN, u, t[..., g1:])
-    ia = data.inv_area
-    n_rows = sum(2 * o + 1 for _, o in terms) + 3
-    Bt = np.empty((n_rows, d.size))
-    Dd = np.zeros((n_rows, d.size))
-    Ds = np.zeros((n_rows, d.size))
-    row = 0
-    for j, order in terms:
-        pj = _P_EXP[j]
-        k = 2 * order + 1
-        h = data.H[:k]
-        c = (sig ** (pj + 1.0)) * ia
-        v = (c * sig) * S[:, j]
-        vd = c * S[:, g1 + j]
-        vs = c * ((pj + 2.0) * S[:, j] - SU[:, j])
-        if j == 1:  # sqrt(d) (1 - d / 2R)^(1/2): exactly a sphere's cos(theta) near and away from the rim
-            fac = np.sqrt(np.clip(1.0 - np.maximum(d, 0.0) / (2.0 * rm), 1e-6, 1.0))
-            vd = vd * fac - np.where(d > 0, 0.25 / (rm * fac), 0.0) * v
-            v = v * fac
-            vs = vs * fac
-        np.multiply(h, v, out=Bt[row : row + k])
-        np.multiply(h, vd, out=Dd[row : row + k])
-        np.multiply(h, vs, out=Ds[row : row + k])
-        row += k
-    Bt[row:] = data.H[:3]  # the background: a constant and a gradient
-    return Bt, Dd, Ds, dd, rm
+    if geo is None or geo.nb < nb:
+        geo = _LimbGeometry(data, q, sig, nb)
+    d, rm, S, SU = geo.d, geo.rm, geo.S, geo.SU
+    g1 = SU.shape[0]
+    # every basis at once: c_j = sigma^(p_j + 1) / pixel area, value, d/d distance, d/d sigma
+    C = np.array([sig ** (_P_EXP[j] + 1.0) for j in range(nb)])[:, None] * data.inv_area
+    V = (C * sig) * S[:nb]
+    VD = C * S[g1 : g1 + nb]
+    VS = C * (_P_EXP_ARR[:nb, None] * S[:nb] - SU[:nb])
+    if nb > 1:  # sqrt(d) (1 - d / 2R)^(1/2): exactly a sphere's cos(theta) near and away from the rim
+        fac = np.sqrt(np.clip(1.0 - np.maximum(d, 0.0) / (2.0 * rm), 1e-6, 1.0))
+        VD[1] = VD[1] * fac - np.where(d > 0, 0.25 / (rm * fac), 0.0) * V[1]
+        V[1] *= fac
+        VS[1] *= fac
+    jrow, hr = data.rows(terms)
+    nt = jrow.size
+    Bt = np.empty((nt + 3, d.size))
+    Dd = np.zeros((nt + 3, d.size))
+    Ds = np.zeros((nt + 3, d.size))
+    np.multiply(hr, V[jrow], out=Bt[:nt])
+    np.multiply(hr, VD[jrow], out=Dd[:nt])
+    np.multiply(hr, VS[jrow], out=Ds[:nt])
+    Bt[nt:] = data.H[:3]  # the background: a constant and a gradient
+    return Bt, Dd, Ds, geo.dd, rm, geo
 
 
 def _solve_spd(A, b):
@@ -999,36 +1035,46 @@ def _solve_spd(A, b):
         return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
-def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15) -> dict:
+def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15, geo: _LimbGeometry | None = None) -> dict:
     """Levenberg-Marquardt fit of the limb model: the conic q, the PSF sigma (as its
     variance, nearly linear in the model, so that a sharp edge reaches the bound at
     once) and the linear shading and background coefficients (solved at every step).
 
+    ``geo``: the geometry at (q0, sig0) where already computed (a nested fit's start).
+
     Returns a dict: q, sigma, cost (sum of squared residuals), dof, var_area (formal
-    variance of the ellipse's area), coef.
+    variance of the ellipse's area), coef, geo (the geometry at the result).
     """
     z = data.z
     q = np.asarray(q0, dtype=np.float64).copy()
     sig = max(_SIG_MIN, float(sig0))
-    Bt, Dd, Ds, dd, rm = _limb_eval(data, q, sig, terms)
+    if geo is not None and not (geo.sig == sig and np.array_equal(geo.q, q)):
+        geo = None
+    Bt, Dd, Ds, dd, rm, geo = _limb_eval(data, q, sig, terms, geo)
     coef = _solve_spd(Bt @ Bt.T, Bt @ z)
     res = z - coef @ Bt
     cost = float(res @ res)
     lam = 1e-3
     Jt = None
+    npar = 6 + Bt.shape[0]
+    keep = np.r_[0:5, 6:npar]  # sigma held on its bound
+    diag = np.arange(npar)
     for _ in range(n_iter):
         dm = coef @ Dd  # d model / d distance
-        Jt = np.vstack([dd * dm, ((coef @ Ds - dm * (sig / rm)) * (0.5 / sig))[None, :], Bt])
+        Jt = np.empty((npar, z.size))
+        np.multiply(dd, dm, out=Jt[:5])
+        Jt[5] = (coef @ Ds - dm * (sig / rm)) * (0.5 / sig)
+        Jt[6:] = Bt
         A = Jt @ Jt.T
         gvec = Jt @ res
-        dg = np.diag(A) + 1e-12 * (np.trace(A) + 1.0)
+        dg = A.diagonal() + 1e-12 * (A.trace() + 1.0)
         moved = None
         for _try in range(6):
-            Al = A + lam * np.diag(dg)
+            Al = A.copy()
+            Al[diag, diag] += lam * dg
             stp = _solve_spd(Al, gvec)
             v = sig * sig
             if v + stp[5] < _SIG_MIN**2:  # on the bound: a step with sigma held there
-                keep = np.r_[0:5, 6 : Al.shape[0]]
                 stp = np.zeros_like(stp)
                 stp[keep] = _solve_spd(Al[np.ix_(keep, keep)], gvec[keep])
                 stp[5] = _SIG_MIN**2 - v
@@ -1037,7 +1083,7 @@ def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15) -> dict:
             if not (qn[2] > 0 and qn[4] > 0 and qn[2] * qn[4] > qn[3] ** 2):
                 lam *= 10.0
                 continue
-            Btn, Ddn, Dsn, ddn, rmn = _limb_eval(data, qn, sn, terms)
+            Btn, Ddn, Dsn, ddn, rmn, geon = _limb_eval(data, qn, sn, terms)
             cn = _solve_spd(Btn @ Btn.T, Btn @ z)
             rn = z - cn @ Btn
             costn = float(rn @ rn)
@@ -1045,7 +1091,7 @@ def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15) -> dict:
                 # the largest move of the edge (px): of the centre, or of a radius
                 moved = max(abs(stp[0]), abs(stp[1]), 0.5 * max(abs(stp[2]), abs(stp[3]), abs(stp[4])) * rm**3)
                 q, sig, coef, cost, res = qn, sn, cn, costn, rn
-                Bt, Dd, Ds, dd, rm = Btn, Ddn, Dsn, ddn, rmn
+                Bt, Dd, Ds, dd, rm, geo = Btn, Ddn, Dsn, ddn, rmn, geon
                 lam = max(lam * 0.1, 1e-7)
                 break
             lam *= 10.0
@@ -1062,7 +1108,7 @@ def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15) -> dict:
             var_area = float(gq @ cov[2:5, 2:5] @ gq)
         except np.linalg.LinAlgError:
             pass
-    return {"q": q, "sigma": sig, "cost": cost, "dof": dof, "var_area": var_area, "coef": coef}
+    return {"q": q, "sigma": sig, "cost": cost, "dof": dof, "var_area": var_area, "coef": coef, "geo": geo}
 
 
 def _ramp(x: float, lohi: tuple[float, float]) -> float:
@@ -1171,7 +1217,8 @@ def _edge_silhouette(dw, valid, cx, cy, major, minor, ang, sigma0, noise, method
         f01 = _fstat(f0, f1)
         # the asymmetric terms (where the shading matters at all): one Levenberg-Marquardt
         # step from the symmetric fit
-        f2 = _limb_fit(data, f1["q"], f1["sigma"], _TERMS_ASYM, n_iter=1) if f01 > _SHADING_F[0] else None
+        f2 = (_limb_fit(data, f1["q"], f1["sigma"], _TERMS_ASYM, n_iter=1, geo=f1["geo"])
+              if f01 > _SHADING_F[0] else None)
     except (np.linalg.LinAlgError, FloatingPointError, ValueError):
         return None
     # the asymmetric shading in proportion to its significance (F test)
@@ -1294,17 +1341,19 @@ def _prepare(image: np.ndarray, params: BlobParams):
     if params.polarity == "dark":
         a = _invert(a)
     g = to_grey(a, params)
-    if not np.isfinite(g).all():
+    integer = np.issubdtype(a.dtype, np.integer)
+    if not integer and not np.isfinite(g).all():
         finite = np.isfinite(g)
         if not finite.any():
             raise BlobRejected("empty_image", "image holds no finite value")
         g = np.where(finite, g, np.float32(g[finite].min()))
-    gmin, gmax, _, _ = cv2.minMaxLoc(g)
+    # the grey image's range (of the stored 8/16-bit grey image: the same values, faster)
+    gmin, gmax, _, _ = cv2.minMaxLoc(a if a.ndim == 2 and a.dtype in (np.uint8, np.uint16) else g)
     span = gmax - gmin
     if span <= 0.0 or span <= 1e-9 * max(1.0, abs(gmax)):
         raise BlobRejected("empty_image", f"constant image (every pixel = {gmax:g})")
     # quantisation step: one grey level, or 1/255 of the range of a float image
-    quant = 1.0 if np.issubdtype(a.dtype, np.integer) else span / 255.0
+    quant = 1.0 if integer else span / 255.0
     return a, g, quant / math.sqrt(12.0), _saturation_level(a, params)
 
 

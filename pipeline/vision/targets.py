@@ -5,6 +5,12 @@ every frame of a dataset that has an image and returns a :class:`Blobs`
 record: one :class:`FrameTarget` a frame, with the blob or the reason it was
 refused. A refused image costs the camera that frame only; the frame's joints
 still serve the encoders.
+
+A folder of :data:`PARALLEL_MIN_IMAGES` images or more is spread over one
+forked worker a core: each worker decodes its frames' files and measures them,
+so decoding runs in parallel too, and the images stream through the workers
+(one at a time each; none is held), only the small per-frame records coming
+back, in frame order.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ from typing import Mapping
 import numpy as np
 
 from pipeline.io.dataset import Dataset, DatasetError, Frame, read_image
-from pipeline.vision.blobs import Blob, BlobParams, BlobRejected, extract_blob
+from pipeline.vision.blobs import Blob, BlobParams, BlobRejected, build_tables, extract_blob
 
 __all__ = ["FrameTarget", "Blobs", "extract_targets", "PARALLEL_MIN_IMAGES", "DEFAULT_BLOB_PARAMS"]
 
@@ -132,6 +138,12 @@ def _measure_one(i: int) -> FrameTarget:
     return _measure(ds, frames[i], params, None)
 
 
+def _chunk(n_frames: int, n_workers: int) -> int:
+    """Frames a worker takes at a time: enough to keep the messages few, small enough
+    that the workers finish together (and that a long folder streams)."""
+    return max(1, min(16, n_frames // (8 * n_workers)))
+
+
 def _n_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
@@ -157,7 +169,8 @@ def extract_targets(
     workers : int, optional
         Worker processes; default all cores for :data:`PARALLEL_MIN_IMAGES`
         images or more (forked, so they inherit the loaded dataset), else 1.
-        Results come back in frame order whatever the scheduling.
+        Each worker reads and measures its frames, a few at a time; results
+        come back in frame order whatever the scheduling.
 
     Returns
     -------
@@ -172,10 +185,12 @@ def extract_targets(
     if images is not None or len(frames) < PARALLEL_MIN_IMAGES and workers is None or n <= 1 \
             or "fork" not in mp.get_all_start_methods():
         return Blobs(tuple(_measure(ds, f, params, images) for f in frames), params)
+    n = min(n, 8, len(frames))
+    build_tables()  # once, here: the forked workers share them
     _WORK = (ds, frames, params)
     try:
-        with mp.get_context("fork").Pool(min(n, 8)) as pool:
-            out = pool.map(_measure_one, range(len(frames)), chunksize=max(1, len(frames) // (4 * n)))
+        with mp.get_context("fork").Pool(n) as pool:
+            out = tuple(pool.imap(_measure_one, range(len(frames)), chunksize=_chunk(len(frames), n)))
     finally:
         _WORK = None
-    return Blobs(tuple(out), params)
+    return Blobs(out, params)
