@@ -29,7 +29,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 __all__ = [
     "RIGIDITY_TOL",
@@ -193,9 +192,17 @@ def skew(v: np.ndarray) -> np.ndarray:
     return S
 
 
-def _scipy(R: np.ndarray) -> Rotation:
+def _rotation():
+    """scipy's ``Rotation``, imported on first use (``scipy.spatial`` takes a tenth of a
+    second to import, and most commands never convert a rotation)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
+
+
+def _scipy(R: np.ndarray):
     """A scipy Rotation of (3, 3) or (..., 3, 3) matrices (flattened batch)."""
-    return Rotation.from_matrix(R if R.ndim == 2 else R.reshape(-1, 3, 3))
+    return _rotation().from_matrix(R if R.ndim == 2 else R.reshape(-1, 3, 3))
 
 
 def _unflatten(x: np.ndarray, lead: tuple, tail: tuple) -> np.ndarray:
@@ -209,8 +216,8 @@ def euler_zyx_to_R(phi_zyx: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(phi_zyx, dtype=float)
     if a.ndim <= 1:
-        return Rotation.from_euler("ZYX", a.reshape(3)).as_matrix()
-    return _unflatten(Rotation.from_euler("ZYX", a.reshape(-1, 3)).as_matrix(), a.shape[:-1], (3, 3))
+        return _rotation().from_euler("ZYX", a.reshape(3)).as_matrix()
+    return _unflatten(_rotation().from_euler("ZYX", a.reshape(-1, 3)).as_matrix(), a.shape[:-1], (3, 3))
 
 
 def R_to_euler_zyx(R: np.ndarray) -> np.ndarray:
@@ -232,8 +239,8 @@ def quat_to_R(q_wxyz: np.ndarray) -> np.ndarray:
     """Rotation matrices of unit quaternions ``[w, x, y, z]`` (normalised first), (..., 4) -> (..., 3, 3)."""
     q = np.asarray(q_wxyz, dtype=float)
     if q.ndim <= 2:
-        return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
-    return _unflatten(Rotation.from_quat(q.reshape(-1, 4)[:, [1, 2, 3, 0]]).as_matrix(), q.shape[:-1], (3, 3))
+        return _rotation().from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
+    return _unflatten(_rotation().from_quat(q.reshape(-1, 4)[:, [1, 2, 3, 0]]).as_matrix(), q.shape[:-1], (3, 3))
 
 
 def R_to_quat(R: np.ndarray) -> np.ndarray:

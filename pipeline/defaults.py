@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cameras.transforms import make_T, euler_zyx_to_R
+from cameras.transforms import make_T
 
 __all__ = [
     "DEFAULT_IMAGE_SIZE",
@@ -56,8 +56,14 @@ DEFAULT_K = np.array([[800.0, 0.0, 319.5], [0.0, 800.0, 239.5], [0.0, 0.0, 1.0]]
 #: (camera z = -base z, camera x = base x, camera y = -base y), above the grid.
 DEFAULT_T_BASE_CAMERA = make_T(np.diag([1.0, -1.0, -1.0]), [270.0, 0.0, 900.0])
 
-#: The paper's experiment (section 6.1): translation (-10, -60, 0) mm, yaw pi/9.
-DEFAULT_T_PLANNED_ACTUAL = make_T(euler_zyx_to_R([np.pi / 9, 0.0, 0.0]), [-10.0, -60.0, 0.0])
+#: The paper's experiment (section 6.1): translation (-10, -60, 0) mm, yaw pi/9:
+#: ``make_T(euler_zyx_to_R([pi / 9, 0, 0]), [-10, -60, 0])`` written out to the bit, so
+#: that importing basecal does not import scipy's rotations (a tenth of a second);
+#: tests/test_startup.py checks that the two agree.
+DEFAULT_T_PLANNED_ACTUAL = np.array([[0.9396926207859083, -0.34202014332566866, 0.0, -10.0],
+                                     [0.34202014332566866, 0.9396926207859083, 0.0, -60.0],
+                                     [0.0, 0.0, 0.9999999999999999, 0.0],
+                                     [0.0, 0.0, 0.0, 1.0]])
 
 #: Tool orientation at every grid point, in the planned (world) frame: tool z
 #: points up, towards the camera, so the target (sphere or disc) faces it.

@@ -69,7 +69,6 @@ from typing import Sequence
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from cameras.pinhole import check_K
 from cameras.silhouette import disc_ellipse, disc_from_ellipse_tilted
@@ -222,6 +221,8 @@ def _seeds(uv: np.ndarray, area: np.ndarray) -> list[tuple]:
     n = len(uv)
     if n < 5:
         return []
+    from scipy.spatial import cKDTree  # here: scipy.spatial is slow to import, and only the dot grid needs it
+
     tree = cKDTree(uv)
     dist, nb = tree.query(uv, k=min(_SEED_K + 1, n))
     out = []
@@ -281,6 +282,8 @@ def _grow(uv: np.ndarray, area: np.ndarray, seed: tuple) -> dict:
     _, i, j, l, k, m = seed
     assigned = {(0, 0): i, (0, 1): j, (0, -1): l, (1, 0): k, (-1, 0): m}
     scaled = {}  # node -> area over the local affine scale
+    from scipy.spatial import cKDTree
+
     tree = cKDTree(uv)
     used = set(assigned.values())
     misses: dict = {}

@@ -1,0 +1,31 @@
+"""What basecal's start-up imports: no heavy library until a command needs it (issue 9: `basecal run`
+under a second), and the written-out defaults that keep scipy's rotations out of it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from cameras.transforms import euler_zyx_to_R, make_T
+from pipeline import defaults
+
+#: Imported by no command at start-up (each costs 0.1 s or more; they are imported where used).
+HEAVY = ("scipy.spatial", "scipy.stats", "scipy.optimize", "scipy.sparse", "torch", "kornia", "pyrender", "trimesh",
+         "matplotlib", "dask", "yourdfpy")
+
+
+def test_default_displacement_written_out_to_the_bit():
+    T = make_T(euler_zyx_to_R([np.pi / 9, 0.0, 0.0]), [-10.0, -60.0, 0.0])
+    assert np.array_equal(defaults.DEFAULT_T_PLANNED_ACTUAL, T)
+    assert defaults.DEFAULT_T_PLANNED_ACTUAL.dtype == np.float64
+
+
+def test_cli_start_up_imports_no_heavy_library():
+    code = "import json, sys, synth.app.cli; print(json.dumps(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    mods = set(json.loads(out.stdout))
+    loaded = sorted(h for h in HEAVY if h in mods)
+    assert loaded == [], f"imported at start-up: {loaded}"
