@@ -35,12 +35,10 @@ test: $(TSTAMP)
 	bash .ci/install-chromium.sh || echo "warning: could not install chromium; the report screenshot test will skip (or fail in CI)"
 	$(PY) -m pytest -q
 
+# every benchmark, and the one table of their figures and targets: benchmarks/results.json
+# (BENCH_ARGS="--quick" for a smoke run, "--only run,extract" for some)
 bench: $(STAMP)
-	$(PY) benchmarks/bench_generate.py
-	$(PY) benchmarks/bench_run.py
-	$(PY) benchmarks/accuracy.py
-	$(PY) benchmarks/bench_blobs.py
-	$(PY) benchmarks/bench_report.py
+	$(PY) benchmarks/run_all.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info
