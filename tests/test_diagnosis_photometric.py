@@ -127,8 +127,9 @@ def _with(ph, y):
     return dataclasses.replace(ph, y=y)
 
 
-#: Nominal nuisances of the synthetic looks: ln M0, beta, phi, ax, ay, b0, bx, by, v0.
-NOMINAL = np.array([math.log(0.5), 0.0, -0.02, 0.0, 0.0, 0.1, 0.0, 0.0, 0.05])
+#: Nominal nuisances of the synthetic looks: ln M0, beta, phi, ax, ay, b0, bx, by, v0, vr.
+NOMINAL = np.array([math.log(0.5), 0.0, -0.02, 0.0, 0.0, 0.1, 0.0, 0.0, 0.05, 0.02])
+V0, B0 = P.NUISANCE.index("v0"), P.NUISANCE.index("b0")  # in a parameter vector
 
 
 def _draw(ph, rng, classes=(), theta_effect=(), nominal=NOMINAL):
@@ -140,11 +141,12 @@ def _draw(ph, rng, classes=(), theta_effect=(), nominal=NOMINAL):
 def test_model_jacobian_matches_finite_differences():
     ph = _photometry(np.random.default_rng(3))
     model = P.PhotometricModel(ph, P.PHOTOMETRIC)
-    theta = np.concatenate([NOMINAL + [0, 0.5, 0, 0.02, -0.03, 0, 0.01, -0.01, 0], [0.2, 1.0, 0.12, 1.5, 1 / 600, 700]])
+    effects = [0.2, 1.0, 0.12, 1.5, 1 / 600, 700]  # vignetting, turbidity, defocus (the focus as its inverse)
+    theta = np.concatenate([NOMINAL + [0, 0.5, 0, 0.02, -0.03, 0, 0.01, -0.01, 0, 0.03], effects])
     _, J = model.predict(theta, jacobian=True)
     Jn = np.zeros_like(J)
     for j in range(len(theta)):
-        h = 1e-9 if j == 13 else 1e-6 * max(1.0, abs(theta[j]))
+        h = 1e-9 if j == P.N_NUISANCE + 4 else 1e-6 * max(1.0, abs(theta[j]))
         a, b = theta.copy(), theta.copy()
         a[j] += h
         b[j] -= h
@@ -170,17 +172,19 @@ def test_synthetic_effect_ranks_first_and_is_recovered(cls, theta):
         assert abs(e.scatter_px_per_m - theta[2]) < SCATTER_TOL_REL * theta[2]
     else:
         true = DefocusBlur(z_focus=1 / theta[0], gain=theta[1])
-        _assert_blur_recovered(e, fits[0].heldout["theta"][8], true, NOMINAL[8], ph.z_mm, BLUR_TOL_REL)
+        _assert_blur_recovered(fits[0], true, NOMINAL, ph, BLUR_TOL_REL)
 
 
-def _assert_blur_recovered(fitted, v0_fitted, true, v0_true, z_mm, tol):
+def _assert_blur_recovered(fit, true, nominal_true, ph, tol):
     """The PSF variance at the frames' depths, the lens's own and the defocus together.
 
     Over a working volume a few tenths of the distance deep, ``v0 + gain^2 (1/z - 1/z_focus)^2``
     is a quadratic in 1/z whose curvature is barely seen: focus, gain and the lens's own PSF trade
     off along it, while the blur at every depth is what the images show."""
-    v_fit = v0_fitted + np.array([fitted.sigma_px(z) for z in z_mm]) ** 2
-    v_true = v0_true + np.array([true.sigma_px(z) for z in z_mm]) ** 2
+    lens = lambda th: th[V0] + th[P.NUISANCE.index("vr")] * ph.rho2[ph.ok]  # noqa: E731
+    z_mm = ph.z_mm[ph.ok]
+    v_fit = lens(fit.heldout["theta"]) + np.array([fit.effects[0].sigma_px(z) for z in z_mm]) ** 2
+    v_true = lens(nominal_true) + np.array([true.sigma_px(z) for z in z_mm]) ** 2
     assert np.sqrt(np.mean((np.sqrt(v_fit) - np.sqrt(v_true)) ** 2)) < tol * np.sqrt(np.mean(v_true))
 
 
@@ -300,14 +304,13 @@ def test_rendered_image_effect_is_found_and_recovered(rendered, name):
         assert abs(e.scatter_px_per_m - true.scatter_px_per_m) < RENDER_SCATTER_TOL_REL * true.scatter_px_per_m
         # the veiling light's change of the background with depth, (V - b0)(1 - t): c and V only as that product
         z = ph.z_mm[ph.ok]
-        b0_true = float(rendered["none"][3][0].heldout["theta_nominal"][5])
+        b0_true = float(rendered["none"][3][0].heldout["theta_nominal"][B0])
         shift = lambda t, b0: (t.veiling - b0) * (1.0 - np.exp(-t.c_per_m * z / 1000.0))  # noqa: E731
-        fit_shift, true_shift = shift(e, fits[0].heldout["theta"][5]), shift(true, b0_true)
+        fit_shift, true_shift = shift(e, fits[0].heldout["theta"][B0]), shift(true, b0_true)
         fit_shift, true_shift = fit_shift - fit_shift.mean(), true_shift - true_shift.mean()
         assert np.sqrt(np.mean((fit_shift - true_shift) ** 2)) < RENDER_VEILING_TOL_REL * np.std(true_shift)
     else:  # the renderer's own PSF: the nominal fit of the folder without effects
-        v0 = float(rendered["none"][3][0].heldout["theta_nominal"][8])
-        _assert_blur_recovered(e, fits[0].heldout["theta"][8], true, v0, ph.z_mm[ph.ok], RENDER_BLUR_TOL_REL)
+        _assert_blur_recovered(fits[0], true, rendered["none"][3][0].heldout["theta_nominal"], ph, RENDER_BLUR_TOL_REL)
 
 
 @pytest.mark.render

@@ -28,7 +28,8 @@ per frame (a free brightness a frame would absorb every effect):
   (:data:`PHASE_MAX`; a Lambertian sphere lit along the optical axis loses
   ``theta^2 / 2``); a lamp to one side (``ax``, ``ay``);
 * ``B = b0 + bx x + by y``: a fixed scene behind, lit unevenly;
-* ``v = v0``: the lens's own PSF.
+* ``v = v0 + vr rho^2``: the lens's own PSF, softer off the axis (field
+  curvature, coma; a flat port's astigmatism; a resampled image).
 
 The candidates add their physics to it (:class:`PhotometricModel`):
 
@@ -50,7 +51,7 @@ The ``image`` stage
 -------------------
 A *signature* model adds smooth trends of every channel in depth and field
 radius to the nominal one (``ln M``: ``z, z^2``; ``B``: ``rho^2, z, z^2``;
-``v``: ``z, z^2, z^3, rho^2``; both fitted linearly, robustly, the nominal
+``v``: ``z, z^2, z^3``; both fitted linearly, robustly, the nominal
 within its bounds). The gap is the size of those trends: the RMS over frames
 of the departure of the signature fit from the nominal fit, every channel in
 each frame's own scale ``sqrt(e^2 + tau^2)`` (below), combined over the
@@ -140,7 +141,7 @@ from synth.effects import DefocusBlur, Turbidity, Vignetting
 
 __all__ = ["Photometry", "measure_photometry", "PhotometricModel", "image_stage", "fit_photometric", "fit_combination",
            "photometric_candidates", "physics_check", "heldout_gaps", "photometric_magnitude", "PHOTOMETRIC",
-           "PHASE_MAX", "CHANNEL_SLACK", "CHANNELS"]
+           "PHASE_MAX", "BETA_MAX", "CHANNEL_SLACK", "CHANNELS", "NUISANCE", "N_NUISANCE", "UNIT"]
 
 #: The image-formation candidates of the vocabulary.
 PHOTOMETRIC = (Vignetting, Turbidity, DefocusBlur)
@@ -287,11 +288,11 @@ def _designs(ph: Photometry, signature: bool) -> list[np.ndarray]:
     zt = _zeta(ph)
     m = [one, lnd, ph.rho2, ph.x, ph.y_field]
     b = [one, ph.x, ph.y_field]
-    v = [one]
+    v = [one, ph.rho2]
     if signature:
         m += [zt, zt ** 2]
         b += [ph.rho2, zt, zt ** 2]
-        v += [zt, zt ** 2, zt ** 3, ph.rho2]
+        v += [zt, zt ** 2, zt ** 3]
     return [np.column_stack(c) for c in (m, b, v)]
 
 
@@ -432,9 +433,11 @@ def image_stage(obs: Observations, rig: RigModel, ds=None, rng: np.random.Genera
 
 # =========================================================================== the candidates' model
 #: Nominal nuisances (the bounds: the phase term's per rig, the PSF variance's at 0).
-_NUISANCE = ("m0", "beta", "phi", "ax", "ay", "b0", "bx", "by", "v0")
+NUISANCE = ("m0", "beta", "phi", "ax", "ay", "b0", "bx", "by", "v0", "vr")
+#: Their number: the effects' parameters follow them in a parameter vector.
+N_NUISANCE = len(NUISANCE)
 #: Their typical sizes (the minimiser's scaling).
-_NUISANCE_SCALE = np.array([0.1, 0.3, 0.05, 0.05, 0.05, 0.01, 0.01, 0.01, 0.05])
+_NUISANCE_SCALE = np.array([0.1, 0.3, 0.05, 0.05, 0.05, 0.01, 0.01, 0.01, 0.05, 0.05])
 #: Function evaluations of one fit.
 MAX_NFEV = 60
 
@@ -485,8 +488,8 @@ class PhotometricModel:
         self.specs = [s for c in order for s in _specs(c)]
         phase = _phase_bound(ph)
         inf = math.inf
-        self.lo = np.array([-inf, 0.0, -phase, -inf, -inf, -inf, -inf, -inf, 0.0] + [s.lo for s in self.specs])
-        self.hi = np.array([inf, BETA_MAX, phase, inf, inf, inf, inf, inf, inf] + [s.hi for s in self.specs])
+        self.lo = np.array([-inf, 0.0, -phase, -inf, -inf, -inf, -inf, -inf, 0.0, -inf] + [s.lo for s in self.specs])
+        self.hi = np.array([inf, BETA_MAX, phase, inf, inf, inf, inf, inf, inf, inf] + [s.hi for s in self.specs])
         self.k = len(self.specs)
         self.lnd = np.log(ph.dist_mm / np.mean(ph.dist_mm[ph.ok]))
         self.z_m = ph.z_mm / 1000.0
@@ -497,16 +500,16 @@ class PhotometricModel:
         """(N, 3) predictions of ``ln M, B, v``; with ``jacobian``, also their (N, 3, P) derivatives."""
         ph, n, P = self.ph, len(self.ph), len(theta)
         one, x, y, r2 = np.ones(n), ph.x, ph.y_field, ph.rho2
-        m0, beta, phi, ax, ay, b0, bx, by, v0 = theta[:9]
+        m0, beta, phi, ax, ay, b0, bx, by, v0, vr = theta[:N_NUISANCE]
         lnM = m0 - beta * self.lnd + phi * r2 + ax * x + ay * y
         Bn = b0 + bx * x + by * y
-        v = v0 * one
+        v = v0 + vr * r2
         J = np.zeros((n, 3, P))
         J[:, 0, :5] = np.column_stack([one, -self.lnd, r2, x, y])
         J[:, 1, 5:8] = np.column_stack([one, x, y])
-        J[:, 2, 8] = 1.0
+        J[:, 2, 8], J[:, 2, 9] = 1.0, r2
         tr, V, gain = one, 0.0, one
-        k = 9
+        k = N_NUISANCE
         for cls in self.classes:
             if cls is Turbidity:
                 c, V, ks = theta[k:k + 3]
@@ -544,7 +547,7 @@ class PhotometricModel:
 
     def effects(self, theta: np.ndarray) -> tuple:
         """The fitted effects as :mod:`synth.effects` objects."""
-        vals = dict(zip([(s.effect, s.name) for s in self.specs], (float(x) for x in theta[9:])))
+        vals = dict(zip([(s.effect, s.name) for s in self.specs], (float(x) for x in theta[N_NUISANCE:])))
         out = []
         for cls in self.classes:
             if cls is Vignetting:
@@ -561,11 +564,12 @@ class PhotometricModel:
     def _start_nuisance(self, idx, S) -> np.ndarray:
         ph = self.ph
         X = _designs(ph, signature=False)
-        th = np.zeros(9)
+        th = np.zeros(N_NUISANCE)
         bm = _robust_lstsq(X[0][idx], ph.y[idx, 0], S[idx, 0], bounds=_brightness_bounds(ph, X[0].shape[1]))
         th[0], th[1], th[2], th[3], th[4] = bm[0], -bm[1], bm[2], bm[3], bm[4]
         th[5:8] = _robust_lstsq(X[1][idx], ph.y[idx, 1], S[idx, 1])
-        th[8] = max(float(np.median(ph.y[idx, 2])), 0.0)
+        bv = _robust_lstsq(X[2][idx], ph.y[idx, 2], S[idx, 2])
+        th[8], th[9] = max(float(bv[0]), 0.0), bv[1]
         return th
 
     def fit(self, idx: np.ndarray, S: np.ndarray, x0: np.ndarray | None = None,
@@ -577,14 +581,14 @@ class PhotometricModel:
         idx : (n,) int
         S : (N, 3) float
             Every frame's channel scales.
-        x0 : (9 + k,) float, optional
+        x0 : (N_NUISANCE + k,) float, optional
             The start (default: the linear nominal fit and the candidates' starts).
         fixed : (k,) float, optional
             The effects' parameters held at these values (only the nuisances fitted).
 
         Returns
         -------
-        theta : (9 + k,) float
+        theta : (N_NUISANCE + k,) float
         """
         if fixed is not None:
             return self._fit_nuisance(idx, S, np.asarray(fixed, float))
@@ -597,13 +601,13 @@ class PhotometricModel:
 
         def fun(th):
             r = ((Y - self.predict(th)[idx]) * W).ravel()
-            return np.concatenate([r, th[9:] * pw])
+            return np.concatenate([r, th[N_NUISANCE:] * pw])
 
         def jac(th):
             _, J = self.predict(th, jacobian=True)
             Jr = -(J[idx] * W[:, :, None]).reshape(-1, len(th))
             Jp = np.zeros((self.k, len(th)))
-            Jp[:, 9:] = np.diag(pw)
+            Jp[:, N_NUISANCE:] = np.diag(pw)
             return np.vstack([Jr, Jp])
 
         base = self._start_nuisance(idx, S)
@@ -624,15 +628,16 @@ class PhotometricModel:
         from scipy.optimize import least_squares
 
         Y, W = self.ph.y[idx], 1.0 / S[idx]
+        n = N_NUISANCE
 
         def full(x):
             return np.concatenate([x, fixed])
 
         sol = least_squares(lambda x: ((Y - self.predict(full(x))[idx]) * W).ravel(),
-                            np.clip(self._start_nuisance(idx, S), self.lo[:9] + 1e-12, self.hi[:9] - 1e-12),
-                            jac=lambda x: -(self.predict(full(x), jacobian=True)[1][idx][:, :, :9]
-                                            * W[:, :, None]).reshape(-1, 9),
-                            bounds=(self.lo[:9], self.hi[:9]), loss="soft_l1", f_scale=LOSS_SCALE,
+                            np.clip(self._start_nuisance(idx, S), self.lo[:n] + 1e-12, self.hi[:n] - 1e-12),
+                            jac=lambda x: -(self.predict(full(x), jacobian=True)[1][idx][:, :, :n]
+                                            * W[:, :, None]).reshape(-1, n),
+                            bounds=(self.lo[:n], self.hi[:n]), loss="soft_l1", f_scale=LOSS_SCALE,
                             x_scale=_NUISANCE_SCALE, max_nfev=MAX_NFEV, method="trf")
         return full(sol.x)
 
@@ -725,7 +730,7 @@ def physics_check(ph: Photometry, classes, heldout: dict) -> str | None:
     for c, g in zip(CHANNELS, gain):
         if g < -CHANNEL_SLACK:
             return f"makes the {c} channel worse on held-out points ({g:.1f})"
-    if ("vignetting" in names and heldout["theta"][2] > PHASE_AGREE * _phase_bound(ph)
+    if ("vignetting" in names and heldout["theta"][NUISANCE.index("phi")] > PHASE_AGREE * _phase_bound(ph)
             and gain[0] < max(CHANNEL_SLACK, AGREE_SHARE * gain[1])):
         return "the target does not dim with the background (a lit backdrop, not the lens)"
     if "vignetting" in names:
