@@ -330,3 +330,92 @@ def test_rendered_image_effects_do_not_bias_blob_areas(rendered, name):
     truth = load_truth(path)
     area_true = np.array([truth["frames"][int(f)]["mask_area_px2"] for f in obs.frames])
     assert abs(np.median(obs.area / area_true - 1.0)) < AREA_BIAS_TOL
+
+
+# ------------------------------------------------------------------ another renderer's look
+def _ray_cast_sphere(K, C, R, bg, lamp, ss=3):
+    """The sphere of radius R at C (camera frame, mm) over a backdrop ``bg``, lit by a point light at ``lamp``
+    (camera frame, mm; its light falls off as 1/d^2), Lambertian with a 20 % emission, ``ss``^2 rays a pixel."""
+    img = bg.copy()
+    h, w = bg.shape
+    z = C[2]
+    r_px = K[0, 0] * R / z * 1.2 + 3
+    cu, cv = K[0, 0] * C[0] / z + K[0, 2], K[1, 1] * C[1] / z + K[1, 2]
+    u0, u1 = int(max(cu - r_px, 0)), int(min(cu + r_px + 1, w))
+    v0, v1 = int(max(cv - r_px, 0)), int(min(cv + r_px + 1, h))
+    if u1 <= u0 or v1 <= v0:
+        return img
+    sub = (np.arange(ss) + 0.5) / ss - 0.5
+    V, U = np.meshgrid((np.arange(v0, v1)[:, None] + sub).ravel(), (np.arange(u0, u1)[:, None] + sub).ravel(),
+                       indexing="ij")
+    d = np.stack([(U - K[0, 2]) / K[0, 0], (V - K[1, 2]) / K[1, 1], np.ones_like(U)], -1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    b = d @ C
+    disc = b * b - C @ C + R * R
+    P_hit = (b - np.sqrt(np.maximum(disc, 0.0)))[..., None] * d
+    n = (P_hit - C) / R
+    to_lamp = lamp - P_hit
+    dist = np.linalg.norm(to_lamp, axis=-1)
+    rad = 0.2 + 0.45 * np.clip(np.sum(n * to_lamp, -1) / dist, 0.0, None) / (dist / 500.0) ** 2
+    win = np.repeat(np.repeat(img[v0:v1, u0:u1], ss, 0), ss, 1)
+    img[v0:v1, u0:u1] = np.where(disc > 0, rad, win).reshape(v1 - v0, ss, u1 - u0, ss).mean(axis=(1, 3))
+    return img
+
+
+def _disc_psf(img, radius_px):
+    """A pillbox (defocus-like) PSF, 8x8 sub-pixel coverage."""
+    r, ss = int(math.ceil(radius_px)) + 1, 8
+    t = (np.arange((2 * r + 1) * ss) + 0.5) / ss - (r + 0.5)
+    y, x = np.meshgrid(t, t, indexing="ij")
+    k = (x * x + y * y <= radius_px ** 2).astype(float).reshape(2 * r + 1, ss, 2 * r + 1, ss).mean(axis=(1, 3))
+    return cv2.filter2D(img, -1, k / k.sum(), borderType=cv2.BORDER_REPLICATE)
+
+
+@pytest.fixture(scope="module")
+def other_renderer(tmp_path_factory):
+    """basecal's folders re-rendered another way: a lamp beside the camera whose light falls off with distance,
+    a textured backdrop, a disc PSF, signal-dependent noise; image effects applied as docs/effects.md defines them."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from pipeline.io.dataset import write_dataset
+    from pipeline.run import run_pipeline
+    from synth.diagnosis.forward import RigModel
+    from synth.diagnosis.stages import observe
+    from synth.generate import GeneratorConfig, generate
+
+    out = {}
+    g = generate(GeneratorConfig(n_points=len(WIDE_GRID), grid=WIDE_GRID, T_base_camera=WIDE_T_BASE_CAMERA, seed=31))
+    for name, effects in (("none", ()), ("vignetting", (Vignetting(strength=0.3),))):
+        rng = np.random.default_rng(32)
+        K = np.array(g.truth["camera_true"]["K"])
+        w, h = g.manifest["camera"]["image_size"]
+        tex = cv2.resize(cv2.GaussianBlur(rng.normal(size=(h // 8, w // 8)), (0, 0), 5.0), (w, h))
+        bg = 0.08 * (1.0 + 0.05 * tex / tex.std())
+        images = {}
+        for fr, ft in zip(g.manifest["frames"], g.truth["frames"]):
+            C = np.array(ft["p_camera_true"])
+            C[:2] += C[2] * np.array(ft["pixel_offset"]) / K[[0, 1], [0, 1]]
+            img = _disc_psf(_ray_cast_sphere(K, C, g.manifest["target"]["radius"], bg, np.array([40.0, -30.0, 0.0])),
+                            0.6)
+            for e in effects:
+                img = img * e.gain(img.shape, K)
+            img = img + rng.normal(size=img.shape) * np.sqrt(4e-4 * np.clip(img, 0, None) + 2e-5)
+            images[fr["image"]] = np.rint(np.clip(img, 0, 1) * 255).astype(np.uint8)
+        path = tmp_path_factory.mktemp(f"other_{name}") / "ds"
+        write_dataset(path, g.manifest, images)
+        run = run_pipeline(path, reference=False)
+        obs = observe(run)
+        ph = P.measure_photometry(obs, RigModel.nominal(run.ds))
+        out[name] = P.photometric_candidates(ph, fold_of_points(obs.points))
+    return out
+
+
+@pytest.mark.render
+def test_another_renderers_look_is_no_image_effect(other_renderer):
+    assert not any(_credible(f) for f in other_renderer["none"]), [(f.name, f.score) for f in other_renderer["none"]]
+
+
+@pytest.mark.render
+def test_vignetting_under_another_renderers_look_is_found(other_renderer):
+    fits = other_renderer["vignetting"]
+    assert fits[0].name == "vignetting" and _credible(fits[0]), [(f.name, f.score, f.heldout["physics"]) for f in fits]
+    assert abs(fits[0].effects[0].strength - 0.3) < RENDER_VIGNETTING_TOL
