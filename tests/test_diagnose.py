@@ -77,7 +77,9 @@ def test_cli_writes_json_report_and_a_usable_effects_file(tilted, tmp_path, caps
     assert set(c) >= {"effect", "params", "gap_before", "gap_after", "shrink", "score"}
     assert doc["verdict"] == ["camera_tilt"] and c["effect"] == "camera_tilt"
     assert abs(c["shrink"] - (1 - c["gap_after"] / c["gap_before"])) < 1e-12
-    assert [s["score"] for s in doc["candidates"]] == sorted((s["score"] for s in doc["candidates"]), reverse=True)
+    # best first: by score, a candidate that breaks a rule of physics (photometric) after the others
+    keys = [(c["physics"] is not None, -c["score"]) for c in doc["candidates"]]
+    assert keys == sorted(keys)
     effects = load_effects_file(out / "effects.json")
     assert [e.name for e in effects] == ["camera_tilt"]
     # the improved simulator is one command away

@@ -30,6 +30,8 @@ from pipeline.io.dataset import DatasetWarning
 from pipeline.run import run_pipeline
 from synth.diagnosis.candidates import CandidateFit, fit_candidate, fold_of_points, geometric_candidates, whitening
 from synth.diagnosis.forward import RigModel, predict_blobs
+from synth.diagnosis.photometric import (PHOTOMETRIC, fit_combination, heldout_gaps, image_stage, measure_photometry,
+                                        photometric_candidates)
 from synth.diagnosis.stages import StageGap, observe, stage_gaps
 from synth.model_from_effects import model_from_effects
 
@@ -71,7 +73,8 @@ class CandidateReport:
     @property
     def credible(self) -> bool:
         """Enough to enter the verdict."""
-        return self.fit.score >= MIN_SCORE and self.shrink >= MIN_SHRINK and self.practical
+        return (self.fit.score >= MIN_SCORE and self.shrink >= MIN_SHRINK and self.practical
+                and self.fit.heldout.get("physics") is None)
 
     def to_json(self) -> dict:
         e = self.fit.effects
@@ -80,7 +83,7 @@ class CandidateReport:
             "params": e[0].values() if len(e) == 1 else {x.name: x.values() for x in e},
             "stage": self.stage, "gap_before": self.gap_before, "gap_after": self.gap_after, "shrink": self.shrink,
             "score": self.fit.score, "k": self.fit.k, "magnitude": list(self.fit.magnitudes),
-            "credible": self.credible,
+            "credible": self.credible, "physics": self.fit.heldout.get("physics"),
         }
 
 
@@ -192,7 +195,8 @@ def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None,
         run = run_pipeline(path, reference=False)
     obs = observe(run)
     rig = RigModel.nominal(run.ds)
-    gaps = stage_gaps(obs, rig, rng)
+    photometry = measure_photometry(obs, rig)
+    gaps = stage_gaps(obs, rig, rng, image_gap=image_stage(obs, rig, run.ds, rng, photometry=photometry))
     tick("stages")
     sig = [g for g in gaps if g.significant]
     first = sig[0].stage if sig else None
@@ -207,37 +211,46 @@ def diagnose(path: str | os.PathLike, *, rng: np.random.Generator | None = None,
     for cls in geometric_candidates(rig):
         singles.append(_report(obs, fit_candidate(obs, rig, [cls], W, folds), stage, nominal))
         tick(cls.name)
-    singles.sort(key=lambda c: -c.fit.score)
+    for fit in photometric_candidates(photometry, folds, progress=tick):
+        singles.append(CandidateReport(fit, "image", *heldout_gaps(fit)))
+    # best first; a candidate that breaks a rule of physics (synth.diagnosis.photometric) after the others
+    singles.sort(key=lambda c: (c.fit.heldout.get("physics") is not None, -c.fit.score))
     verdict = [singles[0]] if singles and singles[0].credible else []
     candidates = list(singles)
-    if not verdict or _still_significant(obs, rig, verdict[0].fit.effects, gaps, rng):
+    if not verdict or _still_significant(obs, rig, verdict[0].fit.effects, gaps, rng, photometry):
         # one effect is not enough (none is credible, or the best leaves a significant gap): try pairs
         top = [c for c in singles[:PAIR_TOP] if c.fit.score > 0]
         best_score = verdict[0].fit.score if verdict else -np.inf
         for i, a in enumerate(top):
             for b in top[i + 1:]:
                 classes = [type(a.fit.effects[0]), type(b.fit.effects[0])]
-                pair = _report(obs, fit_candidate(obs, rig, classes, W, folds), stage, nominal)
+                fit = fit_combination(obs, rig, classes, photometry, W, folds)
+                pair = (CandidateReport(fit, "image", *heldout_gaps(fit)) if all(c in PHOTOMETRIC for c in classes)
+                        else _report(obs, fit, stage, nominal))
                 tick(pair.fit.name)
                 candidates.append(pair)
                 # a pair (the flexible option) must explain the gap: its held-out gap within the noise
-                explains = pair.gap_after <= by_stage[stage].threshold
+                explains = pair.gap_after <= by_stage[pair.stage].threshold
                 if pair.credible and explains and pair.fit.score > max(a.fit.score, b.fit.score) + PAIR_GAIN \
                         and pair.fit.score > best_score:
                     verdict, best_score = [pair], pair.fit.score
-        candidates.sort(key=lambda c: -c.fit.score)
-    after, unexplained, transform = _after(obs, rig, run, gaps, verdict, rng, path)
+        candidates.sort(key=lambda c: (c.fit.heldout.get("physics") is not None, -c.fit.score))
+    after, unexplained, transform = _after(obs, rig, run, gaps, verdict, rng, path, photometry)
     return Diagnosis(gaps, first, candidates, verdict, after, unexplained, transform, run, notes, obs, rig)
 
 
-def _still_significant(obs, rig, effects, gaps, rng) -> bool:
+def _still_significant(obs, rig, effects, gaps, rng, photometry) -> bool:
     """Whether a held-out-relevant stage stays significant with ``effects`` in the simulator."""
+    image = {g.stage: g for g in gaps}.get("image")
+    if image is not None and image.significant and image_stage(obs, rig, rng=rng, photometry=photometry,
+                                                               effects=effects).significant:
+        return True
     after = stage_gaps(obs, rig.with_effects(effects), rng, repeats=20, camera_chain=False)
     by = {g.stage: g for g in after}
     return any(by[s].significant for s in HELDOUT_STAGES)
 
 
-def _after(obs, rig, run, gaps, verdict, rng, path):
+def _after(obs, rig, run, gaps, verdict, rng, path, photometry):
     """Every stage with the verdict's effects in the model, the unexplained share, the transform before/after.
 
     The stages after are those of ``basecal run --model`` with the verdict's
@@ -257,13 +270,15 @@ def _after(obs, rig, run, gaps, verdict, rng, path):
             warnings.simplefilter("ignore", DatasetWarning)
             fixed = run_pipeline(path, reference=False, model=lambda ds: model_from_effects(ds, effects))
         obs2 = observe(fixed)
-        after = stage_gaps(obs2, RigModel.nominal(fixed.ds), rng)
+        after = stage_gaps(obs2, RigModel.nominal(fixed.ds), rng,
+                           image_gap=image_stage(obs, rig, rng=rng, photometry=photometry, effects=effects))
         c = fixed.consistency
         transform.update({"camera_after_sigma": None if c is None else c.sigma,
                           "camera_after": None if "camera" not in fixed.estimates
                           else fixed.estimates["camera"].result.T_planned_actual.tolist()})
     except (ValueError, RuntimeError):  # the corrected model cannot run (e.g. an image effect only): predictions only
-        after = stage_gaps(obs, rig.with_effects(effects), rng, camera_chain=False)
+        after = stage_gaps(obs, rig.with_effects(effects), rng, camera_chain=False,
+                           image_gap=image_stage(obs, rig, rng=rng, photometry=photometry, effects=effects))
     stage = first.stage if first.stage in HELDOUT_STAGES else verdict[0].stage
     g0 = by[stage]
     best = verdict[0]

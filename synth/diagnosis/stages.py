@@ -7,7 +7,7 @@ sensor chains:
 =================  ========  =====================================================================
 stage              chain     statistic (median over frames, a robust figure)
 =================  ========  =====================================================================
-``image``          camera    photometric trends the nominal model has none of (:mod:`.photometric`)
+``image``          camera    photometric trends the nominal model has none of, in units of the noise (:mod:`.photometric`)
 ``centroid``       camera    ``|uv_measured - uv_predicted|``, px
 ``area``           camera    ``|A_measured / A_predicted - 1|``, relative
 ``depth``          camera    ``|z_camera - z_encoders|`` in the camera frame, mm
@@ -42,7 +42,7 @@ __all__ = ["STAGES", "StageGap", "Observations", "observe", "stage_statistics", 
 
 #: The stages in data-flow order: ``(name, chain, unit)``.
 STAGES = (
-    ("image", "camera", "relative"),
+    ("image", "camera", "sigma"),
     ("centroid", "camera", "px"),
     ("area", "camera", "relative"),
     ("depth", "camera", "mm"),
