@@ -271,11 +271,25 @@ class Effect:
 
 
 def _gaussian_blur(radiance: np.ndarray, sigma_px: float) -> np.ndarray:
+    """A Gaussian blur of variance ``sigma_px**2`` on the pixel grid, exact for any sigma.
+
+    The kernel is the discrete Gaussian ``exp(-t) I_n(t)`` with ``t = sigma**2``
+    (the pixel grid's own Gaussian, whose variance is exactly ``t``); a sampled
+    continuous Gaussian (OpenCV's) loses most of its variance below 0.5 px
+    (sigma 0.3 px blurs as 0.09 px).
+    """
     import cv2
+    from scipy.special import ive
 
     if not sigma_px > 1e-3:
         return radiance
-    return cv2.GaussianBlur(radiance, (0, 0), sigmaX=float(sigma_px), borderType=cv2.BORDER_REPLICATE)
+    t = float(sigma_px) ** 2
+    r = int(np.ceil(5.0 * sigma_px)) + 1
+    k = ive(np.arange(-r, r + 1), t)
+    k = (k / k.sum()).astype(np.float64)
+    src = np.asarray(radiance, dtype=np.float64)
+    out = cv2.sepFilter2D(src, -1, k, k, borderType=cv2.BORDER_REPLICATE)
+    return out.astype(radiance.dtype, copy=False)
 
 
 def _add_dist(cam: TrueCamera, index: list[int], values: list[float]) -> TrueCamera:

@@ -72,6 +72,8 @@ CENTRE_VS_SILHOUETTE_PX = 0.3
 LSB = 2
 #: A target radius error of 1-8 % moves the silhouette's centroid by far less than this, px.
 RADIUS_CENTROID_TOL_PX = 0.02
+#: The image blur's sigma against the stated one, px (the discrete Gaussian is exact to rounding).
+BLUR_SIGMA_TOL_PX = 1e-3
 
 SMALL = dict(n_points=4, seed=4, pixel_std=0.0, image_noise_std=0.0)
 
@@ -500,6 +502,30 @@ def test_turbidity_lowers_contrast_with_depth_and_keeps_the_silhouettes(base):
 
 
 @pytest.mark.render
+def _discrete_gaussian(img: np.ndarray, sigma: float) -> np.ndarray:
+    """An independent blur of exact variance sigma**2: scipy's convolution with exp(-t) I_n(t), t = sigma**2."""
+    from scipy.ndimage import convolve1d
+    from scipy.special import ive
+
+    r = int(np.ceil(6 * sigma)) + 2
+    k = ive(np.arange(-r, r + 1), sigma**2)
+    k /= k.sum()
+    return convolve1d(convolve1d(img, k, axis=0, mode="nearest"), k, axis=1, mode="nearest")
+
+
+@pytest.mark.parametrize("sigma", [0.2, 0.3, 0.5, 1.0, 2.5])
+def test_image_blur_has_the_stated_variance_even_below_half_a_pixel(sigma):
+    from synth.effects import _gaussian_blur
+
+    img = np.zeros((61, 61))
+    img[30, 30] = 1.0
+    out = _gaussian_blur(img, sigma)
+    x = np.arange(61) - 30
+    assert abs(out.sum() - 1) < 1e-12
+    assert abs(np.sqrt(out.sum(axis=0) @ x**2) - sigma) < BLUR_SIGMA_TOL_PX
+    assert abs(np.sqrt(out.sum(axis=1) @ x**2) - sigma) < BLUR_SIGMA_TOL_PX
+
+
 def test_defocus_blur_follows_each_frames_depth_and_keeps_the_silhouettes():
     grid = np.array([[200.0, -80.0, 100.0], [340.0, -80.0, 180.0], [200.0, 80.0, 180.0], [340.0, 80.0, 100.0]])
     base = _with(grid=grid)  # two depths
@@ -511,7 +537,7 @@ def test_defocus_blur_follows_each_frames_depth_and_keeps_the_silhouettes():
     for rel, f in zip(base.images, ds.truth["frames"]):
         sigma = e.sigma_px(f["p_camera_true"][2])
         sigmas.append(sigma)
-        expected = cv2.GaussianBlur(base.images[rel].astype(float), (0, 0), sigmaX=sigma, borderType=cv2.BORDER_REPLICATE)
+        expected = _discrete_gaussian(base.images[rel].astype(float), sigma)
         assert np.abs(ds.images[rel] - expected).max() <= LSB, rel
     assert min(sigmas) > 0.5 and np.ptp(sigmas) > 0.05  # the frames' depths differ, so do their blurs
 
