@@ -38,10 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
+from cameras.silhouette import area_law_constant
 from cameras.transforms import invert_T, make_T
 from pipeline import defaults
+from pipeline.io.dataset import write_dataset
+from pipeline.robot.kinematics import DHRobot, IKError, fk, ik, zebra_zero_like
 from synth.effects import Effect, FrameContext, TrueCamera
-from synth.render import CameraWarp
+from synth.render import CameraWarp, TargetRenderer, coverage_centroid
 
 __all__ = ["GeneratorConfig", "GeneratedDataset", "generate", "generate_to_folder", "GENERATOR_VERSION"]
 
@@ -179,10 +182,6 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
     synth.render.RenderError
         No headless EGL rendering here.
     """
-    from cameras.silhouette import area_law_constant
-    from pipeline.robot.kinematics import DHRobot, IKError, fk, ik, zebra_zero_like
-    from synth.render import TargetRenderer, coverage_centroid
-
     cfg.validate()
     rng = np.random.default_rng(cfg.seed)
     T_planned_actual = np.asarray(cfg.T_planned_actual, dtype=float)
@@ -341,8 +340,6 @@ def generate(cfg: GeneratorConfig, *, progress: bool = False) -> GeneratedDatase
 
 def generate_to_folder(out: str | Path, cfg: GeneratorConfig, *, overwrite: bool = False, progress: bool = False):
     """Generate and write a dataset folder atomically; returns ``(GeneratedDataset, seconds)``."""
-    from pipeline.io.dataset import write_dataset
-
     t0 = time.perf_counter()
     ds = generate(cfg, progress=progress)
     write_dataset(out, ds.manifest, ds.images, truth=ds.truth, overwrite=overwrite)

@@ -48,7 +48,8 @@ from pipeline.replanning.replan import (
     virtual_grid,
 )
 from pipeline.replanning.control import _quat_error_vec
-from synth.app.replan_cmd import ReplanError, add_replan_parser, grid_from_dataset, main
+from synth.app.cli import main as basecal_main
+from synth.app.replan_cmd import ReplanError, add_replan_parser, grid_from_dataset
 from pipeline.replanning.trajectory import CircleTrajectory, default_circle
 from pipeline.defaults import default_grid
 
@@ -431,8 +432,8 @@ def test_cli_replan_unreachable_is_one_line_with_time_and_reason(demo_result, tm
         args.func(args)
     msg = str(ei.value)
     assert "\n" not in msg and "unreachable" in msg and "t = 0.000 s" in msg
-    assert main(argv[1:]) == 2
+    assert basecal_main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("basecal: error: trajectory unreachable") and "t = 0.000 s" in err[0]
-    assert main(["/nonexistent/result.json", "--out", str(tmp_path / "y")]) == 2
+    assert basecal_main(["replan", "/nonexistent/result.json", "--out", str(tmp_path / "y")]) == 2
     assert "no such result file" in capsys.readouterr().err

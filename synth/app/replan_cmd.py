@@ -30,14 +30,20 @@ import argparse
 import csv
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from cameras.transforms import R_to_quat, invert_T, log_se3, rotation_angle, vec6_from_T
+from pipeline.defaults import default_grid
+from pipeline.io.dataset import Dataset, DatasetError, load_dataset, load_truth
+from pipeline.io.export import ResultError, load_result
+from pipeline.replanning.replan import TrajectoryError, simulate, velocity_space_calibration, virtual_grid
+from pipeline.replanning.trajectory import Trajectory, default_circle, load_trajectory_csv
 from pipeline.robot import robot_from_dataset
+from pipeline.robot.kinematics import DHRobot, fk_batch
 from synth.app.common import dataset_root, input_path, output_path, refuse_inside
 
 __all__ = [
@@ -53,7 +59,6 @@ __all__ = [
     "plot_path_world",
     "plot_vc_error",
     "format_replan_summary",
-    "main",
 ]
 
 MODES_CLI = ("position", "pose", "velocity-space", "none")
@@ -108,7 +113,6 @@ def load_result_transform(path: str | os.PathLike, sensor: str | None = None) ->
     ------
     ReplanError
     """
-    from pipeline.io.export import ResultError, load_result
 
     try:  # checks every estimate's transform and covariance, names the field
         res = load_result(path, sensor)
@@ -167,9 +171,6 @@ def grid_from_dataset(dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     ReplanError
         Fewer than 3 points with joints in both sessions.
     """
-    from cameras.transforms import R_to_quat
-    from pipeline.io.dataset import Dataset, load_dataset
-    from pipeline.robot.kinematics import DHRobot, fk_batch
 
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False, on_bad_frame="drop")
     if ds.robot.dh is None:
@@ -252,11 +253,6 @@ def replan(
     ReplanError
         Bad inputs, or an unreachable / singular trajectory (with its time and reason).
     """
-    from cameras.transforms import invert_T, log_se3, rotation_angle, vec6_from_T
-    from pipeline.io.dataset import DatasetError, load_dataset, load_truth
-    from pipeline.robot.kinematics import DHRobot
-    from pipeline.replanning.replan import TrajectoryError, simulate, velocity_space_calibration, virtual_grid
-    from pipeline.replanning.trajectory import Trajectory, default_circle, load_trajectory_csv
 
     t0 = time.perf_counter()
     if mode not in MODES_CLI:
@@ -303,7 +299,6 @@ def replan(
             if ds is not None and ds.grid is not None and len(ds.grid) >= 3:
                 pts = np.asarray(ds.grid, float)
             else:
-                from pipeline.defaults import default_grid
 
                 pts = default_grid(18)
             p0, q0, pd, qd = virtual_grid(T_est, pts)
@@ -399,7 +394,6 @@ def write_outputs(outcome: ReplanOutcome, out_dir: str | os.PathLike, *, sample_
     dict
         Output name to path (also stored in ``outcome.files`` and the summary).
     """
-    from cameras.transforms import R_to_quat
 
     sim = outcome.simulation
     out = Path(out_dir)
@@ -666,18 +660,3 @@ def cmd_replan(args) -> int:
     print(format_replan_summary(outcome))
     print(f"outputs written to {out}: " + ", ".join(Path(p).name for p in files.values()))
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m synth.app.replan_cmd RESULT.json ...``: the command on its own.
-
-    Failures print one line, ``basecal: error: ...``, on stderr and return 2
-    (as :func:`synth.app.cli.main` does).
-    """
-    from synth.app.cli import main as basecal_main
-
-    return basecal_main(["replan", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

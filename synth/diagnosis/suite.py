@@ -35,6 +35,7 @@ import numpy as np
 from cameras.transforms import make_T
 from synth.diagnosis.diagnose import diagnose
 from synth.effects import OUT_OF_VOCABULARY, VOCABULARY, CameraTilt, Effect
+from synth.generate import GeneratorConfig, generate_to_folder
 
 __all__ = ["SuiteCase", "suite_config", "suite_grid", "suite_cases", "run_case", "run_suite", "summarise",
            "typical", "DRAWS", "PAIRS", "NONES", "TARGETS", "format_table"]
@@ -70,8 +71,6 @@ def suite_grid(n_points: int = 32) -> np.ndarray:
 
 def suite_config(effects=(), seed: int = 0, n_points: int = 32, name: str = "suite"):
     """The generator configuration of a suite case: the wide-field rig (targets over most of the image)."""
-    from synth.generate import GeneratorConfig
-
     grid = suite_grid(n_points)
     return GeneratorConfig(n_points=len(grid), seed=seed, grid=grid, T_base_camera=SUITE_T_BASE_CAMERA.copy(),
                            effects=tuple(effects), name=name)
@@ -149,8 +148,6 @@ def _hidden_truth(folder: Path):
 
 def run_case(case: SuiteCase, work: Path, n_points: int = 32) -> dict:
     """Generate one case, diagnose it blind, score it; returns the table row."""
-    from synth.generate import generate_to_folder
-
     folder = work / case.case_id
     t0 = time.perf_counter()
     generate_to_folder(folder, suite_config(case.effects, case.seed, n_points, case.case_id), overwrite=True)
