@@ -164,7 +164,9 @@ def test_run_writes_result_json(full_run):
     assert len(online) == res["sensors"]["fused"]["n_updates"] == 2 * N_POINTS
     assert sum(o["sensor"] == "camera" for o in online) == res["sensors"]["camera"]["n_pairs"] == N_POINTS
     assert sum(o["sensor"] == "encoders" for o in online) == res["sensors"]["encoders"]["n_pairs"] == N_POINTS
-    assert online[-1]["translation_mm"] == pytest.approx(res["translation_mm"], abs=1e-9)
+    # the filter ends at its frozen-weight fixed point, the fused estimate is the exact ML of the same
+    # measurements (S(R) in the cost): apart by the dS/dR term, ~1e-4 of the fused one-sigma here
+    assert online[-1]["translation_mm"] == pytest.approx(res["translation_mm"], abs=1e-3 * min(res["std"][:3]))
 
 
 def test_run_estimates_match_truth(full_run, truth):

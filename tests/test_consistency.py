@@ -33,6 +33,8 @@ DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
 CAM_STD_XY, CAM_STD_Z = 0.3, 1.2
 #: Encoder-like point noise, mm.
 ENC_STD = 0.05
+#: The fused estimate (exact ML) against the filter's end point (frozen weights), sigmas.
+FILTER_VS_EXACT_SIGMA = 0.05
 #: Trials of the false-alarm test, and the most alarms allowed (1 %; 0.1 % expected).
 FALSE_ALARM_TRIALS = 300
 FALSE_ALARM_MAX = 3
@@ -107,7 +109,10 @@ def test_consistent_sensors_fuse_with_the_filter():
     c = check_consistency(est["camera"], est["encoders"])
     fu = fuse_sensors({"camera": cam, "encoders": enc}, est, c)
     assert c.consistent and fu.decision == "kalman" and fu.trusted and not fu.excluded
-    np.testing.assert_allclose(fu.T_planned_actual, fu.result.T_planned_actual)
+    # the fused estimate is the exact ML of the filter's measurements (S(R) in the cost); the filter
+    # ends at the frozen-weight fixed point: apart by the dS/dR term, a small fraction of a sigma
+    d = log_se3(fu.T_planned_actual @ invert_T(fu.result.T_planned_actual))
+    assert np.sqrt(d @ np.linalg.solve(fu.covariance, d)) < FILTER_VS_EXACT_SIGMA
 
 
 # ------------------------------------------------------------------ on the demo dataset

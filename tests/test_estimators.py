@@ -26,6 +26,7 @@ from cameras.transforms import (
     vec6_from_T,
 )
 from pipeline.estimation.estimators import (
+    ML_TOL_SIGMA,
     OUTLIER_THRESHOLD,
     DegenerateGeometryError,
     EstimateResult,
@@ -87,6 +88,12 @@ def xi_error(T_true, T_hat):
 def nees(T_true, res: EstimateResult) -> float:
     e = xi_error(T_true, res.T_planned_actual)
     return float(e @ np.linalg.solve(res.covariance, e))
+
+
+def sigma_distance(T_a, T_b, cov):
+    """``|xi|`` of ``T_a = exp_se3(xi) @ T_b`` in the metric of ``cov`` (sigmas)."""
+    e = xi_error(T_a, T_b)
+    return float(np.sqrt(e @ np.linalg.solve(cov, e)))
 
 
 def max_err(T_true, T_hat):
@@ -464,7 +471,8 @@ def test_gross_outlier_is_flagged_and_does_not_move_the_estimate():
     keep = np.arange(18) != k
     ref = estimate_weighted(ppn[keep], pan[keep], Cp[keep], Ca[keep])
     assert ref.info["n_outliers"] == 0
-    assert max_err(ref.T_planned_actual, res.T_planned_actual) < 1e-8
+    # the same stationary point, each within ML_TOL_SIGMA of it (in sigmas of the estimate)
+    assert sigma_distance(ref.T_planned_actual, res.T_planned_actual, ref.covariance) < 3 * ML_TOL_SIGMA
     np.testing.assert_allclose(res.covariance, ref.covariance, rtol=1e-6)
     assert nees(T_PAPER, res) < chi2.ppf(0.999, 6)
     # the unweighted closed form is dragged by it: far outside the weighted estimate's ellipsoid
@@ -509,9 +517,16 @@ def test_weighted_residual_jacobian_matches_finite_differences():
     L = _residual_cholesky(T_hat[:3, :3], Cp, Ca)  # frozen, as in the linearisation
     e_of = lambda xi: whitened_residuals_and_jacobian(exp_se3(xi) @ T_hat, pp, pa, L)[0]  # noqa: E731
     r_of = lambda xi: pp - apply_T(exp_se3(xi) @ T_hat, pa)  # noqa: E731
+
+    def e_exact(xi):  # S(R) inside: the factor re-computed at every T
+        T = exp_se3(xi) @ T_hat
+        return whitened_residuals_and_jacobian(T, pp, pa, _residual_cholesky(T[:3, :3], Cp, Ca))[0]
+
     _, A = whitened_residuals_and_jacobian(T_hat, pp, pa, L)
+    _, A_exact = whitened_residuals_and_jacobian(T_hat, pp, pa, L, Ca)
     J = residual_jacobian_xi(T_hat, pa)
-    for analytic, fun in ((A, e_of), (J, r_of)):
+    assert np.abs(A_exact - A).max() > 1e-3 * np.abs(A).max()  # the dS/dR term is not negligible here
+    for analytic, fun in ((A, e_of), (J, r_of), (A_exact, e_exact)):
         num = _fd(fun, np.zeros(6), 1e-6)
         ana = analytic.reshape(-1, 6)
         assert np.abs(num - ana).max() < FD_RTOL * np.abs(ana).max()
@@ -598,8 +613,8 @@ from pipeline.estimation.estimators import (  # noqa: E402
     paper_normal_equations,
     register,
     unit_weight_covariance,
-    weighted_normal_equations,
 )
+from pipeline.estimation.normal_equations import MLProblem, ml_terms  # noqa: E402
 
 #: A batch of one against the single path: same core functions, rounding only (mm, rad entries of T) ...
 BATCH_SINGLE_TOL = 1e-9
@@ -690,11 +705,16 @@ def test_normal_equations_are_those_of_the_analytic_jacobians():
     Jx = residual_jacobian_xi(T, pa)
     _, _, H = unit_weight_covariance(T[:3, :3], T[:3, 3], pp, pa, w)
     np.testing.assert_allclose(H, np.einsum("n,nij,nik->jk", w, Jx, Jx), rtol=1e-12, atol=1e-9)
-    # the weighted ML's: sum A^T A and sum A^T e of the whitened residuals
+    # the weighted ML's: its Gauss-Newton matrix is sum A^T A of the frozen whitened Jacobian, its
+    # exact gradient sum A^T e of the whitened residual with S(R) inside (both finite-difference checked)
     L = _residual_cholesky(T[:3, :3], Cp, Ca)
     e, A = whitened_residuals_and_jacobian(T, pp, pa, L)
-    H, g, d2 = weighted_normal_equations(pp[None], pa[None], Cp[None], Ca[None], T[None, :3, :3], T[None, :3, 3],
-                                         np.ones((1, len(pp))))
+    _, A_exact = whitened_residuals_and_jacobian(T, pp, pa, L, Ca)
+    prob = MLProblem(pp[None], pa[None], Cp[None], Ca[None])
+    cost, g, H, d2, pd = ml_terms(prob, T[None, :3, :3], T[None, :3, 3], np.ones((len(pp), 1)))
     np.testing.assert_allclose(H[0], np.einsum("nij,nik->jk", A, A), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(g[0], np.einsum("nij,ni->j", A, e), rtol=1e-10, atol=1e-10)
-    np.testing.assert_allclose(d2[0], np.sum(e * e, axis=1), rtol=1e-10)
+    np.testing.assert_allclose(g[0], np.einsum("nij,ni->j", A_exact, e), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(d2[:, 0], np.sum(e * e, axis=1), rtol=1e-10)
+    assert cost[0] == pytest.approx(0.5 * np.sum(e * e), rel=1e-12) and pd[0]
+    _, g_frozen, *_ = ml_terms(prob, T[None, :3, :3], T[None, :3, 3], np.ones((len(pp), 1)), exact=False)
+    np.testing.assert_allclose(g_frozen[0], np.einsum("nij,ni->j", A, e), rtol=1e-10, atol=1e-10)

@@ -17,10 +17,14 @@ from pipeline.defaults import DEFAULT_T_PLANNED_ACTUAL
 
 #: Trials a level in the efficiency test (the benchmark runs 10,000).
 TRIALS = 2500
-#: Batched and library estimates of the same draw agree to this many sigma. The library's
-#: Levenberg-Marquardt stops where its frozen-weight step stops lowering the full cost, a
-#: little short of the IRLS fixed point the batch solves to (up to ~0.05 sigma seen).
-AGREE_SIGMA = 0.1
+#: Batched and library estimates of the same draw agree to this many sigma: one implementation
+#: (the single estimate is the batch of one), so rounding only, and the per-point fusion of the
+#: 'weighted' row's data done point by point or at once.
+AGREE_SIGMA = 1e-6
+#: ... and their covariances (relative).
+AGREE_COV_RTOL = 1e-6
+#: basecal run's fused estimate on consistent data: efficiency at every level (issue 14).
+FUSED_EFFICIENCY = 0.95
 #: Monte-Carlo standard errors allowed below the efficiency target.
 MC_SIGMAS = 3.0
 
@@ -100,8 +104,7 @@ def test_batched_estimators_equal_the_library(rig, pixel_std):
             T, cov, _ = lib[name]
             dev = np.abs(log_se3(batch[name][0][m] @ invert_T(T))) / np.sqrt(np.diag(cov))
             assert np.all(dev < AGREE_SIGMA), (name, m, dev)
-            np.testing.assert_allclose(batch[name][1][m], cov, rtol=0.02 if name == "fused" else 1e-3,
-                                       atol=1e-3 * np.abs(cov).max())
+            np.testing.assert_allclose(batch[name][1][m], cov, rtol=AGREE_COV_RTOL, atol=1e-9 * np.abs(cov).max())
 
 
 def test_closed_form_equals_scipy_align_vectors_and_the_library(rig):
@@ -117,17 +120,40 @@ def test_closed_form_equals_scipy_align_vectors_and_the_library(rig):
         np.testing.assert_allclose(T[m], estimate_closed_form(pp[m], pa[m]).T_planned_actual, atol=1e-10)
 
 
-def test_fused_batch_is_the_kalman_filters_estimate(rig):
-    """The filter folds early measurements with weights at an intermediate rotation; its final
-    estimate matches the batch solve closely on almost every draw."""
+#: The sweeps' fused row against basecal run's stages on the same pairs (sigmas): the same
+#: estimator from two starts (the run starts from the Kalman filter's end point), each within
+#: ML_TOL_SIGMA of the stationary point.
+RUN_AGREE_SIGMA = 1e-4
+
+
+def _point_pairs(sensor, pp, pa, cp, ca):
+    from pipeline.estimation.pairs import PointPairs
+
+    n = len(pp)
+    return PointPairs(sensor, np.arange(n), np.arange(n), np.arange(n, 2 * n), pp, pa, cp, ca)
+
+
+def test_fused_row_is_what_basecal_run_does(rig):
+    """The fused row (consistency test, then the fused ML or the fallback) is basecal run's stages 5-6:
+    on consistent draws the fused estimate, on a draw with the encoders biased the fallback."""
+    from pipeline.estimation.consistency import check_consistency
+    from pipeline.estimation.stages import estimate_sensor, fuse_sensors
+
     r = mc.rig_at(rig, "pixel_std", 0.3)
-    draws = mc.draw_measurements(r, 20, np.random.default_rng(5))
-    T = mc.estimate_all_batch(draws)["fused"][0]
-    devs = []
-    for m in range(20):
-        Tk, cov, _ = mc.estimate_all_library(mc._draw_pairs(draws, m))["fused"]
-        devs.append(np.max(np.abs(log_se3(T[m] @ invert_T(Tk))) / np.sqrt(np.diag(cov))))
-    assert np.median(devs) < 0.02 and max(devs) < 1.0, devs
+    draws = mc.draw_measurements(r, 6, np.random.default_rng(5))
+    draws.enc_pa[5] += [0.6, -0.4, 0.3]  # an encoder bias far beyond the encoders' noise
+    batch = get_estimator("fused").estimate_batch(*draws.sensor("both"), sensors=draws.labels("both"))
+    assert batch.info["consistent"].tolist() == [True] * 5 + [False]
+    for m in range(6):
+        pairs = {s: _point_pairs(s, *(a[m] for a in draws.sensor(s))) for s in ("camera", "encoders")}
+        est = {s: estimate_sensor(p, reference=False) for s, p in pairs.items()}
+        cons = check_consistency(est["camera"], est["encoders"])
+        fusion = fuse_sensors(pairs, est, cons)
+        assert fusion.trusted == bool(batch.info["consistent"][m])
+        dev = log_se3(batch.T_planned_actual[m] @ invert_T(fusion.T_planned_actual))
+        assert np.sqrt(dev @ np.linalg.solve(fusion.covariance, dev)) < RUN_AGREE_SIGMA, m
+        np.testing.assert_allclose(batch.covariance[m], fusion.covariance, rtol=1e-4)
+    assert fusion.fallback_sensor == batch.info["fallback_sensor"][5]  # a rigid shift: both fit their noise
 
 
 def test_library_backend_gives_the_batch_numbers(rig):
@@ -144,11 +170,11 @@ def test_efficient_estimators_reach_the_bound(pixel_sweep):
     levels = pixel_sweep.data["sweeps"][0]["levels"]
     assert [lv["value"] for lv in levels][0] == pytest.approx(0.1) and levels[-1]["value"] == pytest.approx(3.0)
     for lv in levels:
-        for name in ("weighted", "fused"):
+        for name, target in (("weighted", 0.9), ("fused", FUSED_EFFICIENCY)):
             e = lv["estimators"][name]
             assert e["n_ok"] == TRIALS
             for w in ("t", "r"):
-                assert e[f"efficiency_{w}"] >= 0.9 - MC_SIGMAS * e[f"efficiency_{w}_se"], (lv["value"], name, w, e)
+                assert e[f"efficiency_{w}"] >= target - MC_SIGMAS * e[f"efficiency_{w}_se"], (lv["value"], name, w, e)
                 assert e[f"efficiency_{w}"] <= 1.0 + MC_SIGMAS * e[f"efficiency_{w}_se"], (lv["value"], name, w, e)
 
 
@@ -182,16 +208,15 @@ def test_reported_covariances_are_honest(pixel_sweep):
     from synth.accuracy.crlb import nees_band
 
     levels = pixel_sweep.data["sweeps"][0]["levels"]
-    for name in ("weighted", "fused"):
+    for name in mc.ESTIMATORS:  # the unweighted baselines too: they report a sandwich covariance
         means = []
         for lv in levels:
             n = lv["estimators"][name]["nees"]
-            lo, hi = nees_band(n["n"], probability=0.999)  # 16 checks: a Bonferroni-wide band each
+            lo, hi = nees_band(n["n"], probability=0.9999)  # 48 checks: a Bonferroni-wide band each
             assert lo <= n["mean"] <= hi, (name, lv["value"], n)
             means.append(n["mean"])
-        lo, hi = nees_band(TRIALS * len(levels))  # and the pooled 95 % band
+        lo, hi = nees_band(TRIALS * len(levels), probability=0.999)  # and the pooled band
         assert lo <= np.mean(means) <= hi, (name, means)
-    assert levels[0]["estimators"]["closed_form"]["nees"]["mean"] > 7.0  # the unweighted one is not
 
 
 # --------------------------------------------------------------------------- seeding and scale-out

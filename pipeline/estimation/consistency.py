@@ -24,8 +24,8 @@ import numpy as np
 
 from cameras.transforms import log_so3, skew
 
-__all__ = ["Consistency", "PointConsistency", "check_consistency", "disagreement", "residual_consistency", "CONSISTENCY_LEVEL",
-           "PARAMETERS"]
+__all__ = ["Consistency", "PointConsistency", "check_consistency", "disagreement", "residual_consistency",
+           "residual_p_value", "CONSISTENCY_LEVEL", "PARAMETERS"]
 
 #: The sensors are called inconsistent when their disagreement is beyond this
 #: quantile of its distribution under agreement (a false alarm in 1 of 1000 runs).
@@ -163,19 +163,41 @@ def residual_consistency(result) -> float:
     if result.mahalanobis is None:
         return 1.0
     m = np.asarray(result.mahalanobis, float)[np.asarray(result.inliers, bool)]
-    dof = 3 * len(m) - 6
-    return _chi2_sf(float(np.sum(m**2)), dof) if dof > 0 else 1.0
+    return float(residual_p_value(np.sum(m**2), len(m)))
+
+
+def residual_p_value(m2_sum, n_pairs):
+    """``P(chi2(3 n - 6) >= m2_sum)``: the residual test of :func:`residual_consistency` on arrays.
+
+    Parameters
+    ----------
+    m2_sum : float or (...,) float
+        Sum of the inlier pairs' squared Mahalanobis residuals.
+    n_pairs : int or (...,) int
+        Number of inlier pairs.
+
+    Returns
+    -------
+    float or (...,) float
+        1 where ``3 n - 6 <= 0``.
+    """
+    from scipy.stats import chi2  # slow to import: only when needed
+
+    dof = 3 * np.asarray(n_pairs) - 6
+    return np.where(dof > 0, chi2.sf(m2_sum, np.maximum(dof, 1)), 1.0)
 
 
 def _relative(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``d = [t_a - t_b, log(R_a R_b^T)]`` and ``G``, the map from the left perturbation ``xi`` to it.
+    """``d = [t_a - t_b, log(R_a R_b^T)]`` and ``G``, the map from the left perturbation ``xi`` to it
+    ((..., 4, 4) transforms: (..., 6) and (..., 6, 6)).
 
     An estimate ``T = exp_se3(xi) @ T_true`` has translation ``exp(omega) t + rho``,
     so to first order ``d t = rho - skew(t) omega``: ``G = [[I, -skew(t)], [0, I]]``.
     """
-    d = np.concatenate([T_a[:3, 3] - T_b[:3, 3], log_so3(T_a[:3, :3] @ T_b[:3, :3].T)])
-    G = np.eye(6)
-    G[:3, 3:] = -skew(T_b[:3, 3])
+    d = np.concatenate([T_a[..., :3, 3] - T_b[..., :3, 3],
+                        log_so3(T_a[..., :3, :3] @ np.swapaxes(T_b[..., :3, :3], -1, -2))], axis=-1)
+    G = np.broadcast_to(np.eye(6), d.shape[:-1] + (6, 6)).copy()
+    G[..., :3, 3:] = -skew(T_b[..., :3, 3])
     return d, G
 
 
@@ -184,22 +206,23 @@ def disagreement(T_a: np.ndarray, cov_a: np.ndarray, T_b: np.ndarray, cov_b: np.
 
     Parameters
     ----------
-    T_a, T_b : (4, 4) float
-    cov_a, cov_b : (6, 6) float
+    T_a, T_b : (4, 4) or (M, 4, 4) float
+    cov_a, cov_b : (6, 6) or (M, 6, 6) float
         Covariances of their left perturbations ``xi``.
 
     Returns
     -------
-    d : (6,) float
+    d : (6,) or (M, 6) float
         ``[t_a - t_b (mm), log(R_a R_b^T) (rad)]``.
-    S : (6, 6) float
+    S : (6, 6) or (M, 6, 6) float
         Its covariance.
-    m2 : float
+    m2 : float or (M,) float
         ``d^T S^-1 d``, chi-square with 6 dof when both are right.
     """
     d, G = _relative(np.asarray(T_a, float), np.asarray(T_b, float))
-    S = G @ (np.asarray(cov_a, float) + np.asarray(cov_b, float)) @ G.T
-    return d, S, float(d @ np.linalg.solve(S, d))
+    S = G @ (np.asarray(cov_a, float) + np.asarray(cov_b, float)) @ np.swapaxes(G, -1, -2)
+    m2 = np.einsum("...i,...i->...", d, np.linalg.solve(S, d[..., None])[..., 0])
+    return d, S, (float(m2) if d.ndim == 1 else m2)
 
 
 def check_consistency(camera, encoders, camera_points=None, encoder_points=None) -> Consistency:

@@ -9,10 +9,17 @@ forms (``estimate_batch``) run on the same code:
   :func:`paper_residual_and_jacobian` (one problem, the definition) and
   :func:`paper_normal_equations` (``J^T J``, ``J^T f`` from the point sets'
   moments), :func:`euler_cov_to_xi_cov`;
-* the closed form: :func:`unit_weight_covariance`;
-* the weighted maximum likelihood: :func:`weighted_normal_equations` (IRLS
-  weights of a robust loss), with :func:`whitened_residuals_and_jacobian` the
-  same residual in the whitened form a least-squares solver takes.
+* the closed form: :func:`unit_weight_covariance`, and for every unweighted
+  fit the honest covariance under the points' own covariances,
+  :func:`sandwich_covariance`;
+* the weighted maximum likelihood: its exact cost, gradient (with the
+  ``dS/dR`` term) and Gauss-Newton matrix, :func:`ml_terms`, and the
+  Levenberg-Marquardt that every problem of a batch runs on them,
+  :func:`solve_ml` (one problem is the batch of one), in a trial-last layout
+  (:class:`MLProblem`); :func:`ml_covariance`; with
+  :func:`whitened_residuals_and_jacobian` the same residual in the whitened
+  form a least-squares solver takes (``scipy.optimize.least_squares``, the
+  peer of ``benchmarks/bench_estimators.py``).
 
 Frames, units and the ``xi`` convention are those of
 :mod:`pipeline.estimation.estimators`. Pure numpy; no file I/O.
@@ -34,7 +41,12 @@ __all__ = [
     "residual_jacobian_xi",
     "unit_weight_covariance",
     "whitened_residuals_and_jacobian",
-    "weighted_normal_equations",
+    "MLProblem",
+    "ml_terms",
+    "ml_covariance",
+    "solve_ml",
+    "information_sum",
+    "sandwich_covariance",
 ]
 
 _EX, _EY, _EZ = np.eye(3)
@@ -65,13 +77,6 @@ def inverse_sym3(S: np.ndarray) -> np.ndarray:
     out[..., 2, 2] = a * e - b * b
     out /= (a * A + b * B + c * C)[..., None, None]
     return out
-
-
-def _rotate_covs(R: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """``R C_n R^T`` for (M, 3, 3) rotations and (M, N, 3, 3) covariances (one matmul a trial)."""
-    M, N = C.shape[:2]
-    A = (R @ np.swapaxes(C, 1, 2).reshape(M, 3, 3 * N)).reshape(M, 3, N, 3).transpose(0, 2, 1, 3)
-    return (A.reshape(M, N * 3, 3) @ np.swapaxes(R, 1, 2)).reshape(M, N, 3, 3)
 
 
 # --------------------------------------------------------------------------
@@ -280,7 +285,7 @@ def residual_jacobian_xi(T_planned_actual, p_actual) -> np.ndarray:
         d r_i / d omega = -d(R_d q_i)/d omega = +skew(q_i)
 
     i.e. ``d r_i / d xi = -[I, -skew(T_hat p_actual_i)]``. The estimators' normal
-    equations (:func:`unit_weight_covariance`, :func:`weighted_normal_equations`)
+    equations (:func:`unit_weight_covariance`, :func:`information_sum`)
     are sums of ``J_i^T W_i J_i`` with this ``J_i``, written out.
 
     Parameters
@@ -370,24 +375,34 @@ def _residual_cholesky(R: np.ndarray, Cp: np.ndarray, Ca: np.ndarray) -> np.ndar
         ) from None
 
 
-def whitened_residuals_and_jacobian(T_planned_actual, p_planned, p_actual, L) -> tuple[np.ndarray, np.ndarray]:
+def whitened_residuals_and_jacobian(T_planned_actual, p_planned, p_actual, L, cov_actual=None) -> tuple[np.ndarray, np.ndarray]:
     """Whitened residuals and their Jacobian w.r.t. the left perturbation (a least-squares solver's form).
 
     ``e_i = L_i^-1 r_i`` with ``r_i = p_planned_i - T p_actual_i`` and ``L_i``
-    the (frozen) lower Cholesky factor of the residual covariance ``S_i``;
-    ``A_i = L_i^-1 d r_i/d xi`` (see :func:`residual_jacobian_xi`). The weighted
-    estimator solves the same problem through its normal equations
-    (:func:`weighted_normal_equations`: ``sum A^T A = sum J^T S^-1 J``,
-    ``sum A^T e = sum J^T S^-1 r``), with ``S`` re-evaluated at every iterate
-    (with the current ``R``) but held when linearising, as in iteratively
-    re-weighted least squares; the extra terms of ``dS/dR`` have zero mean at the truth.
+    the lower Cholesky factor of the residual covariance
+    ``S_i = cov_planned_i + R cov_actual_i R^T``; ``0.5 |e|^2`` is the weighted
+    estimator's Gaussian cost (:func:`ml_terms`) when ``L`` is that of ``S(R)``
+    at this ``T``.
+
+    Without ``cov_actual``, ``L`` is held (frozen): ``A_i = L_i^-1 d r_i/d xi``
+    (see :func:`residual_jacobian_xi`), whose normal equations are the
+    Gauss-Newton matrix of :func:`ml_terms` (``sum A^T A = sum J^T S^-1 J``).
+    With ``cov_actual`` (the ``(N, 3, 3)`` of ``S``), ``A`` is the exact
+    Jacobian of ``e`` with ``L = chol(S(R))`` inside: for the rotation
+    direction ``k``, ``dS_k = skew(e_k) C' - C' skew(e_k)`` (``C' = R cov_actual R^T``)
+    moves the factor by ``dL_k = L Phi(L^-1 dS_k L^-T)`` (``Phi``: the lower
+    triangle, half the diagonal), so ``d e / d omega_k = L^-1 d r/d omega_k
+    - Phi(L^-1 dS_k L^-T) e``; then ``A^T e`` is the exact gradient of
+    :func:`ml_terms`.
 
     Parameters
     ----------
     T_planned_actual : (4, 4) float
     p_planned, p_actual : (N, 3) float, mm
     L : (N, 3, 3) float
-        Lower Cholesky factors of ``S_i`` (mm).
+        Lower Cholesky factors of ``S_i`` (mm) at ``T_planned_actual``.
+    cov_actual : (N, 3, 3) float, mm^2, optional
+        For the exact Jacobian.
 
     Returns
     -------
@@ -398,6 +413,15 @@ def whitened_residuals_and_jacobian(T_planned_actual, p_planned, p_actual, L) ->
     J = residual_jacobian_xi(T_planned_actual, p_actual)
     e = np.linalg.solve(L, r[..., None])[..., 0]
     A = np.linalg.solve(L, J)
+    if cov_actual is not None:
+        R = np.asarray(T_planned_actual, dtype=float)[:3, :3]
+        Cr = R @ np.asarray(cov_actual, dtype=float) @ R.T
+        Li = np.linalg.inv(L)
+        low = np.tril(np.ones((3, 3))) - 0.5 * np.eye(3)
+        for k in range(3):
+            E = skew(np.eye(3)[k])
+            X = Li @ (E @ Cr - Cr @ E) @ np.swapaxes(Li, -1, -2)
+            A[..., 3 + k] -= ((X * low) @ e[..., None])[..., 0]
     return e, A
 
 
@@ -414,29 +438,222 @@ def _rho(z: np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]:
     raise ValueError(f"loss must be one of {_LOSSES}, got {loss!r}")
 
 
-def weighted_normal_equations(pp, pa, cp, ca, R, t, mask, loss: str = "linear", f2: float = 1.0,
-                              newton: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Whitened normal equations of the weighted cost at ``(R, t)``, M problems at once.
+def _apply_step(R: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``exp_se3(delta) @ T`` on rotation and translation parts, (M, ...) batched."""
+    Rd = exp_so3(delta[..., 3:])
+    return Rd @ R, (Rd @ t[..., None])[..., 0] + delta[..., :3]
 
-    ``S_n = cp_n + R ca_n R^T`` evaluated at ``R`` and held (IRLS),
-    ``W_n = S_n^-1``, the residual ``r_n = pp_n - q_n`` with ``q_n = R pa_n + t``
-    and its Jacobian ``J_n = [-I, skew(q_n)]`` (:func:`residual_jacobian_xi`);
-    each pair weighted by ``mask_n rho'(d_n^2 / f2)`` with ``d_n^2 = r_n^T W_n r_n``
-    (the robust loss's IRLS weight).
 
-    With ``newton`` (Huber loss), trials whose pairs lie mostly in the loss's
-    quadratic zone get Newton's curvature instead of IRLS's: where the loss is
-    linear (z > 1) it has none along the residual, ``H_n -= rho'/d^2 u u^T`` with
-    ``u = J^T W r``; the same stationary point, reached quadratically near it;
-    only where at most a third of the pairs are in the linear zone (H stays
-    well positive).
+# --------------------------------------------------------------------------
+# the exact maximum likelihood: trial-last arrays, one Levenberg-Marquardt for 1 or M problems
+# --------------------------------------------------------------------------
+#
+# Layout: a vector field is (3, N, M) and a symmetric 3x3 field (6, N, M) in the order
+# xx, yy, zz, xy, xz, yz (component first, trial last), and a per-trial rotation (3, 3, M):
+# every operation is then an elementwise one on contiguous (N, M) planes with the trial's
+# numbers broadcast along the fast axis, and a sum over the points is a sum over axis 0.
+
+#: Packed index of entry (i, j) of a symmetric 3x3 field.
+_SYM_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+_SYM_INDEX = ((0, 3, 4), (3, 1, 5), (4, 5, 2))
+#: Levenberg-Marquardt: the damping of a first rejected step (every problem starts undamped, at
+#: Gauss-Newton's step; a rejected step multiplies the damping by 10, an accepted one divides it by 10,
+#: down to 0 below ``LM_LAMBDA_MIN``) and the damping at which a problem gives up.
+LM_LAMBDA0 = 1e-4
+LM_LAMBDA_MIN = 1e-9
+LM_LAMBDA_MAX = 1e12
+#: Points x trials above which a batch is solved in blocks of trials (the planes stay in cache).
+ML_BLOCK_ELEMENTS = 60_000
+
+
+def _trials_last(a: np.ndarray) -> np.ndarray:
+    """(M, N, 3) -> (3, N, M) contiguous."""
+    return np.ascontiguousarray(np.moveaxis(a, (0, 1, 2), (2, 1, 0)))
+
+
+def _sym_trials_last(C: np.ndarray) -> np.ndarray:
+    """(M, N, 3, 3) symmetric -> (6, N, M) contiguous (off the diagonal ``0.5 (C_ij + C_ji)``, as
+    :func:`_as_covs` symmetrises one problem's)."""
+    out = np.empty((6, C.shape[1], C.shape[0]))
+    for k, (i, j) in enumerate(_SYM_PAIRS):
+        out[k] = C[:, :, i, j].T if i == j else (0.5 * (C[:, :, i, j] + C[:, :, j, i])).T
+    return out
+
+
+def _rot_sym(Rc: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``R C R^T`` of a (6, N, M) field with (3, 3, N, M) rotations (:func:`_planes`)."""
+    c = [[C[_SYM_INDEX[i][j]] for j in range(3)] for i in range(3)]
+    A = []  # A = R C, row by row
+    for i in range(3):
+        row = []
+        for j in range(3):
+            a = Rc[i, 0] * c[0][j]
+            a += Rc[i, 1] * c[1][j]
+            a += Rc[i, 2] * c[2][j]
+            row.append(a)
+        A.append(row)
+    out = np.empty_like(C)
+    for k, (i, j) in enumerate(_SYM_PAIRS):
+        o = out[k]
+        np.multiply(A[i][0], Rc[j, 0], out=o)
+        o += A[i][1] * Rc[j, 1]
+        o += A[i][2] * Rc[j, 2]
+    return out
+
+
+def _inv_sym(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of a (6, ...) symmetric field and whether each matrix is positive definite."""
+    a, e, i, b, c, f = S
+    W = np.empty_like(S)
+    A, B, C, E, F, I = W[0], W[3], W[4], W[1], W[5], W[2]
+    np.multiply(e, i, out=A)
+    A -= f * f
+    np.multiply(c, f, out=B)
+    B -= b * i
+    np.multiply(b, f, out=C)
+    C -= c * e
+    np.multiply(a, i, out=E)
+    E -= c * c
+    np.multiply(c, b, out=F)
+    F -= a * f
+    np.multiply(a, e, out=I)
+    I -= b * b
+    det = a * A
+    det += b * B
+    det += c * C
+    pd = (a > 0) & (I > 0) & (det > 0)
+    det[~pd] = np.nan
+    np.divide(1.0, det, out=det)
+    W *= det
+    return W, pd
+
+
+def _sym_mv(S: np.ndarray, v) -> list:
+    """``S v`` of a (6, ...) symmetric field and a 3-vector field."""
+    out = []
+    for i in range(3):
+        k0, k1, k2 = _SYM_INDEX[i]
+        o = S[k0] * v[0]
+        o += S[k1] * v[1]
+        o += S[k2] * v[2]
+        out.append(o)
+    return out
+
+
+def _cross(a, b) -> list:
+    out = []
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        o = a[j] * b[k]
+        o -= a[k] * b[j]
+        out.append(o)
+    return out
+
+
+def _planes(R: np.ndarray, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A trial's rotation and translation repeated over its ``n`` points: (3, 3, n, M) and (3, n, M)
+    (an elementwise operation with a full plane is ~3x faster than one broadcasting a row)."""
+    M = R.shape[0]
+    Rc = np.empty((3, 3, n, M))
+    Rc[...] = np.moveaxis(R, 0, -1)[:, :, None, :]
+    tc = np.empty((3, n, M))
+    tc[...] = t.T[:, None, :]
+    return Rc, tc
+
+
+def _rotate_points(Rc: np.ndarray, tc: np.ndarray, p: np.ndarray) -> list:
+    """``R p + t`` of a (3, N, M) field with (3, 3, N, M) rotations and (3, N, M) translations (:func:`_planes`)."""
+    out = []
+    for i in range(3):
+        o = Rc[i, 0] * p[0]
+        o += Rc[i, 1] * p[1]
+        o += Rc[i, 2] * p[2]
+        o += tc[i]
+        out.append(o)
+    return out
+
+
+def information_sum(C: np.ndarray, q, w: np.ndarray | None = None) -> np.ndarray:
+    """``sum_n w_n K_n^T C_n K_n`` (M, 6, 6) for a (6, N, M) symmetric field, ``K_n = [-I, skew(q_n)]``.
+
+    ``K`` is the residual Jacobian of :func:`residual_jacobian_xi`, so the
+    blocks are ``[[C, -C skew(q)], [skew(q) C, -skew(q) C skew(q)]]``. With
+    ``C = S^-1`` it is the weighted estimator's normal matrix
+    (``sum J^T W J``); with ``C = S`` the meat of a sandwich covariance.
+    """
+    Cw = C if w is None else C * w
+    rows = [[Cw[_SYM_INDEX[i][j]] for j in range(3)] for i in range(3)]
+    P = [_cross(rows[i], q) for i in range(3)]  # P = C skew(q): row i is c_i x q
+    M = C.shape[-1]
+    H = np.empty((M, 6, 6))
+    for k, (i, j) in enumerate(_SYM_PAIRS):
+        H[:, i, j] = H[:, j, i] = Cw[k].sum(0)
+        # bottom-right: -skew(q) P, entry (i, j) = -(q x P[:, j])_i
+        a, b = (i + 1) % 3, (i + 2) % 3
+        d = q[a] * P[b][j]
+        d -= q[b] * P[a][j]
+        H[:, 3 + i, 3 + j] = H[:, 3 + j, 3 + i] = -d.sum(0)
+    for i in range(3):
+        for j in range(3):
+            H[:, i, 3 + j] = H[:, 3 + j, i] = -P[i][j].sum(0)
+    return H
+
+
+class MLProblem:
+    """M problems of paired points in the trial-last layout (see above), built once per solve.
 
     Parameters
     ----------
     pp, pa : (M, N, 3) float, mm
     cp, ca : (M, N, 3, 3) float, mm^2
+    """
+
+    __slots__ = ("pp", "pa", "cp", "ca")
+
+    def __init__(self, pp, pa, cp, ca, *, packed: bool = False):
+        if packed:
+            self.pp, self.pa, self.cp, self.ca = pp, pa, cp, ca
+        else:
+            self.pp, self.pa = _trials_last(pp), _trials_last(pa)
+            self.cp, self.ca = _sym_trials_last(cp), _sym_trials_last(ca)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(M, N)``."""
+        return self.pp.shape[2], self.pp.shape[1]
+
+    def take(self, idx) -> "MLProblem":
+        """The problems ``idx`` (an index array) alone."""
+        return MLProblem(self.pp[..., idx], self.pa[..., idx], self.cp[..., idx], self.ca[..., idx], packed=True)
+
+
+def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, loss: str = "linear", f2: float = 1.0,
+             *, exact: bool = True, newton: bool = False, hessian: bool = True):
+    """The (robust) maximum-likelihood cost of M problems at ``(R, t)``, its gradient and a Gauss-Newton matrix.
+
+    The cost of a problem is ``0.5 f2 sum_n mask_n rho(d_n^2 / f2)`` with the
+    squared Mahalanobis distance ``d_n^2 = r_n^T S_n(R)^-1 r_n`` of the residual
+    ``r_n = pp_n - R pa_n - t`` and its covariance ``S_n(R) = cp_n + R ca_n R^T``
+    *at this R* (for ``loss="linear"``, ``0.5 sum d^2``: the negative log
+    likelihood with the true points eliminated, up to a constant). Its exact
+    gradient w.r.t. the left perturbation ``xi`` (``T <- exp_se3(xi) @ T``),
+    with ``u = S^-1 r`` and the IRLS weight ``w = mask rho'``::
+
+        g_rho   = -sum w u
+        g_omega =  sum w (u x q + u x (R ca R^T) u)          q = R pa + t
+
+    where the last term is ``dS/dR`` (``exact``; without it, the frozen-``S``
+    equations of iteratively re-weighted least squares, whose root is biased
+    by ``F^-1 grad(0.5 log det S)`` when both sets are anisotropic). ``H`` is
+    ``sum w J^T S^-1 J`` (Gauss-Newton, ``J`` of :func:`residual_jacobian_xi`);
+    with ``newton`` the Huber loss's curvature along the residual is removed
+    for the pairs in its linear zone (trials with at most a third of them
+    there), so that the step is Newton's near the solution.
+
+    Parameters
+    ----------
+    prob : MLProblem
     R : (M, 3, 3), t : (M, 3)
-    mask : (M, N) float
+    mask : (N, M) float
         1 for the pairs in the cost, 0 for the others.
     loss : {"linear", "huber", "cauchy"}
     f2 : float
@@ -444,46 +661,257 @@ def weighted_normal_equations(pp, pa, cp, ca, R, t, mask, loss: str = "linear", 
 
     Returns
     -------
-    H : (M, 6, 6)
-        ``sum_n w_n J_n^T W_n J_n``.
-    g : (M, 6)
-        ``sum_n w_n J_n^T W_n r_n`` (the step is ``-H^-1 g``).
-    d2 : (M, N)
-        Squared Mahalanobis distances of every pair (masked or not).
+    cost : (M,) float
+    g : (M, 6) float
+    H : (M, 6, 6) float or None
+        None without ``hessian``.
+    d2 : (N, M) float
+        Every pair's squared Mahalanobis distance (masked or not).
+    pd : (M,) bool
+        Every ``S_n`` positive definite.
     """
-    M, N = pp.shape[:2]
-    W = inverse_sym3(cp + _rotate_covs(R, ca))
-    q = pa @ np.swapaxes(R, 1, 2) + t[:, None]
-    r = pp - q
-    Wr = (W @ r[..., None])[..., 0]
-    d2 = np.einsum("mni,mni->mn", r, Wr)
-    w = mask if loss == "linear" else _rho(d2 / f2, loss)[1] * mask
-    Ww = W * w[..., None, None]
-    Wwr = Wr * w[..., None]
-    Q = skew(q)
-    WQ = Ww @ Q
-    H = np.empty((M, 6, 6))
-    H[:, :3, :3] = Ww.sum(1)
-    Htr = -WQ.sum(1)
-    H[:, :3, 3:] = Htr
-    H[:, 3:, :3] = np.swapaxes(Htr, 1, 2)
-    Qs = np.swapaxes(Q.reshape(M, N * 3, 3), 1, 2)  # (M, 3, 3N): sum_n Q_n^T X_n = Qs @ X stacked
-    H[:, 3:, 3:] = Qs @ WQ.reshape(M, N * 3, 3)
-    g = np.empty((M, 6))
-    g[:, :3] = -Wwr.sum(1)
-    g[:, 3:] = (Qs @ Wwr.reshape(M, N * 3, 1))[..., 0]
+    pa, pp = prob.pa, prob.pp
+    Rc, tc = _planes(R, t, pa.shape[1])
+    q = _rotate_points(Rc, tc, pa)
+    r = [pp[i] - q[i] for i in range(3)]
+    Ca = _rot_sym(Rc, prob.ca)
+    W, pd = _inv_sym(prob.cp + Ca)
+    u = _sym_mv(W, r)
+    d2 = u[0] * r[0]
+    d2 += u[1] * r[1]
+    d2 += u[2] * r[2]
+    pd = pd.all(0) & np.isfinite(d2).all(0)
+    if loss == "linear":
+        w = mask
+        cost = 0.5 * (mask * d2).sum(0)
+    else:
+        rho, drho = _rho(d2 / f2, loss)
+        w = drho * mask
+        cost = 0.5 * f2 * (mask * rho).sum(0)
+    if exact:  # u x q + u x (R ca R^T) u = u x (q + (R ca R^T) u)
+        v = _cross(u, [a + b for a, b in zip(q, _sym_mv(Ca, u))])
+    else:
+        v = _cross(u, q)
+    g = np.empty((R.shape[0], 6))
+    for i in range(3):
+        g[:, i] = -(w * u[i]).sum(0)
+        g[:, 3 + i] = (w * v[i]).sum(0)
+    if not hessian:
+        return cost, g, None, d2, pd
+    H = information_sum(W, q, w)
     if newton and loss == "huber":
-        lin = (d2 / f2 > 1.0) & (mask > 0)
-        if lin.any():
-            k = np.flatnonzero(lin.any(1) & (lin.sum(1) * 3 <= mask.sum(1)))
-            lk = lin[k]
-            c = np.where(lk, w[k] / np.where(lk, d2[k], 1.0), 0.0)
-            u = np.concatenate([-Wr[k], -np.cross(q[k], Wr[k])], axis=2)  # (K, N, 6)
-            H[k] -= np.einsum("mn,mni,mnj->mij", c, u, u)
-    return H, g, d2
+        lin = (d2 > f2) & (mask > 0)
+        k = np.flatnonzero(lin.any(0) & (lin.sum(0) * 3 <= mask.sum(0)))
+        if len(k):
+            c = np.where(lin[:, k], w[:, k] / np.where(lin[:, k], d2[:, k], 1.0), 0.0)
+            u6 = np.stack([-u[0][:, k], -u[1][:, k], -u[2][:, k], v[0][:, k], v[1][:, k], v[2][:, k]])  # (6, N, K)
+            a = np.ascontiguousarray(np.moveaxis(u6, 2, 0))  # (K, 6, N)
+            H[k] -= (a * np.moveaxis(c, 1, 0)[:, None, :]) @ np.swapaxes(a, 1, 2)
+    return cost, g, H, d2, pd
 
 
-def _apply_step(R: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``exp_se3(delta) @ T`` on rotation and translation parts, (M, ...) batched."""
-    Rd = exp_so3(delta[..., 3:])
-    return Rd @ R, (Rd @ t[..., None])[..., 0] + delta[..., :3]
+def ml_covariance(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, loss: str = "linear",
+                  f2: float = 1.0) -> np.ndarray:
+    """The covariance (M, 6, 6) of a (robust) maximum-likelihood estimate at ``(R, t)``.
+
+    With the IRLS weights ``w_n = mask_n rho'(d_n^2 / f2)`` at the solution,
+    the M-estimator's sandwich ``A^-1 B A^-1`` with ``A = sum w J^T S^-1 J``
+    and ``B = sum w^2 J^T S^-1 J`` (the score ``w J^T S^-1 r`` has covariance
+    ``w^2 J^T S^-1 J``); for the Gaussian loss (or no pair beyond the Huber
+    corner) ``A = B``, the Fisher information, and the covariance its inverse.
+    NaN where ``A`` is singular.
+    """
+    Rc, tc = _planes(R, t, prob.pa.shape[1])
+    q = _rotate_points(Rc, tc, prob.pa)
+    W, _ = _inv_sym(prob.cp + _rot_sym(Rc, prob.ca))
+    if loss == "linear":
+        w = mask
+    else:
+        r = [prob.pp[i] - q[i] for i in range(3)]
+        u = _sym_mv(W, r)
+        w = _rho((u[0] * r[0] + u[1] * r[1] + u[2] * r[2]) / f2, loss)[1] * mask
+    A = information_sum(W, q, w)
+    with np.errstate(all="ignore"):
+        Ai = np.linalg.inv(A)
+        if loss == "linear":
+            return _sym(Ai)
+        robust = np.flatnonzero(np.any(w != mask, axis=0))
+        cov = _sym(Ai)
+        if len(robust):
+            B = information_sum(W[..., robust], [x[:, robust] for x in q], (w * w)[:, robust])
+            cov[robust] = _sym(Ai[robust] @ B @ Ai[robust])
+    return cov
+
+
+def _solve6(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``H^-1 g`` for (K, 6, 6) and (K, 6); NaN rows where ``H`` is singular or not finite."""
+    try:
+        return np.linalg.solve(H, g[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.full(g.shape, np.nan)
+        for k in range(len(H)):
+            try:
+                out[k] = np.linalg.solve(H[k], g[k])
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def solve_ml(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, loss: str = "linear", f2: float = 1.0,
+             *, max_iter: int = 50, tol: float = 1e-5, exact: bool = True, newton_after: int = 0, active=None,
+             on_iteration=None, check=None):
+    """Levenberg-Marquardt on the cost of :func:`ml_terms`, M problems at once (one is the batch of one).
+
+    Every problem has its own damping ``lam`` (0 at first: Gauss-Newton's
+    step): the step solves ``(H + lam diag(H)) delta = -g`` and is accepted
+    where it does not raise *the same cost* (``lam`` / 10, 0 below
+    :data:`LM_LAMBDA_MIN`), else ``lam`` x 10 (at least :data:`LM_LAMBDA0`)
+    and retry. A problem has
+    converged when the Gauss-Newton step to the stationary point is below
+    ``tol`` in the metric of ``H`` (the Newton decrement ``sqrt(g^T H^-1 g)``:
+    for the Gaussian loss, ``H`` is the Fisher information, so this is the
+    distance to the stationary point in sigmas of the estimate); it stops
+    unconverged at ``max_iter`` or when ``lam`` exceeds :data:`LM_LAMBDA_MAX`.
+
+    Parameters
+    ----------
+    prob : MLProblem
+    R : (M, 3, 3), t : (M, 3)
+        The start.
+    mask : (N, M) float
+    loss, f2, exact
+        As in :func:`ml_terms`.
+    max_iter : int
+    tol : float
+        Stationarity threshold, sigmas.
+    newton_after : int
+        Iterations after which the Huber loss's Newton curvature is used.
+    active : (M,) bool, optional
+        The problems to solve (the others are returned at their start, ``ok`` False).
+    on_iteration : callable, optional
+        ``on_iteration(R, t, cost)`` at the start and after every iteration (for one problem's history).
+    check : callable, optional
+        ``check(H, iteration)`` before every step (a single problem's rank test).
+
+    Returns
+    -------
+    R : (M, 3, 3), t : (M, 3)
+    converged : (M,) bool
+    iterations : (M,) int
+    cost : (M,) float
+    d2 : (N, M) float
+        Squared Mahalanobis distances at the solution.
+    H : (M, 6, 6) float
+        The Gauss-Newton matrix at the solution (the Fisher information for
+        ``loss="linear"``).
+    ok : (M,) bool
+        Finite, positive-definite problems (the others are left at their start).
+    """
+    M = R.shape[0]
+    R, t = np.array(R, dtype=float), np.array(t, dtype=float)
+    cost, g, H, d2, ok = ml_terms(prob, R, t, mask, loss, f2, exact=exact)
+    ok &= np.isfinite(cost) & np.all(np.isfinite(g), axis=1)
+    if active is not None:
+        ok &= active
+    if on_iteration is not None:
+        on_iteration(R, t, cost)
+    lam = np.zeros(M)
+    conv = np.zeros(M, dtype=bool)
+    iters = np.zeros(M, dtype=int)
+    act = np.flatnonzero(ok)
+    cur, sub, sub_mask = np.arange(M), prob, mask
+    for it in range(max_iter):
+        if len(act) == 0:
+            break
+        if check is not None:
+            check(H[act], it + 1)
+        with np.errstate(all="ignore"):
+            d0 = _solve6(H[act], g[act])
+            dec2 = np.einsum("ki,ki->k", d0, g[act])
+        done = (dec2 >= 0) & (dec2 <= tol * tol)
+        conv[act[done]] = True
+        bad = ~np.isfinite(dec2)
+        ok[act[bad]] = False
+        act = act[~done & ~bad]
+        if len(act) == 0:
+            break
+        if len(act) <= len(cur) // 2:
+            cur, sub, sub_mask = act, prob.take(act), mask[:, act]
+        delta = -d0[~done & ~bad]
+        damped = np.flatnonzero(lam[act] > 0)
+        if len(damped):
+            k = act[damped]
+            Hk = H[k]
+            with np.errstate(all="ignore"):
+                delta[damped] = -_solve6(Hk + lam[k, None, None] * np.einsum("kii->ki", Hk)[:, :, None] * np.eye(6),
+                                         g[k])
+        Rn, tn = R[cur].copy(), t[cur].copy()
+        pos = np.searchsorted(cur, act)
+        Rn[pos], tn[pos] = _apply_step(R[act], t[act], delta)
+        c2, g2, H2, d22, ok2 = ml_terms(sub, Rn, tn, sub_mask, loss, f2, exact=exact, newton=it >= newton_after)
+        acc = ok2[pos] & np.isfinite(c2[pos]) & (c2[pos] <= cost[act])
+        ia, pa_ = act[acc], pos[acc]
+        R[ia], t[ia], cost[ia], g[ia], H[ia] = Rn[pa_], tn[pa_], c2[pa_], g2[pa_], H2[pa_]
+        d2[:, ia] = d22[:, pa_]
+        lam[ia] = np.where(lam[ia] * 0.1 < LM_LAMBDA_MIN, 0.0, lam[ia] * 0.1)
+        rej = act[~acc]
+        lam[rej] = np.maximum(lam[rej] * 10.0, LM_LAMBDA0)
+        iters[act] += 1
+        if on_iteration is not None:
+            on_iteration(R, t, cost)
+        act = act[lam[act] <= LM_LAMBDA_MAX]
+    return R, t, conv & ok, iters, cost, d2, H, ok
+
+
+def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.ndarray, cp, ca,
+                        w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The covariance of a (weighted) least-squares fit under the points' own covariances: a sandwich.
+
+    A fit that minimises ``sum w_n |r_n|^2`` (the closed form, the paper's
+    Gauss-Newton) has, to first order, the error ``H^-1 sum w_n J_n^T r_n``
+    with ``H = sum w_n J_n^T J_n``; with the residual covariance
+    ``S_n = cp_n + R ca_n R^T`` its covariance is::
+
+        H^-1 (sum w_n^2 J_n^T S_n J_n) H^-1
+
+    (``J_n`` of :func:`residual_jacobian_xi` at the estimate). It is the
+    honest covariance of an unweighted fit to anisotropic points, where the
+    unit-weight ``sigma^2 H^-1`` of :func:`unit_weight_covariance` assumes
+    isotropic noise.
+
+    Parameters
+    ----------
+    R : (..., 3, 3), t : (..., 3)
+        The estimate.
+    pp, pa : (..., N, 3) float, mm
+    cp, ca : (..., N, 3, 3) float, mm^2, or None (exact)
+    w : (..., N) float, optional
+
+    Returns
+    -------
+    cov : (..., 6, 6) float
+        Of ``xi``.
+    H : (..., 6, 6) float
+        ``sum w J^T J``.
+    """
+    pp = np.asarray(pp, dtype=float)
+    lead, N = pp.shape[:-2], pp.shape[-2]
+    M = int(np.prod(lead, dtype=int))
+    R = np.asarray(R, dtype=float).reshape(M, 3, 3)
+    t = np.asarray(t, dtype=float).reshape(M, 3)
+    pa = np.asarray(pa, dtype=float).reshape(M, N, 3)
+    _, _, H = unit_weight_covariance(R, t, pp.reshape(M, N, 3), pa, None if w is None else np.reshape(w, (M, N)))
+    Rc, tc = _planes(R, t, N)
+    q = _rotate_points(Rc, tc, _trials_last(pa))
+    S = np.zeros((6, N, M))
+    if cp is not None:
+        S += _sym_trials_last(np.broadcast_to(np.asarray(cp, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3))
+    if ca is not None:
+        S += _rot_sym(Rc, _sym_trials_last(np.broadcast_to(np.asarray(ca, dtype=float),
+                                                           lead + (N, 3, 3)).reshape(M, N, 3, 3)))
+    w2 = None if w is None else np.reshape(np.asarray(w, dtype=float) ** 2, (M, N)).T
+    B = information_sum(S, q, w2)
+    with np.errstate(all="ignore"):
+        Hi = np.linalg.inv(H)
+    cov = _sym(Hi @ B @ Hi)
+    return cov.reshape(lead + (6, 6)), H.reshape(lead + (6, 6))

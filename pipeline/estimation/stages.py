@@ -15,10 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cameras.transforms import invert_T, log_se3, skew
+from cameras.transforms import invert_T, log_se3
 from pipeline.estimation.consistency import CONSISTENCY_LEVEL, Consistency
 from pipeline.estimation.estimators import EstimateResult, estimate_paper_gauss_newton, estimate_weighted
 from pipeline.estimation.fusion import FusionResult, KalmanFusion, Measurement
+from pipeline.estimation.ml import FALLBACK_RULE, SENSOR_ORDER, choose_fallback
 from pipeline.estimation.pairs import PointPairs, check_observable, combine_pairs
 
 __all__ = ["SensorEstimate", "Fusion", "estimate_sensor", "fuse_sensors", "BATCH_DISAGREEMENT_SIGMA", "SENSOR_ORDER",
@@ -27,12 +28,9 @@ __all__ = ["SensorEstimate", "Fusion", "estimate_sensor", "fuse_sensors", "BATCH
 #: Filter-vs-batch difference (sigma) above which a run warns.
 BATCH_DISAGREEMENT_SIGMA = 3.0
 
-#: Order in which one frame's measurements enter the filter.
-SENSOR_ORDER = ("camera", "encoders")
-
-#: When the sensors disagree, which one the fused estimate falls back to.
-FALLBACK_RULE = ("the sensor whose own residuals are consistent with its stated noise; when both or neither "
-                 "are, the more precise one (smaller translation covariance)")
+# SENSOR_ORDER (the order in which one frame's measurements enter the filter) and FALLBACK_RULE
+# (which sensor the fused estimate falls back to) are pipeline.estimation.ml's: the accuracy
+# sweeps' fused row (ml.FusedML) decides as this stage does.
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,22 +179,11 @@ def _left_out(estimates: dict) -> dict[tuple[str, int], str]:
 
 
 def _fallback(estimates: dict, consistency: Consistency) -> tuple[str, np.ndarray, np.ndarray]:
-    """The sensor to trust when the two disagree, its estimate and its inflated covariance."""
+    """The sensor to trust when the two disagree, its estimate and its inflated covariance
+    (:func:`pipeline.estimation.ml.choose_fallback`, :data:`FALLBACK_RULE`)."""
     ok = {s: consistency.residual_p[s] >= 1.0 - CONSISTENCY_LEVEL for s in SENSOR_ORDER}
-
-    def precision(s):  # trace of the translation covariance of the estimate itself
-        res = estimates[s].result
-        G = np.hstack([np.eye(3), -skew(res.T_planned_actual[:3, 3])])
-        return float(np.trace(G @ res.covariance @ G.T))
-
-    if ok["camera"] != ok["encoders"]:
-        chosen = "camera" if ok["camera"] else "encoders"
-    else:
-        chosen = min(SENSOR_ORDER, key=precision)
-    other = "encoders" if chosen == "camera" else "camera"
-    T = estimates[chosen].result.T_planned_actual
-    d = log_se3(estimates[other].result.T_planned_actual @ invert_T(T))  # the other estimate as a perturbation of T
-    return chosen, T, estimates[chosen].result.covariance + np.outer(d, d)
+    return choose_fallback(ok, {s: estimates[s].result.T_planned_actual for s in SENSOR_ORDER},
+                           {s: estimates[s].result.covariance for s in SENSOR_ORDER})
 
 
 def fuse_sensors(pairs: dict[str, PointPairs], estimates: dict | None = None,

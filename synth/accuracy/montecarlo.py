@@ -728,6 +728,13 @@ class MeasurementDraws:
         """Trial ``m`` alone (batch of one)."""
         return MeasurementDraws(*(getattr(self, f.name)[m : m + 1] for f in dataclasses.fields(self)))
 
+    def labels(self, name: str) -> list[str]:
+        """The sensor of every pair of :meth:`sensor` ``(name)`` (``both``: the camera's, then the encoders')."""
+        n = self.cam_pp.shape[1]
+        if name == "both":
+            return ["camera"] * n + ["encoders"] * n
+        return [name] * n if name in ("camera", "encoders") else ["both"] * n
+
     def sensor(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(pp, pa, cp, ca)`` of ``camera``, ``encoders`` or ``both`` (stacked along the points)."""
         if name == "camera":
@@ -848,9 +855,14 @@ def estimate_all_batch(draws: MeasurementDraws, baseline_sensor: str = "camera",
     """
     out = {}
     for row in sweep_rows() if rows is None else rows:
-        pp, pa, cp, ca = draws.sensor(row.source(baseline_sensor))
+        src = row.source(baseline_sensor)
+        pp, pa, cp, ca = draws.sensor(src)
+        est = get_estimator(row.estimator)
+        opts = dict(row.options)
+        if est.needs_sensors and src == "both":
+            opts["sensors"] = draws.labels(src)
         t0 = time.perf_counter()
-        res = get_estimator(row.estimator).estimate_batch(pp, pa, cp, ca, **row.options)
+        res = est.estimate_batch(pp, pa, cp, ca, **opts)
         out[row.name] = (res.T_planned_actual, res.covariance, res.ok & draws.ok, time.perf_counter() - t0)
     return out
 
@@ -875,12 +887,14 @@ def estimate_all_library(pairs: dict, baseline_sensor: str = "camera", rows=None
         # the arrival order of basecal run: the pair of point i completes with its actual frame,
         # camera measurement first, then the encoders'
         out = [[], [], [], []]
+        labels.clear()
         for i in sorted(set(cam[4]) | set(enc[4])):
-            for src in (cam, enc):
+            for name, src in (("camera", cam), ("encoders", enc)):
                 if i in src[4]:
                     k = src[4].index(i)
                     for j in range(4):
                         out[j].append(src[j][k])
+                    labels.append(name)
         return tuple(np.array(o) for o in out)
 
     def per_point():
@@ -897,12 +911,19 @@ def estimate_all_library(pairs: dict, baseline_sensor: str = "camera", rows=None
                 out[Cj].append(C)
         return tuple(np.array(o) for o in out)
 
+    labels: list = []
     sources = {"camera": lambda: cam[:4], "encoders": lambda: enc[:4], "both": both, "per_point": per_point}
     out = {}
     for row in sweep_rows() if rows is None else rows:
         t0 = time.perf_counter()
+        src = row.source(baseline_sensor)
+        est = get_estimator(row.estimator)
         try:
-            r = get_estimator(row.estimator).estimate(*sources[row.source(baseline_sensor)](), **row.options)
+            data = sources[src]()
+            opts = dict(row.options)
+            if est.needs_sensors and src == "both":
+                opts["sensors"] = list(labels)
+            r = est.estimate(*data, **opts)
             T, cov = r.T_planned_actual, r.covariance
         except (ValueError, np.linalg.LinAlgError):
             T, cov = None, None
