@@ -616,12 +616,10 @@ from pipeline.estimation.estimators import (  # noqa: E402
 )
 from pipeline.estimation.normal_equations import MLProblem, ml_terms  # noqa: E402
 
-#: A batch of one against the single path: same core functions, rounding only (mm, rad entries of T) ...
+#: A batch of one against the single path of the paper's method and the closed form: same core
+#: functions, rounding only (mm, rad entries of T); the weighted ML's single estimate *is* its batch
+#: of one (tested to the bit).
 BATCH_SINGLE_TOL = 1e-9
-#: ... except for the weighted ML, whose single-problem Levenberg-Marquardt accepts its frozen-weight
-#: steps on the full cost and so stops a little short of the fixed point the batch's Gauss-Newton
-#: reaches (issue 14): agreement in sigmas of the reported covariance.
-BATCH_SINGLE_SIGMA = 0.05
 
 
 def _noisy_problem(seed, n=18):
@@ -676,16 +674,14 @@ def test_batch_of_one_equals_the_single_estimate(name):
         single = est.estimate(pp, pa, Cp, Ca)
         batch = est.estimate_batch(pp[None], pa[None], Cp[None], Ca[None])
         assert batch.ok[0] and batch.converged[0] and batch.method == name
-        if name == "weighted" and single.info["n_outliers"] != int(batch.n_outliers[0]):
-            continue  # an outlier decision at the threshold; the sweeps' tests bound the difference
         if name in ("closed-form", "paper"):
             np.testing.assert_allclose(batch.T_planned_actual[0], single.T_planned_actual, rtol=0,
                                        atol=BATCH_SINGLE_TOL)
             np.testing.assert_allclose(batch.covariance[0], single.covariance, rtol=1e-9, atol=0)
         else:
-            dev = np.abs(log_se3(batch.T_planned_actual[0] @ invert_T(single.T_planned_actual)))
-            assert np.all(dev < BATCH_SINGLE_SIGMA * single.std), (seed, dev / single.std)
-            np.testing.assert_allclose(batch.covariance[0], single.covariance, rtol=1e-3, atol=0)
+            assert single.info["n_outliers"] == int(batch.n_outliers[0])
+            np.testing.assert_array_equal(batch.T_planned_actual[0], single.T_planned_actual)
+            np.testing.assert_array_equal(batch.covariance[0], single.covariance)
 
 
 def test_normal_equations_are_those_of_the_analytic_jacobians():

@@ -156,6 +156,31 @@ def test_fused_row_is_what_basecal_run_does(rig):
     assert fusion.fallback_sensor == batch.info["fallback_sensor"][5]  # a rigid shift: both fit their noise
 
 
+#: Consistent sensors (issue 14, done-when (b)): measurement-level trials, and the most that
+#: basecal run's consistency test may flag at its 99.9 % level (1 %; 0.1 % expected). The
+#: benchmark (benchmarks/bench_estimators.py) runs 1,000.
+CONSISTENCY_TRIALS = 200
+CONSISTENCY_MAX_FLAGS = 2
+
+
+def test_consistent_sensors_are_not_flagged(rig):
+    """Camera-only and encoder-only estimates of the same draws, through basecal run's own stages
+    (estimate_sensor, check_consistency): flagged no more than the test's level allows, and the
+    fused row decides the same on every draw."""
+    from pipeline.estimation.consistency import check_consistency
+    from pipeline.estimation.stages import estimate_sensor
+
+    draws = mc.draw_measurements(rig, CONSISTENCY_TRIALS, np.random.default_rng(14))
+    flags = []
+    for m in range(CONSISTENCY_TRIALS):
+        est = {s: estimate_sensor(_point_pairs(s, *(a[m] for a in draws.sensor(s))), reference=False)
+               for s in ("camera", "encoders")}
+        flags.append(not check_consistency(est["camera"], est["encoders"]).consistent)
+    assert sum(flags) <= CONSISTENCY_MAX_FLAGS, sum(flags)
+    batch = get_estimator("fused").estimate_batch(*draws.sensor("both"), sensors=draws.labels("both"))
+    assert (~batch.info["consistent"]).tolist() == flags
+
+
 def test_library_backend_gives_the_batch_numbers(rig):
     sw = [mc.Sweep("pixel_std", (0.5,))]
     a = mc.run_sweeps(rig, sw, trials=12, seed=3, backend="library").raw[(0, 0)]
