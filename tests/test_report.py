@@ -3,17 +3,12 @@
 import argparse
 import base64
 import csv
-import io
 import json
-import os
 import re
-import shutil
-import subprocess
-import tempfile
 from pathlib import Path
 
-import numpy as np
 import pytest
+from browser import require_chromium, shown_plots
 
 from synth.accuracy import report
 from synth.app.report_cmd import add_report_parser
@@ -21,11 +16,6 @@ from synth.accuracy import montecarlo as mc
 
 DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
 
-CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else None)
-IN_CI = os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
-#: Outline colour injected around every plot to find it in the screenshot (not used by the report).
-MARK = (255, 0, 255)
-MARK_PX = 3
 SWEEPS = [mc.parse_sweep("pixel_std=0.1:3:3"), mc.parse_points("6,18")]
 
 
@@ -134,55 +124,9 @@ def test_cli_dataset_rig(tmp_path):
 
 
 # --------------------------------------------------------------------------- the page in a browser
-def _screenshot(html_path: Path, png: Path, size=(1340, 6000)) -> None:
-    with tempfile.TemporaryDirectory() as profile:
-        cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-               "--disable-background-networking", "--disable-component-update", "--disable-sync",
-               "--hide-scrollbars", "--force-device-scale-factor=1", f"--user-data-dir={profile}",
-               f"--screenshot={png}", f"--window-size={size[0]},{size[1]}", html_path.resolve().as_uri()]
-        subprocess.run(cmd, check=True, timeout=120, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
-def _rings(mask: np.ndarray) -> list[tuple[int, int, int, int]]:
-    """Bounding boxes (x0, y0, x1, y1) of the connected outlines in a boolean image."""
-    from scipy import ndimage
-
-    lab, n = ndimage.label(mask)
-    return [(s[1].start, s[0].start, s[1].stop, s[0].stop) for s in ndimage.find_objects(lab)]
-
-
 def test_chromium_screenshot_shows_every_plot(written, tmp_path):
-    if CHROMIUM is None:
-        if IN_CI:
-            pytest.fail("chromium is not installed in CI: .ci/install-chromium.sh should have installed it")
-        pytest.skip("chromium is not installed (apt-get install chromium, or run .ci/install-chromium.sh)")
-    from PIL import Image
-
+    """Every plot drawn where the page puts it, and it is the embedded PNG (tests/browser.py)."""
+    require_chromium()
     out, paths = written
-    html = paths["html"].read_text()
-    # a test-only outline (it takes no layout space) to find the <img> regions in the screenshot
-    marked = out / "marked.html"
-    style = (f"<style>img.plot {{ outline: {MARK_PX}px solid rgb{MARK}; outline-offset: 0; }}</style></head>")
-    marked.write_text(html.replace("</head>", style, 1))
-    shot = tmp_path / "shot.png"
-    _screenshot(marked, shot)
-    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
-    assert img.shape[1] == 1340
-    boxes = _rings(np.all(img == MARK, axis=2))
-    w, h = report.PLOT_SIZE_PX
-    plots = [b for b in boxes if abs(b[2] - b[0] - (w + 2 * MARK_PX)) <= 1 and abs(b[3] - b[1] - (h + 2 * MARK_PX)) <= 1]
-    n_img = html.count("<img class=plot")
-    assert len(plots) == n_img == 4 * len(SWEEPS), boxes
-    assert all(b[3] < img.shape[0] - 2 for b in plots), "the page is taller than the screenshot"
-    pngs = [Image.open(io.BytesIO(base64.b64decode(b))).convert("RGB")
-            for b in re.findall(r'src="data:image/png;base64,([^"]+)"', html)]
-    # document order = reading order (two columns)
-    plots.sort(key=lambda b: (b[1] // 50, b[0]))
-    for (x0, y0, x1, y1), ref in zip(plots, pngs):
-        inner = img[y0 + MARK_PX: y1 - MARK_PX, x0 + MARK_PX: x1 - MARK_PX]
-        assert inner.shape[:2] == (h, w)
-        non_white = np.mean(np.any(inner < 245, axis=2))
-        colours = len(np.unique(inner.reshape(-1, 3) // 16, axis=0))
-        assert non_white > 0.03 and colours > 20, (non_white, colours)  # a drawn plot, not a blank box
-        diff = np.abs(inner - np.asarray(ref).astype(int)).mean()
-        assert diff < 3.0, diff  # and it is the embedded PNG, pixel for pixel
+    plots = shown_plots(paths["html"], tmp_path, report.PLOT_SIZE_PX)
+    assert len(plots) == 4 * len(SWEEPS)

@@ -96,13 +96,14 @@ from cameras.transforms import apply_T, exp_se3, invert_T, log_se3, make_T, vec6
 from pipeline import defaults
 from pipeline.estimation.estimators import ESTIMATORS as REGISTRY
 from pipeline.estimation.estimators import estimate_weighted, get_estimator, inverse_sym3
-from pipeline.io.dataset import DatasetWarning, load_dataset
+from pipeline.estimation.pairs import pair_points
+from pipeline.io.dataset import DatasetWarning, load_dataset, validate_manifest
 from pipeline.robot import robot_from_dataset
-from pipeline.robot.encoders import encoder_points
+from pipeline.robot.encoders import encoder_points, measure_encoder_points
 from pipeline.robot.kinematics import IKError, ik, zebra_zero_like
-from pipeline.run import run_pipeline
-from pipeline.vision.blobs import BlobParams, BlobRejected, extract_blob
-from pipeline.vision.points import AREA_STD_REL_FLOOR, CameraModel, camera_points, default_area_std
+from pipeline.run import noise_from_dataset, run_pipeline
+from pipeline.vision.points import AREA_STD_REL_FLOOR, CameraModel, measure_camera_points
+from pipeline.vision.targets import extract_targets
 from synth.accuracy import crlb
 from synth.generate import GeneratorConfig, generate
 
@@ -135,6 +136,7 @@ __all__ = [
     "simulate_chunk",
     "summarise_level",
     "run_sweeps",
+    "client_for",
 ]
 
 #: The bound each data source is scored against.
@@ -942,8 +944,17 @@ def _draw_pairs(draws: MeasurementDraws, m: int) -> dict:
 
 # =========================================================================== image level
 def _image_trial_pairs(rig: Rig, seed: int) -> dict:
-    """Render one trial (both sessions) and extract its point pairs as ``basecal run`` does."""
+    """Render one trial (both sessions) and extract its point pairs with ``basecal run``'s own stages.
 
+    The generated manifest is validated (:func:`pipeline.io.dataset.validate_manifest`)
+    and read as ``basecal run`` reads a folder: noise figures
+    (:func:`pipeline.run.noise_from_dataset`), camera model and robot from it,
+    targets in the in-memory images (:func:`pipeline.vision.targets.extract_targets`,
+    one process: a trial may run in a worker already), camera and encoder points
+    (:func:`pipeline.vision.points.measure_camera_points`,
+    :func:`pipeline.robot.encoders.measure_encoder_points`) and their pairs
+    (:func:`pipeline.estimation.pairs.pair_points`).
+    """
     if rig.robot != zebra_zero_like():
         raise ValueError("the image level renders with the generator's robot (zebra-zero-like) only")
     if not np.allclose(rig.R_planned_tool, defaults.DEFAULT_R_PLANNED_TOOL):
@@ -955,37 +966,15 @@ def _image_trial_pairs(rig: Rig, seed: int) -> dict:
         grid=rig.grid, write_area_law=True, area_law_z0=rig.z0, name="montecarlo",
     )
     gen = generate(cfg)
-    params = BlobParams(channel_order="bgr")
-    blobs, joints = {}, {}
-    for f in gen.manifest["frames"]:
-        key = (f["session"], int(f["point"]))
-        joints[key] = np.asarray(f["joints"], float)
-        try:
-            blobs[key] = extract_blob(gen.images[f["image"]], params=params)
-        except BlobRejected:
-            pass
-    model = rig.camera_model()
-    s_px = max(float(rig.pixel_std), 1e-3)
-    s_q = max(float(rig.joint_std), 1e-7)
+    ds = validate_manifest(gen.manifest, ".", check_images=False, on_bad_frame="drop")
+    noise = noise_from_dataset(ds)
+    blobs = extract_targets(ds, images=gen.images, workers=1)
+    points = {"camera": measure_camera_points(CameraModel.from_dataset(ds), blobs, pixel_std=noise.pixel_std),
+              "encoders": measure_encoder_points(robot_from_dataset(ds), ds, joint_std=noise.joint_std)}
     out = {}
-    # camera
-    pts = [i for i in range(rig.n_points) if ("planned", i) in blobs and ("actual", i) in blobs]
-    cam = []
-    for s in ("planned", "actual"):
-        bl = [blobs[(s, i)] for i in pts]
-        if bl:
-            A = np.array([b.area_px2 for b in bl])
-            q = [b.quality for b in bl]
-            s_A = default_area_std(A, [x.noise_std for x in q], [x.plateau for x in q], [x.edge_width_px for x in q])
-            p, C = camera_points(model, np.array([b.centroid_uv for b in bl]), A, pixel_std=s_px, area_std_px2=s_A)
-        else:
-            p, C = np.zeros((0, 3)), np.zeros((0, 3, 3))
-        cam.append((p, C))
-    out["camera"] = (cam[0][0], cam[1][0], cam[0][1], cam[1][1], pts)
-    ptsq = list(range(rig.n_points))
-    pp, cp = encoder_points(rig.robot, np.array([joints[("planned", i)] for i in ptsq]), s_q)
-    pa, ca = encoder_points(rig.robot, np.array([joints[("actual", i)] for i in ptsq]), s_q)
-    out["encoders"] = (pp, pa, cp, ca, ptsq)
+    for sensor, pts in points.items():
+        pr = pair_points(ds, pts)
+        out[sensor] = (pr.p_planned, pr.p_actual, pr.cov_planned, pr.cov_actual, [int(i) for i in pr.points])
     return out
 
 
@@ -1181,8 +1170,9 @@ class SweepResults:
         return self.data
 
 
-def _client_for(scheduler):
-    """``(client, close)`` for a scheduler spec; ``(None, None)`` in-process."""
+def client_for(scheduler):
+    """``(client, close)`` for a scheduler spec (``"local"``: a LocalCluster on all cores; ``"tcp://..."``;
+    a ``distributed.Client``); ``(None, None)`` in-process. ``close()`` shuts down what was started here."""
     if scheduler is None or scheduler in ("sync", "inprocess", "none", "synchronous"):
         return None, None
     try:
@@ -1218,7 +1208,7 @@ def _client_for(scheduler):
 
 def _execute(tasks: list, scheduler, on_done: Callable[[dict, ChunkTask], None]) -> list:
     """Run every task; results in task order."""
-    client, close = _client_for(scheduler)
+    client, close = client_for(scheduler)
     results: list = [None] * len(tasks)
     try:
         if client is None:

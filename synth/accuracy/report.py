@@ -21,14 +21,13 @@ the Agg canvas; pyplot's global state is not touched).
 
 from __future__ import annotations
 
-import base64
 import csv
-import html
-import io
 import json
 import math
 import os
 from pathlib import Path
+
+from synth.htmlpage import PLOT_DPI, PLOT_SIZE_PX, canvas, esc, img_tag, num, page, png_bytes, table
 
 __all__ = [
     "PLOT_SIZE_PX",
@@ -41,11 +40,6 @@ __all__ = [
     "summary_table",
     "efficiency_table",
 ]
-
-#: Size of every plot, (width, height) px; the page shows them at this size.
-PLOT_SIZE_PX = (640, 400)
-#: Resolution the plots are drawn at.
-PLOT_DPI = 80
 
 #: Estimator colours and markers (matplotlib's tab10), by estimator name.
 _STYLE = {
@@ -220,20 +214,8 @@ def summary_lines(results: dict) -> list[str]:
 
 
 # --------------------------------------------------------------------------- plots
-def _canvas():
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    w, h = PLOT_SIZE_PX
-    fig = Figure(figsize=(w / PLOT_DPI, h / PLOT_DPI), dpi=PLOT_DPI)
-    FigureCanvasAgg(fig)
-    return fig
-
-
 def _save(fig, path: Path) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=PLOT_DPI, metadata={"Software": None})
-    data = buf.getvalue()
+    data = png_bytes(fig)
     path.write_bytes(data)
     return data
 
@@ -262,7 +244,7 @@ def _bounds_for(results) -> dict:
 
 
 def _rmse_plot(results, sw, ref, which: str, path: Path) -> bytes:
-    fig = _canvas()
+    fig = canvas()
     ax = fig.add_subplot(111)
     xs = [lv["value"] for lv in sw["levels"]]
     scale, unit = (1.0, "mm") if which == "t" else (1e3, "mrad")
@@ -294,7 +276,7 @@ def _rmse_plot(results, sw, ref, which: str, path: Path) -> bytes:
 
 
 def _efficiency_plot(results, sw, path: Path) -> bytes:
-    fig = _canvas()
+    fig = canvas()
     ax = fig.add_subplot(111)
     xs = [lv["value"] for lv in sw["levels"]]
     for name in results["setup"]["estimators"]:
@@ -317,7 +299,7 @@ def _efficiency_plot(results, sw, path: Path) -> bytes:
 
 
 def _nees_plot(results, sw, path: Path) -> bytes:
-    fig = _canvas()
+    fig = canvas()
     ax = fig.add_subplot(111)
     xs = [lv["value"] for lv in sw["levels"]]
     lo = [min(lv["estimators"][n]["nees"]["lo"] for n in lv["estimators"]) for lv in sw["levels"]]
@@ -373,32 +355,6 @@ def make_plots(results: dict, out_dir: str | os.PathLike) -> list[dict]:
 
 
 # --------------------------------------------------------------------------- html
-_CSS = """
-body { font-family: 'DejaVu Sans', Arial, sans-serif; margin: 16px 24px; color: #222; background: #fff; }
-h1 { font-size: 22px; margin: 0 0 8px 0; } h2 { font-size: 18px; margin: 22px 0 8px 0; }
-h3 { font-size: 15px; margin: 14px 0 6px 0; }
-table { border-collapse: collapse; font-size: 12px; margin: 6px 0 12px 0; }
-td, th { border: 1px solid #bbb; padding: 2px 6px; text-align: right; }
-th { background: #eee; } td.l, th.l { text-align: left; }
-.plots { display: grid; grid-template-columns: repeat(2, 640px); gap: 12px; }
-figure { margin: 0; } figcaption { font-size: 11px; color: #555; }
-img.plot { display: block; width: 640px; height: 400px; }
-.bad { color: #b00; font-weight: bold; } .ok { color: #070; }
-ul { font-size: 13px; } p.note { font-size: 12px; color: #444; max-width: 1290px; }
-"""
-
-
-def _esc(x) -> str:
-    return html.escape(str(x))
-
-
-def _num(x, fmt="{:.4g}") -> str:
-    try:
-        return fmt.format(x) if x is not None and math.isfinite(float(x)) else "-"
-    except (TypeError, ValueError):
-        return _esc(x)
-
-
 def _setup_html(results: dict) -> str:
     s = results["setup"]
     rig = s["rig"]
@@ -425,10 +381,10 @@ def _setup_html(results: dict) -> str:
     if t:
         rows.append(("time", f"{t.get('wall_s', math.nan):.1f} s wall for {t.get('trials', 0)} trials "
                              f"({1e3 * t.get('per_trial_s', math.nan):.3g} ms a trial, all estimators)"))
-    body = "".join(f"<tr><th class=l>{_esc(k)}</th><td class=l>{_esc(v)}</td></tr>" for k, v in rows)
+    body = "".join(f"<tr><th class=l>{esc(k)}</th><td class=l>{esc(v)}</td></tr>" for k, v in rows)
     est = "".join(
-        f"<tr><td class=l>{_esc(n)}</td><td class=l>{_esc(e['label'])}</td><td class=l>{_esc(e['data'])}</td>"
-        f"<td class=l>{_esc(e['bound'])}</td></tr>" for n, e in s["estimators"].items())
+        f"<tr><td class=l>{esc(n)}</td><td class=l>{esc(e['label'])}</td><td class=l>{esc(e['data'])}</td>"
+        f"<td class=l>{esc(e['bound'])}</td></tr>" for n, e in s["estimators"].items())
     return (f"<h2>Set-up</h2><table>{body}</table>"
             f"<table><tr><th class=l>estimator</th><th class=l>what</th><th class=l>data</th>"
             f"<th class=l>scored against the CRLB of</th></tr>{est}</table>"
@@ -442,7 +398,7 @@ def _setup_html(results: dict) -> str:
 
 def _figures_table(results: dict, sw: dict) -> str:
     names = list(results["setup"]["estimators"])
-    head = ("<tr><th>" + _esc(_xlabel(sw)) + "</th><th class=l>estimator</th><th>RMSE t (mm)</th>"
+    head = ("<tr><th>" + esc(_xlabel(sw)) + "</th><th class=l>estimator</th><th>RMSE t (mm)</th>"
             "<th>CRLB t (mm)</th><th>eff. t</th><th>RMSE r (mrad)</th><th>CRLB r (mrad)</th><th>eff. r</th>"
             "<th>NEES</th><th>95 % band</th><th>failed</th></tr>")
     rows = []
@@ -452,28 +408,24 @@ def _figures_table(results: dict, sw: dict) -> str:
             ne = e["nees"]
             cls = "ok" if ne.get("ok") else "bad"
             rows.append(
-                f"<tr><td>{_num(lv['value'])}</td><td class=l>{_esc(n)}</td>"
-                f"<td>{_num(e.get('rmse_t_mm'))}</td><td>{_num(e.get('crlb_rmse_t_mm'))}</td>"
-                f"<td>{_num(e.get('efficiency_t'), '{:.3f}')}</td>"
-                f"<td>{_num(1e3 * e.get('rmse_r_rad', math.nan))}</td>"
-                f"<td>{_num(1e3 * e.get('crlb_rmse_r_rad', math.nan))}</td>"
-                f"<td>{_num(e.get('efficiency_r'), '{:.3f}')}</td>"
-                f"<td class={cls}>{_num(ne.get('mean'), '{:.3f}')}</td>"
-                f"<td>{_num(ne.get('lo'), '{:.3f}')}-{_num(ne.get('hi'), '{:.3f}')}</td>"
+                f"<tr><td>{num(lv['value'])}</td><td class=l>{esc(n)}</td>"
+                f"<td>{num(e.get('rmse_t_mm'))}</td><td>{num(e.get('crlb_rmse_t_mm'))}</td>"
+                f"<td>{num(e.get('efficiency_t'), '{:.3f}')}</td>"
+                f"<td>{num(1e3 * e.get('rmse_r_rad', math.nan))}</td>"
+                f"<td>{num(1e3 * e.get('crlb_rmse_r_rad', math.nan))}</td>"
+                f"<td>{num(e.get('efficiency_r'), '{:.3f}')}</td>"
+                f"<td class={cls}>{num(ne.get('mean'), '{:.3f}')}</td>"
+                f"<td>{num(ne.get('lo'), '{:.3f}')}-{num(ne.get('hi'), '{:.3f}')}</td>"
                 f"<td>{e.get('n_failed', 0)}</td></tr>")
     return f"<table>{head}{''.join(rows)}</table>"
 
 
 def render_html(results: dict, plots: list[dict]) -> str:
     """The self-contained page (plots embedded as base64 PNG ``<img class="plot">``)."""
-    w, h = PLOT_SIZE_PX
     parts = [
-        "<!DOCTYPE html><html lang=en><head><meta charset=utf-8>",
-        "<title>basecal accuracy report</title>",
-        f"<style>{_CSS}</style></head><body>",
         "<h1>basecal accuracy report: T_planned_actual vs sensor noise</h1>",
         _setup_html(results),
-        "<h2>Findings</h2><ul>" + "".join(f"<li>{_esc(s)}</li>" for s in summary_lines(results)) + "</ul>",
+        "<h2>Findings</h2><ul>" + "".join(f"<li>{esc(s)}</li>" for s in summary_lines(results)) + "</ul>",
     ]
     if results["setup"].get("level") == "image":
         parts.append(
@@ -484,24 +436,18 @@ def render_html(results: dict, plots: list[dict]) -> str:
             "measurement level at the same settings; the gap between the two is what the images and the "
             "extraction add.</p>")
     for k, sw in enumerate(results.get("sweeps", [])):
-        parts.append(f"<h2>Sweep {k + 1}: {_esc(sw.get('description', sw['param']))} "
-                     f"({_esc(sw['param'])}, {_esc(sw.get('level'))} level)</h2>")
+        parts.append(f"<h2>Sweep {k + 1}: {esc(sw.get('description', sw['param']))} "
+                     f"({esc(sw['param'])}, {esc(sw.get('level'))} level)</h2>")
         head, rows = summary_table(results, k)
-        parts.append("<table><tr>" + "".join(f"<th class=l>{_esc(h)}</th>" for h in head) + "</tr>"
-                     + "".join("<tr>" + "".join(f"<td class=l>{_esc(c)}</td>" for c in r) + "</tr>" for r in rows)
-                     + "</table><div class=plots>")
+        parts.append(table(head, rows, left=len(head)) + "<div class=plots>")
         for p in (p for p in plots if p["sweep"] == k):
-            b64 = base64.b64encode(p["png"]).decode("ascii")
-            parts.append(f"<figure><img class=plot width={w} height={h} alt=\"{_esc(p['caption'])}\" "
-                         f"src=\"data:image/png;base64,{b64}\"><figcaption>{_esc(p['caption'])}"
-                         "</figcaption></figure>")
+            parts.append(img_tag(p["png"], p["caption"]))
         parts.append("</div><h3>Table of figures</h3>")
         parts.append(_figures_table(results, sw))
     for sw in results.get("reference", []):
-        parts.append(f"<h3>Measurement-level reference: {_esc(sw['param'])}</h3>")
+        parts.append(f"<h3>Measurement-level reference: {esc(sw['param'])}</h3>")
         parts.append(_figures_table(results, sw))
-    parts.append("</body></html>")
-    return "\n".join(parts)
+    return page("basecal accuracy report", parts)
 
 
 def _strict(x):

@@ -235,7 +235,7 @@ def _scheduler(spec: str, timeout_s: float):
 
             with _sigint_held(), warnings.catch_warnings():  # a Ctrl-C meanwhile arrives as the block ends
                 warnings.simplefilter("ignore", UserWarning)  # "Port 8787 is already in use": not the user's concern
-                client, close = mc._client_for("local")
+                client, close = mc.client_for("local")
         elif spec.startswith(("tcp://", "tls://", "ws://", "wss://")):
             from distributed import Client
 
