@@ -1,5 +1,8 @@
 """Blob extraction speed on 640x480 images of the demo dataset (target: well under 10 ms an image).
 
+Thread CPU time (this machine is shared: wall time there measures the other users);
+``benchmarks/bench_extract.py`` has the wall time of a folder against its decoding.
+
 Usage: .venv/bin/python benchmarks/bench_blobs.py [--repeat 5]
 """
 
@@ -32,9 +35,9 @@ def main() -> None:
     for k in range(args.repeat):
         times = []
         for img in images:
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             extract_blob(img, params=params)
-            times.append(1000 * (time.perf_counter() - t0))
+            times.append(1000 * (time.thread_time() - t0))
         rows.append({"run": k, "images": len(images), "median_ms": float(np.median(times)),
                      "max_ms": float(np.max(times))})
     report("blobs", rows, ["run", "images", "median_ms", "max_ms"], {"target_ms": 10.0})

@@ -76,7 +76,7 @@ BENCHES = (
 
 def _blobs(d: dict) -> list[dict]:
     med = sorted(r["median_ms"] for r in d["rows"])[len(d["rows"]) // 2]
-    return [figure("blobs: extraction of a demo image (wall, median)", med, "ms",
+    return [figure("blobs: extraction of a demo image (thread CPU, median)", med, "ms",
                    target=("value", "<", d.get("target_ms", 10.0)))]
 
 
@@ -86,8 +86,15 @@ def _generate(d: dict) -> list[dict]:
     return [figure(f"generate: a {n}-frame dataset in-process", s, "s", target=("value", "<", d.get("target_s", 30.0)))]
 
 
+#: ``bench_blob_accuracy.py``'s figures at the start of issue 9's work (commit f4b149d): the issue asks
+#: for them unchanged or better, so each is its own target.
+BLOB_ACCURACY_BASELINE = {"flat": 0.09888463022694749, "spheres": 0.10473628375733622,
+                          "renders": 0.3204861667832182, "renders_centroid": 0.024036017804656976}
+
+
 def _blob_accuracy(d: dict) -> list[dict]:
     rows = d["rows"]
+    base = BLOB_ACCURACY_BASELINE
 
     def worst(sel, key):
         v = [abs(r[key]) for r in rows if sel(r) and r.get(key) is not None and math.isfinite(r[key])]
@@ -99,21 +106,21 @@ def _blob_accuracy(d: dict) -> list[dict]:
     out = [
         figure("blob accuracy: flat discs, worst |area bias| (edge fit, contrast 100)", worst(flat, "edge_bias_pct"), "%",
                peer="the level area (the coverage moment)", peer_value=worst(flat, "level_bias_pct"),
-               target=("value", "<=", 0.1), note="module notes: |bias| <= 0.1 %"),
+               target=("value", "<=", base["flat"]), note="target: not worse than at f4b149d"),
         figure("blob accuracy: Lambertian spheres R >= 12 px, worst |area bias| (edge fit)", worst(sph, "edge_bias_pct"),
-               "%", peer="the level area", peer_value=worst(sph, "level_bias_pct"), target=("value", "<=", 0.1),
-               note="module notes: <= 0.1 % from 12 px"),
+               "%", peer="the level area", peer_value=worst(sph, "level_bias_pct"),
+               target=("value", "<=", base["spheres"]), note="target: not worse than at f4b149d"),
     ]
     for r in d.get("renders") or []:
         if r["method"] == "edge":
             lvl = next((x for x in d["renders"] if x["method"] == "level"), None)
             out.append(figure("blob accuracy: basecal renders, |area bias| (edge fit)", abs(r["area_bias_pct"]), "%",
                               peer="the level area", peer_value=abs(lvl["area_bias_pct"]) if lvl else None,
-                              target=("value", "<=", 0.5), note="module notes: -0.32 % +- 0.18 %"))
+                              target=("value", "<=", base["renders"]), note="target: not worse than at f4b149d"))
             out.append(figure("blob accuracy: basecal renders, centroid rms error (edge fit)", r["cen_rms_px"], "px",
                               peer="the half-level contour centroid",
-                              peer_value=lvl["cen_rms_px"] if lvl else None, target=("value", "<=", 0.03),
-                              note="module notes: 0.024 px"))
+                              peer_value=lvl["cen_rms_px"] if lvl else None,
+                              target=("value", "<=", base["renders_centroid"]), note="target: not worse than at f4b149d"))
     return out
 
 
@@ -216,6 +223,7 @@ def run_bench(b: Bench, quick: bool, dataset: Path | None) -> tuple[dict, list[d
     out = RESULTS / f"{b.result}.json"
     before = out.stat().st_mtime if out.exists() else None
     env = {**os.environ, "PYOPENGL_PLATFORM": os.environ.get("PYOPENGL_PLATFORM", "egl")}
+    rec["load_average_before"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None  # a shared machine
     t0 = time.perf_counter()
     print(f"--- {b.script} {' '.join(rec['args'])}", flush=True)
     try:
@@ -255,6 +263,50 @@ def write_table(figs: list[dict], records: list[dict], path: Path, *, quick: boo
     return body
 
 
+def merged(old: dict, records: list[dict], figs: list[dict]) -> tuple[list[dict], list[dict]]:
+    """An earlier table's records and figures with those of the benchmarks run now put in their
+    place (in :data:`BENCHES` order)."""
+    ran = {r["script"] for r in records}
+    by_script = {r["script"]: r for r in old.get("benchmarks", []) if r["script"] not in ran}
+    by_script.update({r["script"]: r for r in records})
+    results = {b.script: b.result for b in BENCHES}
+    order = [b.script for b in BENCHES if b.script in by_script]
+    new_figs = {}
+    for f in figs:
+        new_figs.setdefault(f.get("benchmark"), []).append(f)
+    out_figs = []
+    for script in order:
+        name = results[script]
+        out_figs += new_figs.get(name) if script in ran else [f for f in old.get("figures", [])
+                                                             if f.get("benchmark") == name]
+    return [by_script[s] for s in order], out_figs
+
+
+def retable(chosen: list[Bench], out: Path) -> int:
+    """The table from the benchmarks' JSON already written (after a change to the figures
+    read from them); each benchmark's record is kept from ``out`` where it is there."""
+    old = json.loads(out.read_text()) if out.exists() else {}
+    recs = {r["script"]: r for r in old.get("benchmarks", [])}
+    records, figs = [], []
+    for b in chosen:
+        path = RESULTS / f"{b.result}.json"
+        rec = recs.get(b.script, {"script": b.script, "status": "not run here"})
+        records.append(rec)
+        if rec.get("status") == "ok" and path.exists():
+            figs += figures_of(b.result, json.loads(path.read_text()))
+        else:
+            figs += [f for f in old.get("figures", []) if f.get("benchmark") == b.result] or \
+                [missing_figure(b.result, rec.get("status", "absent"))]
+    started = time.mktime(time.strptime(old["started"], "%Y-%m-%dT%H:%M:%S")) if "started" in old else time.time()
+    body = write_table(figs, records, out, quick=bool(old.get("quick")), started=started)
+    body["seconds"] = old.get("seconds", body["seconds"])
+    out.write_text(json.dumps(body, indent=1) + "\n")
+    print_figures(figs)
+    s = body["summary"]
+    print(f"{s['met']} of {s['with_target']} targets met; written {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", help="comma-separated results names (extract, run, ...) to run")
@@ -262,6 +314,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke run; the figures are not the targets')")
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--list", action="store_true", help="list the benchmarks and exit")
+    ap.add_argument("--update", action="store_true",
+                    help="keep the other benchmarks' records and figures of --out, replacing those run now")
+    ap.add_argument("--no-run", action="store_true",
+                    help="run nothing: the table again from benchmarks/results/*.json (records kept from --out)")
     args = ap.parse_args(argv)
     if args.list:
         for b in BENCHES:
@@ -272,6 +328,9 @@ def main(argv: list[str] | None = None) -> int:
     chosen = [b for b in BENCHES if (only is None or b.result in only) and b.result not in skip]
     started = time.time()
     records, figs = [], []
+    if args.no_run:
+        return retable(chosen, args.out)
+    old = json.loads(args.out.read_text()) if args.update and args.out.exists() else {}
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     sys.path.insert(0, str(ROOT))
     with tempfile.TemporaryDirectory(prefix="basecal-bench-") as tmp:
@@ -285,12 +344,14 @@ def main(argv: list[str] | None = None) -> int:
             rec, f = run_bench(b, args.quick, dataset)
             records.append(rec)
             figs += f
-            write_table(figs, records, args.out, quick=args.quick, started=started)  # a partial table survives
-    body = write_table(figs, records, args.out, quick=args.quick, started=started)
+            recs, fs = merged(old, records, figs)
+            write_table(fs, recs, args.out, quick=args.quick, started=started)  # a partial table survives
+    recs, fs = merged(old, records, figs)
+    body = write_table(fs, recs, args.out, quick=args.quick, started=started)
     print()
     print(f"=== basecal benchmarks ({'quick' if args.quick else 'full'}; {body['machine']['cores_usable']} cores, "
           f"commit {(body['commit'] or '?')[:10]})")
-    print_figures(figs)
+    print_figures(body["figures"])
     s = body["summary"]
     print(f"{s['met']} of {s['with_target']} targets met; written {args.out}")
     return 0

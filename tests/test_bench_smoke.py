@@ -83,3 +83,28 @@ def test_table_written_with_summary(tmp_path, capsys):
     _common.print_figures(figs)
     text = capsys.readouterr().out
     assert "NO" in text and "yes" in text and "reported" in text
+
+
+def test_update_replaces_only_the_benchmarks_run():
+    old = {"benchmarks": [{"script": "bench_extract.py", "status": "ok", "seconds": 1.0},
+                          {"script": "bench_run.py", "status": "ok", "seconds": 2.0}],
+           "figures": [{**_common.figure("e", 1.0, "s"), "benchmark": "extract"},
+                       {**_common.figure("r", 2.0, "s"), "benchmark": "run"}]}
+    recs, figs = run_all.merged(old, [{"script": "bench_run.py", "status": "ok", "seconds": 3.0}],
+                                [{**_common.figure("r2", 3.0, "s"), "benchmark": "run"}])
+    assert [r["seconds"] for r in recs] == [1.0, 3.0]
+    assert [f["name"] for f in figs] == ["e", "r2"]
+
+
+def test_main_writes_and_updates_the_table(tmp_path, monkeypatch):
+    # only an absent script is chosen: nothing runs, the table still gets its row
+    monkeypatch.setattr(run_all, "BENCHES", (run_all.Bench("bench_not_there.py", "estimators", optional=True),))
+    out = tmp_path / "results.json"
+    out.write_text(json.dumps({"benchmarks": [{"script": "bench_run.py", "status": "ok"}],
+                               "figures": [{**_common.figure("r", 2.0, "s"), "benchmark": "run"}]}))
+    assert run_all.main(["--only", "estimators", "--out", str(out), "--update"]) == 0
+    body = json.loads(out.read_text())
+    assert [r["status"] for r in body["benchmarks"]] == ["absent"]  # bench_run.py is no longer a benchmark here
+    assert body["figures"][0]["name"].startswith("estimators: see bench_not_there.py")
+    assert run_all.main(["--out", str(out)]) == 0
+    assert json.loads(out.read_text())["summary"]["figures"] == 1
