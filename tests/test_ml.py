@@ -31,7 +31,7 @@ from pipeline.estimation.estimators import (
     estimate_weighted,
     get_estimator,
 )
-from pipeline.estimation.normal_equations import MLProblem, _apply_step, ml_terms, solve_ml
+from pipeline.estimation.normal_equations import MLProblem, _apply_step, ml_covariance, ml_terms, solve_ml
 
 #: Draws of the stationarity test (the benchmark runs 1,000), and the issue's bound (sigmas).
 STATIONARY_DRAWS = 300
@@ -237,3 +237,21 @@ def test_a_bad_step_is_refused_and_damped():
     ref = estimate_weighted(pp, pa, Cp, Ca, loss="linear", outlier_threshold=None)
     d = log_se3(make_T(R[0], t[0]) @ invert_T(ref.T_planned_actual))
     assert np.sqrt(d @ np.linalg.solve(ref.covariance, d)) < 3 * ML_TOL_SIGMA
+
+
+def test_the_two_layouts_give_the_same_numbers():
+    """MLProblem's matrix form (few problems) and trial-last planes (many): one cost, gradient, matrix."""
+    rng = np.random.default_rng(10)
+    probs = [anisotropic_problem(rng, 18) for _ in range(4)]
+    pp, pa, Cp, Ca = (np.stack(a) for a in zip(*[p[1:] for p in probs]))
+    T = np.stack([exp_se3(rng.normal(size=6) * [0.3, 0.3, 0.3, 1e-3, 1e-3, 1e-3]) @ p[0] for p in probs])
+    mask = np.ones((18, 4))
+    mask[3, 1] = 0.0
+    for loss in ("linear", "huber"):
+        out = [ml_terms(MLProblem(pp, pa, Cp, Ca, small=small), T[:, :3, :3], T[:, :3, 3], mask, loss,
+                        DEFAULT_F_SCALE**2, newton=True, sandwich=False) for small in (True, False)]
+        for a, b in zip(*out):
+            np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
+        cov = [ml_covariance(MLProblem(pp, pa, Cp, Ca, small=small), T[:, :3, :3], T[:, :3, 3], mask, loss,
+                             DEFAULT_F_SCALE**2) for small in (True, False)]
+        np.testing.assert_allclose(cov[0], cov[1], rtol=1e-9, atol=1e-12 * np.abs(cov[1]).max())

@@ -11,6 +11,7 @@ Frames, units and the ``xi`` convention are documented in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -196,6 +197,15 @@ class BatchEstimate:
         return len(self.ok)
 
 
+def pose_vectors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The paper's pose vectors ``[x, y, z, phi, theta, psi]`` (mm, rad, ZYX) of (K, 3, 3) rotations and (K, 3)
+    translations, for an estimator's history: the closed formulas (``R = Rz(phi) Ry(theta) Rx(psi)``), which
+    are :func:`cameras.transforms.vec6_from_T`'s angles away from gimbal lock at a fraction of its cost."""
+    ang = np.stack([np.arctan2(R[:, 1, 0], R[:, 0, 0]), np.arcsin(np.clip(-R[:, 2, 0], -1.0, 1.0)),
+                    np.arctan2(R[:, 2, 1], R[:, 2, 2])], axis=1)
+    return np.concatenate([t, ang], axis=1)
+
+
 def unweighted_result(T: np.ndarray, cov: np.ndarray, pp: np.ndarray, pa: np.ndarray, **fields) -> EstimateResult:
     """The :class:`EstimateResult` of an unweighted fit (no Mahalanobis distances): residuals from the points."""
     r = pp - apply_T(T, pa)
@@ -290,7 +300,8 @@ def _check_euler_rank(x: np.ndarray, what: str, hint: str = "") -> None:
     ``E`` (:func:`euler_zyx_rate_matrix`) does: its singular values are
     ``sqrt(1 +- sin theta)`` and 1, their ratio ``|cos theta| / (1 + |sin theta|)``.
     """
-    ratio = abs(float(np.cos(x[4]))) / (1.0 + abs(float(np.sin(x[4])))) if np.all(np.isfinite(x)) else 0.0
+    th = float(x[4])
+    ratio = abs(math.cos(th)) / (1.0 + abs(math.sin(th))) if math.isfinite(th) and np.all(np.isfinite(x)) else 0.0
     if not ratio >= JACOBIAN_RCOND:
         raise DegenerateGeometryError(
             f"{what} is rank deficient (Euler-rate singular-value ratio {ratio:.3g} < {JACOBIAN_RCOND:g}): "
@@ -315,15 +326,20 @@ def _check_H_rank(H: np.ndarray, what: str) -> None:
 BATCH_RANK_RTOL = COLLINEAR_RTOL**2
 
 
-def _closed_form_T(pp: np.ndarray, pa: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """The weighted Kabsch transform of one problem; raises when the weighted geometry has rank < 2."""
-    R, t, S = kabsch(pp, pa, w)
+def _check_kabsch_rank(S: np.ndarray) -> None:
+    """Raise when the singular values (3,) of a Kabsch cross-covariance leave it rank < 2."""
     if S[1] < BATCH_RANK_RTOL * S[0] or S[0] <= 0:
         raise DegenerateGeometryError(
             "the weighted cross-covariance of the point sets has rank < 2 "
             f"(singular values {S.tolist()}): need at least 3 non-collinear grid points "
             "with positive weight"
         )
+
+
+def _closed_form_T(pp: np.ndarray, pa: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The weighted Kabsch transform of one problem; raises when the weighted geometry has rank < 2."""
+    R, t, S = kabsch(pp, pa, w)
+    _check_kabsch_rank(S)
     return make_T(R, t)
 
 

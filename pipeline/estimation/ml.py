@@ -42,7 +42,8 @@ from pipeline.estimation.base import (
     Estimator,
     EstimateResult,
     _check_H_rank,
-    _closed_form_T,
+    _check_kabsch_rank,
+    pose_vectors,
     _needs_covariances,
     check_point_pairs,
 )
@@ -50,6 +51,7 @@ from pipeline.estimation.consistency import CONSISTENCY_LEVEL, _chi2_ppf, disagr
 from pipeline.estimation.fusion import Measurement, kalman_fuse
 from pipeline.estimation.normal_equations import (
     _LOSSES,
+    ML_BLOCK_ELEMENTS,
     MLProblem,
     _as_covs,
     _residual_cholesky,
@@ -59,7 +61,7 @@ from pipeline.estimation.normal_equations import (
     solve_ml,
 )
 
-__all__ = ["WeightedML", "GaussianML", "FusedML", "KalmanFused", "ML_TOL_SIGMA", "ML_MAX_ITER", "ML_BLOCK_TRIALS",
+__all__ = ["WeightedML", "GaussianML", "FusedML", "KalmanFused", "ML_TOL_SIGMA", "ML_MAX_ITER", "ML_BLOCK_ELEMENTS",
            "SENSOR_ORDER", "FALLBACK_RULE", "choose_fallback"]
 
 #: The weighted ML has converged when its Gauss-Newton step to the cost's stationary point is below this
@@ -67,8 +69,6 @@ __all__ = ["WeightedML", "GaussianML", "FusedML", "KalmanFused", "ML_TOL_SIGMA",
 ML_TOL_SIGMA = 1e-5
 #: Levenberg-Marquardt iterations per solve (before and after the outlier test).
 ML_MAX_ITER = 50
-#: A batch is solved in blocks of about this many points x trials (its arrays stay in cache).
-ML_BLOCK_TRIALS = 16_000
 
 #: The sensors, in the order one frame's measurements arrive.
 SENSOR_ORDER = ("camera", "encoders")
@@ -198,22 +198,23 @@ class WeightedML(Estimator):
                 "give every pair a positive definite covariance"
             )
         if T0 is None:  # the batch's start, to the bit
-            _closed_form_T(pp, pa, 1.0 / tr)  # raises where the weighted geometry has rank < 2
-            R0, t0, _ = kabsch(pp[None], pa[None], (1.0 / tr)[None])
+            R0, t0, sv = kabsch(pp[None], pa[None], (1.0 / tr)[None])
+            _check_kabsch_rank(sv[0])
             T = make_T(R0[0], t0[0])
         else:
             T = check_rigid(T0, "T0")
         _residual_cholesky(T[:3, :3], Cp, Ca)  # every S_i positive definite, or say which is not
         f2 = f_scale**2
-        history: list = []
+        poses: list = []  # (R, t) of every iterate; the pose vectors once at the end (one conversion)
         cost_history: list = []
 
         def on_iteration(R, t, cost):
-            history.append(vec6_from_T(make_T(R[0], t[0])))
+            poses.append((R[0].copy(), t[0].copy()))
             cost_history.append(float(cost[0]))
 
-        def check(H, it):
-            _check_H_rank(H[0], f"the weighted estimator's (iteration {it})")
+        def check(H, it):  # the geometry's rank, once (the final matrix is tested again below)
+            if it == 1:
+                _check_H_rank(H[0], f"the weighted estimator's (iteration {it})")
 
         def validate_inliers(keep):
             n_in = int(keep.sum())
@@ -238,6 +239,7 @@ class WeightedML(Estimator):
         mask = out["mask"][:, 0]
         _check_H_rank(out["info"][0], "the weighted estimator's final")
         T = make_T(out["R"][0], out["t"][0])
+        history = list(pose_vectors(np.array([p[0] for p in poses]), np.array([p[1] for p in poses])))
         r = pp - apply_T(T, pa)
         return EstimateResult(
             T_planned_actual=T,
@@ -269,7 +271,7 @@ class WeightedML(Estimator):
         """M problems at once: (M, N, 3) points, (M, N, 3, 3) covariances (zeros allowed on one side).
 
         The same solver as :meth:`estimate` on every trial (solved in blocks of
-        about :data:`ML_BLOCK_TRIALS` points x trials). ``T0`` (M, 4, 4): the
+        about :data:`ML_BLOCK_ELEMENTS` points x trials). ``T0`` (M, 4, 4): the
         starts (default: the ``1 / trace(S)``-weighted closed form); ``mask``
         (M, N) bool: the pairs to use (default all).
         """
@@ -294,7 +296,7 @@ class WeightedML(Estimator):
             ok = np.ones(M, dtype=bool)
         ok &= np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(t), axis=1) & (keep.sum(1) >= 3)
         f2 = f_scale**2
-        step = max(1, ML_BLOCK_TRIALS // max(N, 1))
+        step = max(1, ML_BLOCK_ELEMENTS // max(N, 1))
         parts = []
         for a in range(0, M, step):
             b = slice(a, min(a + step, M))

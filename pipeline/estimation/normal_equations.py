@@ -27,6 +27,8 @@ Frames, units and the ``xi`` convention are those of
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from cameras.transforms import apply_T, exp_so3, skew
@@ -99,6 +101,13 @@ def euler_zyx_partials(phi_zyx) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
         ``dR/dpsi = R skew(e_x)``.
     """
     ang = np.asarray(phi_zyx, dtype=float)
+    if ang.shape == (3,):  # one rotation: Python floats (numpy's per-call cost dominates a 3x3)
+        ca, sa, cb, sb, cc, sc = (f(v) for v in ang.tolist() for f in (math.cos, math.sin))
+        Rz = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
+        RyRx = np.array([[cb, sb * sc, sb * cc], [0.0, cc, -sc], [-sb, cb * sc, cb * cc]])
+        R = Rz @ RyRx
+        dRy = np.array([[-sb, cb * sc, cb * cc], [0.0, 0.0, 0.0], [-cb, -sb * sc, -sb * cc]])  # d(Ry Rx)/d theta
+        return R, _SKEW_EZ @ R, Rz @ dRy, R @ _SKEW_EX
     a, b, c = ang[..., 0], ang[..., 1], ang[..., 2]
     # elementary rotations written out (the same R as cameras.transforms.euler_zyx_to_R,
     # which a test checks; scipy's per-call overhead dominated the iteration)
@@ -440,7 +449,7 @@ def _rho(z: np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]:
 
 def _apply_step(R: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``exp_se3(delta) @ T`` on rotation and translation parts, (M, ...) batched."""
-    Rd = exp_so3(delta[..., 3:])
+    Rd = exp_so3(delta[0, 3:])[None] if delta.shape[0] == 1 else exp_so3(delta[..., 3:])  # one: Python floats
     return Rd @ R, (Rd @ t[..., None])[..., 0] + delta[..., :3]
 
 
@@ -462,8 +471,11 @@ _SYM_INDEX = ((0, 3, 4), (3, 1, 5), (4, 5, 2))
 LM_LAMBDA0 = 1e-4
 LM_LAMBDA_MIN = 1e-9
 LM_LAMBDA_MAX = 1e12
-#: Points x trials above which a batch is solved in blocks of trials (the planes stay in cache).
-ML_BLOCK_ELEMENTS = 60_000
+#: Problems of at most this many points x trials are evaluated in the matrix form (:class:`MLProblem`).
+ML_SMALL_ELEMENTS = 2048
+#: Points x trials of a block of the trial-last planes (they stay in cache): the batched estimators
+#: solve in blocks of about this size.
+ML_BLOCK_ELEMENTS = 16_000
 
 
 def _trials_last(a: np.ndarray) -> np.ndarray:
@@ -599,19 +611,26 @@ def information_sum(C: np.ndarray, q, w: np.ndarray | None = None) -> np.ndarray
 
 
 class MLProblem:
-    """M problems of paired points in the trial-last layout (see above), built once per solve.
+    """M problems of paired points, built once per solve: in the trial-last layout (see above) for
+    many, as (M, N, ...) arrays for few (at most :data:`ML_SMALL_ELEMENTS` points x trials, e.g. one
+    problem: there numpy's per-call cost dominates, and the matrix form makes fewer calls).
 
     Parameters
     ----------
     pp, pa : (M, N, 3) float, mm
     cp, ca : (M, N, 3, 3) float, mm^2
+    small : bool, optional
+        The layout; default by size.
     """
 
-    __slots__ = ("pp", "pa", "cp", "ca")
+    __slots__ = ("pp", "pa", "cp", "ca", "small")
 
-    def __init__(self, pp, pa, cp, ca, *, packed: bool = False):
-        if packed:
-            self.pp, self.pa, self.cp, self.ca = pp, pa, cp, ca
+    def __init__(self, pp, pa, cp, ca, *, small: bool | None = None):
+        M, N = np.shape(pp)[:2]
+        self.small = M * N <= ML_SMALL_ELEMENTS if small is None else bool(small)
+        if self.small:
+            self.pp, self.pa = np.asarray(pp, dtype=float), np.asarray(pa, dtype=float)
+            self.cp, self.ca = (_sym(np.asarray(C, dtype=float)) for C in (cp, ca))
         else:
             self.pp, self.pa = _trials_last(pp), _trials_last(pa)
             self.cp, self.ca = _sym_trials_last(cp), _sym_trials_last(ca)
@@ -619,15 +638,19 @@ class MLProblem:
     @property
     def shape(self) -> tuple[int, int]:
         """``(M, N)``."""
-        return self.pp.shape[2], self.pp.shape[1]
+        return self.pp.shape[:2] if self.small else (self.pp.shape[2], self.pp.shape[1])
 
     def take(self, idx) -> "MLProblem":
         """The problems ``idx`` (an index array) alone."""
-        return MLProblem(self.pp[..., idx], self.pa[..., idx], self.cp[..., idx], self.ca[..., idx], packed=True)
+        out = object.__new__(MLProblem)
+        out.small = self.small
+        sel = (lambda a: a[idx]) if self.small else (lambda a: a[..., idx])
+        out.pp, out.pa, out.cp, out.ca = (sel(a) for a in (self.pp, self.pa, self.cp, self.ca))
+        return out
 
 
 def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, loss: str = "linear", f2: float = 1.0,
-             *, exact: bool = True, newton: bool = False, hessian: bool = True):
+             *, exact: bool = True, newton: bool = False, hessian: bool = True, sandwich: bool = False):
     """The (robust) maximum-likelihood cost of M problems at ``(R, t)``, its gradient and a Gauss-Newton matrix.
 
     The cost of a problem is ``0.5 f2 sum_n mask_n rho(d_n^2 / f2)`` with the
@@ -669,7 +692,13 @@ def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
         Every pair's squared Mahalanobis distance (masked or not).
     pd : (M,) bool
         Every ``S_n`` positive definite.
+    B : (M, 6, 6) float
+        With ``sandwich``: ``sum w^2 J^T S^-1 J`` (the covariance of the score), as a 6th value.
+
+    The same numbers (to rounding; tested) in either of :class:`MLProblem`'s layouts.
     """
+    if prob.small:
+        return _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
     pa, pp = prob.pa, prob.pp
     Rc, tc = _planes(R, t, pa.shape[1])
     q = _rotate_points(Rc, tc, pa)
@@ -699,6 +728,8 @@ def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
     if not hessian:
         return cost, g, None, d2, pd
     H = information_sum(W, q, w)
+    if sandwich:
+        return cost, g, H, d2, pd, (H.copy() if loss == "linear" else information_sum(W, q, w * w))
     if newton and loss == "huber":
         lin = (d2 > f2) & (mask > 0)
         k = np.flatnonzero(lin.any(0) & (lin.sum(0) * 3 <= mask.sum(0)))
@@ -708,6 +739,59 @@ def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
             a = np.ascontiguousarray(np.moveaxis(u6, 2, 0))  # (K, 6, N)
             H[k] -= (a * np.moveaxis(c, 1, 0)[:, None, :]) @ np.swapaxes(a, 1, 2)
     return cost, g, H, d2, pd
+
+
+def _cross_last(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` over the last axis (np.cross's own overhead dominates for small arrays)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+def _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
+    """:func:`ml_terms` on (M, N, ...) arrays (few problems: fewer, larger numpy calls)."""
+    pp, pa = prob.pp, prob.pa
+    Rt = np.swapaxes(R, -1, -2)
+    q = pa @ Rt + t[:, None, :]
+    r = pp - q
+    Ca = R[:, None] @ prob.ca @ Rt[:, None]
+    S = prob.cp + Ca
+    a = S[..., 0, 0]
+    pd_n = (a > 0) & (a * S[..., 1, 1] - S[..., 0, 1] ** 2 > 0) & (np.linalg.det(S) > 0)
+    W = np.linalg.inv(np.where(pd_n[..., None, None], S, np.eye(3)))
+    u = (W @ r[..., None])[..., 0]
+    d2 = np.einsum("mni,mni->mn", u, r)
+    pd = pd_n.all(1) & np.isfinite(d2).all(1)
+    m = mask.T
+    if loss == "linear":
+        w = m
+        cost = 0.5 * (m * d2).sum(1)
+    else:
+        rho, drho = _rho(d2 / f2, loss)
+        w = drho * m
+        cost = 0.5 * f2 * (m * rho).sum(1)
+    v = _cross_last(u, q + (Ca @ u[..., None])[..., 0] if exact else q)
+    g = np.concatenate([-np.einsum("mn,mni->mi", w, u), np.einsum("mn,mni->mi", w, v)], axis=1)
+    if not hessian:
+        return cost, g, None, d2.T, pd
+    K = np.zeros(q.shape + (6,))
+    K[..., :, :3] = -np.eye(3)
+    K[..., :, 3:] = skew(q)
+    WK = W @ K
+    KWK = np.swapaxes(K, -1, -2) @ WK  # (M, N, 6, 6)
+    H = np.einsum("mn,mnij->mij", w, KWK)
+    if sandwich:
+        return cost, g, H, d2.T, pd, (H.copy() if loss == "linear" else np.einsum("mn,mnij->mij", w * w, KWK))
+    if newton and loss == "huber":
+        lin = (d2 > f2) & (m > 0)
+        k = np.flatnonzero(lin.any(1) & (lin.sum(1) * 3 <= m.sum(1)))
+        if len(k):
+            ck = np.where(lin[k], w[k] / np.where(lin[k], d2[k], 1.0), 0.0)
+            u6 = np.concatenate([-u[k], v[k]], axis=2)  # (K, N, 6)
+            H[k] -= np.swapaxes(u6 * ck[..., None], 1, 2) @ u6
+    return cost, g, H, d2.T, pd
 
 
 def ml_covariance(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, loss: str = "linear",
@@ -721,26 +805,10 @@ def ml_covariance(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarra
     corner) ``A = B``, the Fisher information, and the covariance its inverse.
     NaN where ``A`` is singular.
     """
-    Rc, tc = _planes(R, t, prob.pa.shape[1])
-    q = _rotate_points(Rc, tc, prob.pa)
-    W, _ = _inv_sym(prob.cp + _rot_sym(Rc, prob.ca))
-    if loss == "linear":
-        w = mask
-    else:
-        r = [prob.pp[i] - q[i] for i in range(3)]
-        u = _sym_mv(W, r)
-        w = _rho((u[0] * r[0] + u[1] * r[1] + u[2] * r[2]) / f2, loss)[1] * mask
-    A = information_sum(W, q, w)
+    _, _, A, _, _, B = ml_terms(prob, R, t, mask, loss, f2, sandwich=True)
     with np.errstate(all="ignore"):
         Ai = np.linalg.inv(A)
-        if loss == "linear":
-            return _sym(Ai)
-        robust = np.flatnonzero(np.any(w != mask, axis=0))
-        cov = _sym(Ai)
-        if len(robust):
-            B = information_sum(W[..., robust], [x[:, robust] for x in q], (w * w)[:, robust])
-            cov[robust] = _sym(Ai[robust] @ B @ Ai[robust])
-    return cov
+        return _sym(Ai if loss == "linear" else Ai @ B @ Ai)
 
 
 def _solve6(H: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -901,16 +969,38 @@ def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.nda
     t = np.asarray(t, dtype=float).reshape(M, 3)
     pa = np.asarray(pa, dtype=float).reshape(M, N, 3)
     _, _, H = unit_weight_covariance(R, t, pp.reshape(M, N, 3), pa, None if w is None else np.reshape(w, (M, N)))
-    Rc, tc = _planes(R, t, N)
-    q = _rotate_points(Rc, tc, _trials_last(pa))
-    S = np.zeros((6, N, M))
-    if cp is not None:
-        S += _sym_trials_last(np.broadcast_to(np.asarray(cp, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3))
-    if ca is not None:
-        S += _rot_sym(Rc, _sym_trials_last(np.broadcast_to(np.asarray(ca, dtype=float),
-                                                           lead + (N, 3, 3)).reshape(M, N, 3, 3)))
-    w2 = None if w is None else np.reshape(np.asarray(w, dtype=float) ** 2, (M, N)).T
-    B = information_sum(S, q, w2)
+    if M * N <= ML_SMALL_ELEMENTS:  # few problems: the matrix form (fewer numpy calls)
+        Rt = np.swapaxes(R, -1, -2)
+        S = np.zeros((M, N, 3, 3))
+        if cp is not None:
+            S += np.broadcast_to(np.asarray(cp, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3)
+        if ca is not None:
+            S += R[:, None] @ np.broadcast_to(np.asarray(ca, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3) \
+                @ Rt[:, None]
+        q = pa @ Rt + t[:, None, :]
+        K = np.zeros((M, N, 3, 6))
+        K[..., :3] = -np.eye(3)
+        K[..., 3:] = skew(q)
+        KSK = np.swapaxes(K, -1, -2) @ S @ K
+        B = KSK.sum(1) if w is None else np.einsum("mn,mnij->mij", np.reshape(np.asarray(w, float) ** 2, (M, N)), KSK)
+        with np.errstate(all="ignore"):
+            Hi = np.linalg.inv(H)
+        return _sym(Hi @ B @ Hi).reshape(lead + (6, 6)), H.reshape(lead + (6, 6))
+    cp = None if cp is None else np.broadcast_to(np.asarray(cp, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3)
+    ca = None if ca is None else np.broadcast_to(np.asarray(ca, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3)
+    w2 = None if w is None else np.reshape(np.asarray(w, dtype=float) ** 2, (M, N))
+    B = np.empty((M, 6, 6))
+    step = max(1, ML_BLOCK_ELEMENTS // N)
+    for a in range(0, M, step):  # in blocks of trials: the planes stay in cache
+        b = slice(a, min(a + step, M))
+        Rc, tc = _planes(R[b], t[b], N)
+        q = _rotate_points(Rc, tc, _trials_last(pa[b]))
+        S = np.zeros((6, N, len(R[b])))
+        if cp is not None:
+            S += _sym_trials_last(cp[b])
+        if ca is not None:
+            S += _rot_sym(Rc, _sym_trials_last(ca[b]))
+        B[b] = information_sum(S, q, None if w2 is None else w2[b].T)
     with np.errstate(all="ignore"):
         Hi = np.linalg.inv(H)
     cov = _sym(Hi @ B @ Hi)

@@ -9,6 +9,8 @@ then it is the sandwich of :func:`pipeline.estimation.normal_equations.sandwich_
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from cameras.transforms import make_T
@@ -85,11 +87,12 @@ class PaperGaussNewton(Estimator):
             f = _paper_f_J(x, pp, pa, partials, jacobian=False)[0]
             history.append(x.copy())
             cost_history.append(0.5 * float(f @ f))
-            step_norms.append(float(np.linalg.norm(step)))
+            s2 = step * step
+            step_norms.append(math.sqrt(float(s2.sum())))
             if (
                 iterations_practical is None
-                and np.linalg.norm(step[:3]) < practical_tol_mm
-                and np.linalg.norm(step[3:]) < practical_tol_rad
+                and math.sqrt(float(s2[:3].sum())) < practical_tol_mm
+                and math.sqrt(float(s2[3:].sum())) < practical_tol_rad
             ):
                 iterations_practical = k
             if step_norms[-1] < tol:
