@@ -57,7 +57,7 @@ class Bench:
 BENCHES = (
     Bench("bench_extract.py", "extract", dataset=True, quick=("--repeat", "2")),
     Bench("bench_run.py", "run", dataset=True, quick=("--repeat", "2")),
-    Bench("bench_estimators.py", "estimators", optional=True),
+    Bench("bench_estimators.py", "estimators", optional=True, quick=("--quick",)),
     Bench("bench_scaling.py", "scaling", dataset=True, quick=("--frames", "100,400")),
     Bench("bench_render.py", "render", quick=("--points", "6", "--repeat", "1")),
     Bench("bench_blobs.py", "blobs", quick=("--repeat", "1")),
