@@ -7,7 +7,9 @@ process (``--scheduler inprocess``). Prints the efficiency table (CRLB / MSE,
 translation and rotation traces), whether fusion beats both sensors and which
 NEES fall outside their 95 % band, then the image level's cost per trial
 (render both sessions + extraction + the library estimators; skipped without
-headless EGL). Writes ``benchmarks/results/report.json``.
+headless EGL), and the fused row's worst efficiency (``basecal run``'s fused
+estimate: the consistency test, then the fused ML or the fallback; target
+>= 0.95 at every level). Writes ``benchmarks/results/report.json``.
 
 Usage: .venv/bin/python benchmarks/bench_report.py [--trials 10000] [--levels 10]
        [--scheduler local|inprocess|tcp://HOST:PORT] [--image-trials 2] [--seed 0]
@@ -25,6 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
 TARGET_S = 60.0
+#: basecal run's fused estimate on consistent data: efficiency (translation and rotation) at every level.
+FUSED_EFFICIENCY_MIN = 0.95
 
 
 def main() -> None:
@@ -55,11 +59,11 @@ def main() -> None:
         row["fused<both"] = bool(lv["checks"]["fused_below_single_t"] and lv["checks"]["fused_below_single_r"])
         row["nees_out"] = ",".join(n for n in mc.ESTIMATORS if not lv["estimators"][n]["nees"]["ok"]) or "-"
         rows.append(row)
-        lv_nees = {n: lv["estimators"][n]["nees"]["mean"] for n in mc.ESTIMATORS}
-        row["nees_fused"] = lv_nees["fused"]
-        row["nees_weighted"] = lv_nees["weighted"]
+        for n in mc.ESTIMATORS:
+            row[f"nees_{n}"] = lv["estimators"][n]["nees"]["mean"]
     cols = ["pixel_std"] + [f"{n}_{w}" for n in mc.ESTIMATORS for w in ("t", "r")] + [
-        "fused<both", "nees_fused", "nees_weighted", "nees_out"]
+        "fused<both"] + [f"nees_{n}" for n in mc.ESTIMATORS] + ["nees_out"]
+    fused_worst = min(min(r["fused_t"], r["fused_r"]) for r in rows)
     n_trials = args.trials * args.levels
     verdict = "PASS" if wall < TARGET_S else "FAIL"
     timing_line = (f"measurement level: {args.levels} levels x {args.trials} trials x {len(mc.ESTIMATORS)} "
@@ -88,9 +92,12 @@ def main() -> None:
     report("report", rows, cols, {
         "target_s": TARGET_S, "wall_s": wall, "trials": n_trials, "levels": args.levels,
         "trials_per_level": args.trials, "scheduler": args.scheduler, "timing": data["timing"],
-        "image_level": image, "verdict": verdict,
+        "image_level": image, "verdict": verdict, "fused_efficiency_min": fused_worst,
+        "fused_efficiency_target": FUSED_EFFICIENCY_MIN,
     })
     print(timing_line)
+    print(f"fused (basecal run's estimate) efficiency at every level >= {fused_worst:.3f} "
+          f"(target >= {FUSED_EFFICIENCY_MIN}: {'PASS' if fused_worst >= FUSED_EFFICIENCY_MIN else 'FAIL'})")
     print(image_line)
 
 

@@ -229,9 +229,10 @@ def _cloud_degeneracy(p: np.ndarray, name: str) -> str | None:
     """Return a description of why ``p`` (N, 3) cannot fix a rotation, or None."""
     n = len(p)
     c = p - p.mean(axis=0)
-    _, s, vt = np.linalg.svd(c, full_matrices=False)
-    extent = s[0] / np.sqrt(n)
-    off_line = np.sqrt(s[1] ** 2 + s[2] ** 2) / np.sqrt(n)
+    lam, vec = np.linalg.eigh(c.T @ c)  # the squared singular values of c, ascending (a 3x3: cheaper than c's SVD)
+    lam = np.clip(lam, 0.0, None)
+    extent = np.sqrt(lam[2] / n)
+    off_line = np.sqrt((lam[0] + lam[1]) / n)
     if extent < COINCIDENT_ATOL_MM:
         return (
             f"{name}: all {n} points coincide (RMS spread {extent:.3g} mm); "
@@ -240,7 +241,7 @@ def _cloud_degeneracy(p: np.ndarray, name: str) -> str | None:
     if off_line < COLLINEAR_RTOL * extent:
         return (
             f"need at least 3 non-collinear grid points; got {n} points in {name} spread "
-            f"{off_line:.3g} mm (RMS) off a line {np.ptp(c @ vt[0]):.4g} mm long "
+            f"{off_line:.3g} mm (RMS) off a line {np.ptp(c @ vec[:, 2]):.4g} mm long "
             f"(threshold {COLLINEAR_RTOL:g} x extent); add grid points off that line"
         )
     return None

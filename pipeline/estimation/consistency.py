@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cameras.transforms import log_so3, skew
+from pipeline.estimation.chi2 import chi2_ppf, chi2_sf
 
 __all__ = ["Consistency", "PointConsistency", "check_consistency", "disagreement", "residual_consistency",
            "residual_p_value", "CONSISTENCY_LEVEL", "PARAMETERS"]
@@ -37,15 +38,11 @@ PARAMETERS = ("x", "y", "z", "rx", "ry", "rz")
 
 
 def _chi2_sf(x: float, dof: int) -> float:
-    from scipy.stats import chi2  # slow to import: only when needed
-
-    return float(chi2.sf(x, dof))
+    return float(chi2_sf(x, dof))
 
 
 def _chi2_ppf(p: float, dof: int) -> float:
-    from scipy.stats import chi2
-
-    return float(chi2.ppf(p, dof))
+    return float(chi2_ppf(p, dof))
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,10 +178,8 @@ def residual_p_value(m2_sum, n_pairs):
     float or (...,) float
         1 where ``3 n - 6 <= 0``.
     """
-    from scipy.stats import chi2  # slow to import: only when needed
-
     dof = 3 * np.asarray(n_pairs) - 6
-    return np.where(dof > 0, chi2.sf(m2_sum, np.maximum(dof, 1)), 1.0)
+    return np.where(dof > 0, chi2_sf(m2_sum, np.maximum(dof, 1)), 1.0)
 
 
 def _relative(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -256,7 +256,9 @@ def estimate_paper_gauss_newton(
     EstimateResult
         ``method='paper'``. ``covariance`` is ``sigma^2 (J^T J)^-1`` at the
         solution with ``sigma^2 = |f|^2 / (3N - 6)``, mapped from ``x`` to
-        ``xi`` by :func:`euler_cov_to_xi_cov`. ``mahalanobis`` is None.
+        ``xi`` by :func:`euler_cov_to_xi_cov` (isotropic noise assumed; given
+        the points' covariances, ``estimate(..., method="paper")`` reports the
+        sandwich under them). ``mahalanobis`` is None.
         ``history`` holds the unwrapped iterates ``x(k)`` of eq 6.
 
     Raises
@@ -290,7 +292,9 @@ def estimate_closed_form(p_planned, p_actual, weights=None) -> EstimateResult:
     -------
     EstimateResult
         ``method='closed-form'``, ``iterations=0``, ``converged=True``.
-        ``covariance`` is ``sigma^2 (sum w_i J_i^T J_i)^-1`` with ``J_i`` from
+        ``covariance`` (no point covariances given here; with them, through
+        ``estimate(..., method="closed-form")``, the sandwich under them) is
+        ``sigma^2 (sum w_i J_i^T J_i)^-1`` with ``J_i`` from
         :func:`residual_jacobian_xi` and the unit-weight variance
         ``sigma^2 = sum w_i |r_i|^2 / (3N - 6)`` (N counting positive weights;
         :func:`unit_weight_covariance`). ``mahalanobis`` is None; ``inliers``
@@ -359,9 +363,11 @@ def estimate_weighted(
     -------
     EstimateResult
         ``method='weighted'``. ``covariance = (sum_inliers J_i^T S_i^-1 J_i)^-1`` at
-        the solution, from the un-robustified normal matrix of the inliers
-        (no residual-variance rescaling: the given covariances are taken as
-        true). ``mahalanobis`` holds ``d_i`` for every pair at the solution;
+        the solution (the inliers' Fisher information; no residual-variance
+        rescaling: the given covariances are taken as true); with a robust loss
+        and pairs beyond its corner, the M-estimator's sandwich with the
+        weights ``rho'`` (a little larger, and honest). ``converged``: the
+        stationarity test above was met. ``mahalanobis`` holds ``d_i`` for every pair at the solution;
         ``inliers`` the pairs used in the final solve;
         ``info['n_outliers']`` their complement's size.
 

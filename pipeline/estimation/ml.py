@@ -83,36 +83,53 @@ FALLBACK_RULE = ("the sensor whose own residuals are consistent with its stated 
 # --------------------------------------------------------------------------
 
 
+def _blocks(M: int, N: int):
+    """Slices of trials of about :data:`ML_BLOCK_ELEMENTS` points x trials."""
+    step = max(1, ML_BLOCK_ELEMENTS // max(N, 1))
+    return [slice(a, min(a + step, M)) for a in range(0, M, step)]
+
+
 def _weighted_ml(pp, pa, cp, ca, R, t, ok, loss: str, f2: float, threshold, max_iter: int, tol: float, *, mask=None,
                  on_iteration=None, check=None, validate_inliers=None) -> dict:
     """Solve M problems from ``(R, t)``: LM on every pair, the outlier test, LM again without the outliers.
 
-    Returns a dict of ``R, t, cov, ok, converged, iterations, cost, d2 (N, M), mask (N, M), n_out, resolved``.
-    ``validate_inliers(mask (N,))`` (one problem) may raise before the re-solve.
+    In blocks of trials (:func:`_blocks`); the trials whose outlier test
+    flags a pair are re-solved together, whatever block they came from.
+    Returns a dict of ``R, t, cov, info, ok, converged, iterations, cost, d2 (N, M), mask (N, M), n_out,
+    resolved``. ``validate_inliers(mask (N,))`` (one problem) may raise before the re-solve.
     """
     M, N = pp.shape[:2]
-    prob = MLProblem(pp, pa, cp, ca)
     mask = np.ones((N, M)) if mask is None else np.ascontiguousarray(np.asarray(mask, dtype=float).T)
+    R, t, ok = np.array(R, dtype=float), np.array(t, dtype=float), np.array(ok, dtype=bool)
+    conv, iters, cost = np.zeros(M, dtype=bool), np.zeros(M, dtype=int), np.zeros(M)
+    d2, H = np.zeros((N, M)), np.zeros((M, 6, 6))
     opts = dict(max_iter=max_iter, tol=tol, on_iteration=on_iteration, check=check)
-    R, t, conv, iters, cost, d2, H, ok = solve_ml(prob, R, t, mask, loss, f2, active=ok, **opts)
+    blocks = _blocks(M, N)
+    probs = []
+
+    def solve(b, prob, m):
+        out = solve_ml(prob, R[b], t[b], m, loss, f2, active=ok[b], **opts)
+        R[b], t[b], conv[b], it, cost[b], d2[:, b], H[b], ok[b] = out
+        iters[b] += it
+
+    for b in blocks:
+        probs.append(MLProblem(pp[b], pa[b], cp[b], ca[b]))
+        solve(b, probs[-1], mask[:, b])
     n_out = np.zeros(M, dtype=int)
     resolved = np.zeros(M, dtype=bool)
     if threshold is not None:
         out = (d2 > threshold**2) & (mask > 0)
         redo = np.flatnonzero(out.any(axis=0) & ok)
         if len(redo):
-            m2 = mask[:, redo] * ~out[:, redo]
+            mask[:, redo] *= ~out[:, redo]
             if validate_inliers is not None:
-                validate_inliers(m2[:, 0] > 0)
-            enough = m2.sum(axis=0) >= 3
-            R2, t2, c2, i2, cost2, d22, H2, ok2 = solve_ml(prob.take(redo), R[redo], t[redo], m2, loss, f2,
-                                                            active=enough, **opts)
-            R[redo], t[redo], conv[redo], cost[redo], H[redo] = R2, t2, c2, cost2, H2
-            iters[redo] += i2
-            d2[:, redo], mask[:, redo] = d22, m2
-            ok[redo] &= ok2
+                validate_inliers(mask[:, 0] > 0)
+            ok[redo] &= mask[:, redo].sum(axis=0) >= 3
             n_out[redo] = out[:, redo].sum(axis=0)
             resolved[redo] = True
+            for b in _blocks(len(redo), N):
+                k = redo[b]
+                solve(k, MLProblem(pp[k], pa[k], cp[k], ca[k]), mask[:, k])
     # the covariance: for the Gaussian loss the inverse of the solver's own matrix (the Fisher information
     # of the inliers at the solution); for a robust one the M-estimator's sandwich at the solution
     if loss == "linear":
@@ -120,7 +137,7 @@ def _weighted_ml(pp, pa, cp, ca, R, t, ok, loss: str, f2: float, threshold, max_
         with np.errstate(all="ignore"):
             cov = _sym(np.linalg.inv(info))
     else:
-        cov = ml_covariance(prob, R, t, mask, loss, f2)
+        cov = np.concatenate([ml_covariance(prob, R[b], t[b], mask[:, b], loss, f2) for b, prob in zip(blocks, probs)])
         with np.errstate(all="ignore"):
             info = np.linalg.inv(cov)
     ok &= np.all(np.isfinite(cov), axis=(1, 2)) & np.all(np.isfinite(t), axis=1)
@@ -295,14 +312,8 @@ class WeightedML(Estimator):
             R, t = T0[:, :3, :3].copy(), T0[:, :3, 3].copy()
             ok = np.ones(M, dtype=bool)
         ok &= np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(t), axis=1) & (keep.sum(1) >= 3)
-        f2 = f_scale**2
-        step = max(1, ML_BLOCK_ELEMENTS // max(N, 1))
-        parts = []
-        for a in range(0, M, step):
-            b = slice(a, min(a + step, M))
-            parts.append(_weighted_ml(pp[b], pa[b], cp[b], ca[b], R[b], t[b], ok[b], loss, f2, thr, max_iter, tol,
-                                      mask=None if mask is None else keep[b]))
-        cat = {k: np.concatenate([p[k] for p in parts], axis=1 if k in ("d2", "mask") else 0) for k in parts[0]}
+        cat = _weighted_ml(pp, pa, cp, ca, R, t, ok, loss, f_scale**2, thr, max_iter, tol,
+                           mask=None if mask is None else keep)
         return BatchEstimate(make_T(cat["R"], cat["t"]), cat["cov"], cat["ok"], cat["converged"], self.name,
                              cat["n_out"], inliers=cat["mask"].T.copy(), mahalanobis2=cat["d2"].T.copy(),
                              info={"iterations": cat["iterations"], "cost": cat["cost"]})

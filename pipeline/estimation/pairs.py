@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.estimation.chi2 import chi2_ppf
 from pipeline.estimation.estimators import DegenerateGeometryError
 
 __all__ = ["PointPairs", "pair_points", "combine_pairs", "check_observable", "COLLINEAR_NOISE_P"]
@@ -28,9 +29,7 @@ COLLINEAR_NOISE_P = 1.0e-3
 
 def _chi2_quantile(dof: int) -> float:
     """The chi-square quantile at 1 - :data:`COLLINEAR_NOISE_P` for ``dof`` degrees of freedom."""
-    from scipy.stats import chi2  # scipy.stats is slow to import: only when needed
-
-    return float(chi2.ppf(1.0 - COLLINEAR_NOISE_P, dof))
+    return float(chi2_ppf(1.0 - COLLINEAR_NOISE_P, dof))
 
 
 @dataclass(frozen=True, eq=False)

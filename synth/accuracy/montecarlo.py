@@ -14,12 +14,14 @@ measurement chain, each estimator on the same draws. Two levels of realism:
     trials (10,000 trials, all six estimators: about 4 s on one core here).
 ``image``
     Every trial renders both sessions' images with :func:`synth.generate.generate`
-    (pyrender) and runs the real extraction of :mod:`pipeline.run`'s stages
-    (:func:`pipeline.vision.blobs.extract_blob`, :func:`pipeline.vision.points.camera_points`
-    with the blob's own area noise, :func:`pipeline.robot.encoders.encoder_points`), then
-    the library estimators. About 2.2 s a trial here (36 frames), so a few
-    hundred trials a level; the difference from the measurement level is what
-    the images and the extraction add.
+    (pyrender) and runs ``basecal run``'s own stages on them (the manifest
+    validated, :func:`pipeline.vision.targets.extract_targets` on the in-memory
+    images, :func:`pipeline.vision.points.measure_camera_points`,
+    :func:`pipeline.robot.encoders.measure_encoder_points`,
+    :func:`pipeline.estimation.pairs.pair_points`), then the library
+    estimators. About 2.2 s a trial here (36 frames), so a few hundred trials
+    a level; the difference from the measurement level is what the images and
+    the extraction add.
 
 The estimators are the registered ones (:data:`pipeline.estimation.estimators.ESTIMATORS`):
 each contributes its rows (:attr:`~pipeline.estimation.estimators.Estimator.sweep`:
@@ -29,38 +31,36 @@ rows of the built-in ones (:data:`ESTIMATORS` lists the current rows), as
 ``basecal run`` reports them:
 
 ``camera``, ``encoders``
-    ``"weighted"``, :func:`pipeline.estimation.estimators.estimate_weighted` (robust
-    ML, library defaults) on one sensor's pairs.
+    ``"weighted"``, :func:`pipeline.estimation.estimators.estimate_weighted` (the
+    exact robust ML, library defaults) on one sensor's pairs.
 ``fused``
-    ``"kalman"``, :func:`pipeline.estimation.fusion.kalman_fuse` over both sensors'
-    pairs, in the arrival order of ``basecal run``. At the measurement level in
-    its batch-equivalent form (the filter's final estimate minimises the same
-    Mahalanobis cost; see :mod:`pipeline.estimation.fusion`): weighted least squares over
-    SE(3) on all pairs, every weight at the final rotation. The filter folds
-    its first measurements with weights at an intermediate rotation; the two
-    agree to ~0.002 sigma on the median draw, but on about one draw in 300
-    (default rig, 0.1 px) by 0.3-0.7 sigma (tested: median < 0.02, all < 1).
+    ``"fused"`` (:class:`pipeline.estimation.ml.FusedML`): what ``basecal run``
+    reports as the fused estimate, by the same code: both sensors' robust
+    fits, their consistency test (:mod:`pipeline.estimation.consistency`), then
+    the Gaussian ML over both sensors' pairs less the pairs those fits flagged,
+    or, where the sensors disagree (one draw in a thousand on consistent
+    data), the fallback to one sensor (tested against
+    :func:`pipeline.estimation.stages.fuse_sensors` on the same pairs).
 ``weighted``
     ``"weighted-gaussian"``, the Gaussian maximum-likelihood estimate from both
     sensors: the weighted estimator with ``loss="linear"`` and no outlier
     rejection (the noise is Gaussian by construction) on one pair a grid
     point, each the information-weighted mean of the two sensors' points
-    (what both sensors say about the same point; the Kalman filter instead
+    (what both sensors say about the same point; the fused row instead
     takes the two sensors' pairs as independent measurements).
 ``paper``
     ``"paper"``, :func:`pipeline.estimation.estimators.estimate_paper_gauss_newton`
-    (eqs 4-6), unweighted, on the baseline sensor's pairs (the camera by default).
+    (eqs 4-6), unweighted, on the baseline sensor's pairs (the camera by
+    default); its covariance the sandwich under the points' covariances.
 ``closed_form``
     ``"closed-form"``, unweighted Kabsch (:func:`pipeline.estimation.estimators.estimate_closed_form`;
     scipy's ``Rotation.align_vectors`` is the peer implementation, tested
-    equal) on the baseline sensor's pairs.
+    equal) on the baseline sensor's pairs; its covariance the sandwich too.
 
 At the measurement level every row runs its estimator's vectorised
-``estimate_batch`` over the trials (the same core functions as the single
-estimate; tested on draws: to 1e-10 for the closed form and the paper's
-method; within 0.1 sigma, mostly 1e-6, for the robust weighted one, whose
-single-problem Levenberg-Marquardt stops a little short of the IRLS fixed
-point that the batch solves to); ``backend="library"`` runs ``estimate``
+``estimate_batch`` over the trials: the same estimator as the single
+estimate (the weighted ML's single estimate is its batch of one; tested on
+draws to 1e-6 sigma for every row); ``backend="library"`` runs ``estimate``
 trial by trial instead.
 
 Each estimator is scored against the Cramér-Rao bound (:mod:`synth.accuracy.crlb`)
