@@ -169,3 +169,15 @@ def test_wrong_target_radius_is_flagged_and_run_exits_3(tmp_path, capsys):
     errs = {s: _err(doc["sensors"][s]["T_planned_actual"], truth)[0] for s in ("camera", "encoders", "fused")}
     assert errs["fused"] <= max(errs["camera"], errs["encoders"]), errs
     assert doc["consistency"]["points"]["n_beyond"] > 0
+
+
+@pytest.mark.parametrize("dof", [1, 3, 6, 30, 297])
+def test_chi2_without_scipy_stats_equals_scipy_stats(dof):
+    from scipy.stats import chi2
+
+    from pipeline.estimation.chi2 import chi2_ppf, chi2_sf
+
+    x = np.array([0.0, 0.5, dof, 3.0 * dof + 10.0])
+    np.testing.assert_allclose(chi2_sf(x, dof), chi2.sf(x, dof), rtol=1e-12, atol=1e-300)
+    p = np.array([1e-6, 0.5, 0.999, 1 - 1e-9])
+    np.testing.assert_allclose(chi2_ppf(p, dof), chi2.ppf(p, dof), rtol=1e-11)
