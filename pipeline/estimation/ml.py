@@ -208,7 +208,7 @@ class WeightedML(Estimator):
         _needs_covariances(self.name, cov_planned, cov_actual)
         Cp = _as_covs(cov_planned, n, "cov_planned")
         Ca = _as_covs(cov_actual, n, "cov_actual")
-        tr = np.trace(Cp, axis1=1, axis2=2) + np.trace(Ca, axis1=1, axis2=2)
+        tr = np.einsum("nii->n", Cp) + np.einsum("nii->n", Ca)
         if np.any(tr <= 0):
             raise ValueError(
                 f"pairs {np.flatnonzero(tr <= 0)[:10].tolist()} have zero covariance in both sets; "
@@ -220,8 +220,7 @@ class WeightedML(Estimator):
             T = make_T(R0[0], t0[0])
         else:
             T = check_rigid(T0, "T0")
-        _residual_cholesky(T[:3, :3], Cp, Ca)  # every S_i positive definite, or say which is not
-        f2 = f_scale**2
+        f2 = f_scale**2  # (an S_i not positive definite stops the solve at its start, and is named below)
         poses: list = []  # (R, t) of every iterate; the pose vectors once at the end (one conversion)
         cost_history: list = []
 

@@ -888,46 +888,67 @@ def solve_ml(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
     iters = np.zeros(M, dtype=int)
     act = np.flatnonzero(ok)
     cur, sub, sub_mask = np.arange(M), prob, mask
+    tol2 = tol * tol
     for it in range(max_iter):
         if len(act) == 0:
             break
+        every = len(act) == M  # every problem still iterating: no gathers
+        Ha, ga = (H, g) if every else (H[act], g[act])
         if check is not None:
-            check(H[act], it + 1)
+            check(Ha, it + 1)
         with np.errstate(all="ignore"):
-            d0 = _solve6(H[act], g[act])
-            dec2 = np.einsum("ki,ki->k", d0, g[act])
-        done = (dec2 >= 0) & (dec2 <= tol * tol)
-        conv[act[done]] = True
+            d0 = _solve6(Ha, ga)
+            dec2 = (d0 * ga).sum(axis=1)
+        done = (dec2 >= 0) & (dec2 <= tol2)
         bad = ~np.isfinite(dec2)
-        ok[act[bad]] = False
-        act = act[~done & ~bad]
-        if len(act) == 0:
-            break
-        if len(act) <= len(cur) // 2:
-            cur, sub, sub_mask = act, prob.take(act), mask[:, act]
-        delta = -d0[~done & ~bad]
-        damped = np.flatnonzero(lam[act] > 0)
+        if done.any() or bad.any():
+            conv[act[done]] = True
+            ok[act[bad]] = False
+            go = ~done & ~bad
+            act, d0 = act[go], d0[go]
+            if len(act) == 0:
+                break
+            if len(act) <= len(cur) // 2:
+                cur, sub, sub_mask = act, prob.take(act), mask[:, act]
+        delta = -d0
+        lam_a = lam[act]
+        damped = np.flatnonzero(lam_a > 0)
         if len(damped):
             k = act[damped]
             Hk = H[k]
             with np.errstate(all="ignore"):
                 delta[damped] = -_solve6(Hk + lam[k, None, None] * np.einsum("kii->ki", Hk)[:, :, None] * np.eye(6),
                                          g[k])
-        Rn, tn = R[cur].copy(), t[cur].copy()
-        pos = np.searchsorted(cur, act)
-        Rn[pos], tn[pos] = _apply_step(R[act], t[act], delta)
+        if len(act) == len(cur):  # the current problems are the active ones
+            pos = slice(None)
+            Rn, tn = _apply_step(R[act] if len(act) < M else R, t[act] if len(act) < M else t, delta)
+        else:
+            Rn, tn = R[cur].copy(), t[cur].copy()
+            pos = np.searchsorted(cur, act)
+            Rn[pos], tn[pos] = _apply_step(R[act], t[act], delta)
         c2, g2, H2, d22, ok2 = ml_terms(sub, Rn, tn, sub_mask, loss, f2, exact=exact, newton=it >= newton_after)
-        acc = ok2[pos] & np.isfinite(c2[pos]) & (c2[pos] <= cost[act])
-        ia, pa_ = act[acc], pos[acc]
-        R[ia], t[ia], cost[ia], g[ia], H[ia] = Rn[pa_], tn[pa_], c2[pa_], g2[pa_], H2[pa_]
-        d2[:, ia] = d22[:, pa_]
-        lam[ia] = np.where(lam[ia] * 0.1 < LM_LAMBDA_MIN, 0.0, lam[ia] * 0.1)
-        rej = act[~acc]
-        lam[rej] = np.maximum(lam[rej] * 10.0, LM_LAMBDA0)
+        c2p = c2[pos]
+        acc = ok2[pos] & (c2p <= cost[act])  # (a NaN cost is never <=)
+        if acc.all():
+            ia, pa_ = act, pos
+            lam[act] = np.where(lam_a * 0.1 < LM_LAMBDA_MIN, 0.0, lam_a * 0.1)
+        else:
+            ia = act[acc]
+            pa_ = np.flatnonzero(acc) if isinstance(pos, slice) else pos[acc]
+            lam[ia] = np.where(lam[ia] * 0.1 < LM_LAMBDA_MIN, 0.0, lam[ia] * 0.1)
+            rej = act[~acc]
+            lam[rej] = np.maximum(lam[rej] * 10.0, LM_LAMBDA0)
+        if isinstance(pa_, slice) and len(act) == M:
+            R, t, cost, g, H = Rn, tn, c2, g2, H2
+            d2 = d22
+        else:
+            R[ia], t[ia], cost[ia], g[ia], H[ia] = Rn[pa_], tn[pa_], c2[pa_], g2[pa_], H2[pa_]
+            d2[:, ia] = d22[:, pa_]
         iters[act] += 1
         if on_iteration is not None:
             on_iteration(R, t, cost)
-        act = act[lam[act] <= LM_LAMBDA_MAX]
+        if not acc.all():
+            act = act[lam[act] <= LM_LAMBDA_MAX]
     return R, t, conv & ok, iters, cost, d2, H, ok
 
 
