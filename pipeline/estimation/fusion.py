@@ -183,10 +183,9 @@ def _theta(T: np.ndarray) -> np.ndarray:
 def _dtheta_dxi(T: np.ndarray) -> np.ndarray:
     """(12, 6) derivative of ``theta`` under ``T = exp_se3(xi) @ T`` at ``xi = 0``."""
     M = np.zeros((12, 6))
-    for j in range(3):
-        M[3 * j : 3 * j + 3, 3:] = -skew(T[:3, j])
-    M[9:, :3] = np.eye(3)
-    M[9:, 3:] = -skew(T[:3, 3])
+    # the blocks -skew of R's columns and of t, one batched call
+    M[:, 3:] = skew(-T[:3, :].T).reshape(12, 3)
+    M[9, 0] = M[10, 1] = M[11, 2] = 1.0
     return M
 
 
@@ -257,36 +256,53 @@ class KalmanFusion:
         ev = np.linalg.eigvalsh(self._hessian(T))
         return bool(ev[-1] > 0 and ev[0] > self.OBSERVABLE_RCOND * ev[-1])
 
-    def _solve(self, T_start: np.ndarray) -> tuple[np.ndarray, int]:
-        """Gauss-Newton (with Levenberg damping when needed) of the cost over SE(3)."""
+    def _solve(self, T_start: np.ndarray) -> tuple[np.ndarray, int, float]:
+        """Gauss-Newton (with Levenberg damping when needed) of the cost over SE(3).
+
+        Returns the estimate, the iterations and the cost there. A step's cost
+        change is computed as ``dtheta^T (A (theta' + theta) - 2 b)``, accurate to
+        the change's own precision (the difference of the two quadratic forms
+        loses that of ``c``, many orders larger near the minimum); the solve
+        stops where the Gauss-Newton model's decrease falls below
+        :data:`COST_RTOL` of the cost, so no trial steps are spent at the floor.
+        """
+        A, b = self.A, self.b
         T = T_start.copy()
+        th = _theta(T)
         f = self.cost(T)
         lam = 1e-9
         it = 0
+        diag = np.arange(6)
         for it in range(1, MAX_ITER + 1):
             M = _dtheta_dxi(T)
-            g = M.T @ (self.A @ _theta(T) - self.b)
-            H = M.T @ self.A @ M
-            scale = np.maximum(np.diag(H), 1e-12)
-            accepted = False
+            g = M.T @ (A @ th - b)  # half the cost's gradient in xi
+            H = M.T @ A @ M  # half its Gauss-Newton Hessian
+            scale = np.maximum(H.diagonal(), 1e-12)
+            floor = COST_RTOL * max(1.0, abs(f))
+            accepted = converged = False
             for _ in range(12):
-                step = -np.linalg.solve(H + lam * np.diag(scale), g)
+                Hl = H.copy()
+                Hl[diag, diag] += lam * scale
+                step = -np.linalg.solve(Hl, g)
+                if -(2.0 * float(g @ step) + float(step @ H @ step)) <= floor:
+                    converged = True  # the model's decrease is at the floor: at the minimum
+                    break
                 Rs = exp_so3(step[3:])
                 T_new = make_T(Rs @ T[:3, :3], Rs @ T[:3, 3] + step[:3])
-                f_new = self.cost(T_new)
-                if f_new <= f + 1e-12 * max(1.0, abs(f)):
+                th_new = _theta(T_new)
+                df = float((th_new - th) @ (A @ (th_new + th) - 2.0 * b))
+                if df <= 1e-12 * max(1.0, abs(f)):
                     accepted = True
                     break
                 lam *= 10.0
-            if not accepted:
+            if converged or not accepted:
                 break  # no step lowers the cost: at the minimum to rounding
-            decrease = f - f_new
-            T, f = T_new, f_new
+            T, th, f = T_new, th_new, f + df
             lam = max(lam / 10.0, 1e-12)
             small = np.linalg.norm(step[:3]) < ITER_TOL and np.linalg.norm(step[3:]) < ITER_TOL * 1e-3
-            if small or decrease <= COST_RTOL * max(1.0, abs(f)):
+            if small or -df <= floor:
                 break
-        return T, it
+        return T, it, f
 
     def _estimate(self, global_start: bool = True) -> int:
         """Re-solve from the previous estimate and (``global_start``) from the
@@ -299,8 +315,7 @@ class KalmanFusion:
                 starts.append(make_T(nearest_rotation(Rm), th[9:]))
         best, best_it, best_f = None, 0, np.inf
         for T0 in starts:
-            T, it = self._solve(T0)
-            f = self.cost(T)
+            T, it, f = self._solve(T0)
             if f < best_f - 1e-9 * max(1.0, abs(best_f)) if np.isfinite(best_f) else True:
                 best, best_it, best_f = T, it, f
         self.T = best
