@@ -237,10 +237,13 @@ class KalmanFusion:
         S = np.array([m.cov_planned for m in ms], float) + R @ np.array([m.cov_actual for m in ms], float) @ R.T
         W = np.linalg.inv(S)
         c = np.hstack([pa, np.ones((len(ms), 1))])
-        Wz = np.einsum("kab,kb->ka", W, z)
-        self.A += np.einsum("ki,kj,kab->iajb", c, c, W).reshape(12, 12)
-        self.b += np.einsum("ki,ka->ia", c, Wz).reshape(12)
-        self.c += float(np.einsum("ka,ka->", z, Wz))
+        Wz = (W @ z[:, :, None])[:, :, 0]
+        k = len(ms)
+        # sum_k kron(c c^T, W) as one product: (16, k) @ (k, 9), blocks reordered
+        cc = (c[:, :, None] * c[:, None, :]).reshape(k, 16)
+        self.A += (cc.T @ W.reshape(k, 9)).reshape(4, 4, 3, 3).transpose(0, 2, 1, 3).reshape(12, 12)
+        self.b += (c.T @ Wz).reshape(12)
+        self.c += float((z * Wz).sum())
         self.n_added += len(ms)
 
     def cost(self, T: np.ndarray) -> float:
