@@ -21,7 +21,6 @@ from pipeline.io.dataset import (
     load_dataset,
     load_truth,
     manifest_from_dataset,
-    dataset_to_manifest,
     read_image,
     validate_manifest,
     write_dataset,
@@ -660,7 +659,6 @@ def test_write_then_load_round_trip(tmp_path):
 
     # manifest_from_dataset round trip: same dataset back
     m2 = manifest_from_dataset(ds)
-    assert dataset_to_manifest is manifest_from_dataset
     ds2 = load_dataset(write_dataset(tmp_path / "w2", m2, images))
     assert ds2.camera == ds.camera and ds2.robot.dh == ds.robot.dh and ds2.frames == ds.frames
     assert ds2.target == ds.target and ds2.noise == ds.noise

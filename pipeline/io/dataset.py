@@ -1,6 +1,6 @@
 """Load, validate and write recorded-dataset folders (format version 1).
 
-The format is specified in ``shared/dataset-format.md``; that page is the
+The format is specified in ``docs/dataset-format.md``; that page is the
 contract with every other tool. A dataset is one folder::
 
     my-dataset/
@@ -53,7 +53,7 @@ import cv2
 import numpy as np
 
 from cameras.refraction import CameraPort, FlatPort, unproject_port
-from cameras.transforms import check_rigid
+from cameras.transforms import check_rigid, nearest_rotation
 from pipeline.io import limits
 
 try:  # PIL reads headers and checks PNG chunk CRCs without decoding pixels.
@@ -87,7 +87,6 @@ __all__ = [
     "load_truth",
     "write_dataset",
     "manifest_from_dataset",
-    "dataset_to_manifest",
 ]
 
 #: The ``format`` value of every manifest.
@@ -703,8 +702,7 @@ class _Checker:
                 check_rigid(T, name=path.rsplit(".", 1)[-1], tol=ROUNDED_RIGIDITY_TOL)
             except ValueError:
                 raise self.error(path, str(strict)) from None
-        U, _, Vt = np.linalg.svd(T[:3, :3])
-        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        R = nearest_rotation(T[:3, :3])
         err = float(np.abs(T[:3, :3].T @ T[:3, :3] - np.eye(3)).max())
         self.notes.append(f"{self.file}: field '{path}': rotation orthonormal only to {err:.2g} (rounded?); "
                           "replaced by the nearest rotation")
@@ -2013,7 +2011,3 @@ def manifest_from_dataset(dataset: Dataset) -> dict:
     m["frames"] = frames
     m.update({k: v for k, v in raw.items() if k not in known})
     return m
-
-
-#: Alias of :func:`manifest_from_dataset`.
-dataset_to_manifest = manifest_from_dataset
