@@ -472,7 +472,68 @@ def kabsch(p_a: np.ndarray, p_b: np.ndarray, w: np.ndarray | None = None) -> tup
     ws = ws / ws.sum(axis=-1, keepdims=True)
     c_b = (ws[..., None, :] @ p_b)[..., 0, :]
     c_a = (ws[..., None, :] @ p_a)[..., 0, :]
-    H = np.swapaxes(p_b - c_b[..., None, :], -1, -2) @ (ws[..., None] * (p_a - c_a[..., None, :]))
+    H = _cross_covariance(p_a, p_b, c_a, c_b, None if w is None else ws)
+    R, S = _kabsch_rotation(H)
+    t = c_a - (R @ c_b[..., None])[..., 0]
+    return R, t, S
+
+
+#: :func:`kabsch`'s cross-covariance from the raw moments, ``sum w p_b p_a^T - c_b c_a^T``, unless the
+#: centroids are this much larger than the spread (``|c_a| |c_b| > _RAW_MOMENT_RATIO |H|``: the rounding of
+#: the difference is then above ~1e-13 relative), where the points are centred first.
+_RAW_MOMENT_RATIO = 1e3
+
+
+def _cross_covariance(p_a, p_b, c_a, c_b, ws=None) -> np.ndarray:
+    """``H = sum_i w_i (p_b_i - c_b)(p_a_i - c_a)^T`` (..., 3, 3) with normalised weights ``ws`` (uniform: None)."""
+    n = p_a.shape[-2]
+    Pa = p_a if ws is None else ws[..., None] * p_a
+    H = np.swapaxes(p_b, -1, -2) @ Pa
+    if ws is None:
+        H *= 1.0 / n
+    H -= c_b[..., :, None] * c_a[..., None, :]
+    big = (np.linalg.norm(c_a, axis=-1) * np.linalg.norm(c_b, axis=-1)
+           > _RAW_MOMENT_RATIO * np.sqrt((H * H).sum(axis=(-2, -1))))
+    if np.any(big):  # centred: the rounding of the points' spread, not of their distance from the origin
+        k = np.nonzero(big) if big.ndim else ...
+        Y = p_a[k] - c_a[k][..., None, :]
+        Y *= (1.0 / n) if ws is None else ws[k][..., None]
+        H[k] = np.swapaxes(p_b[k] - c_b[k][..., None, :], -1, -2) @ Y
+    return H
+
+
+#: Batches of at least this many cross-covariances take :func:`kabsch`'s polar iteration (fewer: the SVD).
+_KABSCH_POLAR_MIN = 32
+#: The polar iteration's trials must end orthogonal to this, and their singular values (from the
+#: closed-form eigenvalues of ``R H``) be apart and above ``_KABSCH_POLAR_RCOND s1`` (else: the SVD).
+_KABSCH_POLAR_ORTHO_TOL = 1e-13
+_KABSCH_POLAR_RCOND = 1e-3
+_KABSCH_POLAR_SEPARATION = 1e-6
+
+
+def _kabsch_rotation(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Kabsch's ``R = V diag(1, 1, d) U^T`` of cross-covariances ``H = U S V^T`` (..., 3, 3), and ``S``.
+
+    One or a few: the SVD. A batch: the rotation is the orthogonal polar factor of ``H^T``
+    (``H^T = (V U^T)(U S U^T)``) where ``det H > 0``, by Newton's scaled iteration
+    ``X <- (zeta X + X^-T / zeta) / 2``, ``zeta = |det X|^(-1/3)`` (quadratic; a few 3x3
+    cofactor steps on all trials at once), and ``S`` the eigenvalues of the symmetric ``R H = V S V^T``
+    in closed form; a trial that is a reflection, near rank deficient, with close singular values
+    or not converged takes the SVD (the same numbers to rounding, tested).
+    """
+    lead = H.shape[:-2]
+    M = int(np.prod(lead, dtype=int))
+    if M < _KABSCH_POLAR_MIN:
+        return _kabsch_svd(H)
+    H = H.reshape(M, 3, 3)
+    R, S, good = _kabsch_polar(H)
+    slow = np.flatnonzero(~good)
+    if len(slow):
+        R[slow], S[slow] = _kabsch_svd(H[slow])
+    return R.reshape(lead + (3, 3)), S.reshape(lead + (3,))
+
+
+def _kabsch_svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     U, S, Vt = np.linalg.svd(H)
     V = np.swapaxes(Vt, -1, -2)
     Ut = np.swapaxes(U, -1, -2)
@@ -483,5 +544,65 @@ def kabsch(p_a: np.ndarray, p_b: np.ndarray, w: np.ndarray | None = None) -> tup
         V = V.copy()
         V[..., :, 2] = np.where(flip[..., None], -V[..., :, 2], V[..., :, 2])
         R = V @ Ut
-    t = c_a - (R @ c_b[..., None])[..., 0]
-    return R, t, S
+    return R, S
+
+
+def _cofactor_det(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The cofactor matrix (rows ``x1 x x2``, ``x2 x x0``, ``x0 x x1``) and determinant of (M, 3, 3) matrices."""
+    a, b, c = X[:, 0], X[:, 1], X[:, 2]
+    C = np.empty_like(X)
+    for k, (u, v) in enumerate(((b, c), (c, a), (a, b))):
+        C[:, k, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+        C[:, k, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+        C[:, k, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return C, np.einsum("mi,mi->m", a, C[:, 0])
+
+
+def _kabsch_polar(H: np.ndarray, max_iter: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The polar factor of ``H^T`` (M, 3, 3) by Newton's scaled iteration, ``S`` and where both are trusted."""
+    X = np.swapaxes(H, 1, 2).copy()
+    with np.errstate(all="ignore"):
+        C, det = _cofactor_det(X)
+        good = det > 0
+        scaled = True
+        for _ in range(max_iter):
+            if scaled:  # far from the factor: det scaling (the step of X / det(X)^(1/3))
+                zeta = np.abs(det) ** (-1.0 / 3.0)
+                Xn = 0.5 * (zeta[:, None, None] * X + C / (zeta * det)[:, None, None])
+            else:
+                Xn = 0.5 * (X + C / det[:, None, None])
+            change = np.abs(Xn - X).max(axis=(1, 2))
+            X = Xn
+            C, det = _cofactor_det(X)
+            worst = change[good].max() if good.any() else 0.0
+            scaled = scaled and worst > 1e-3
+            if not worst > 1e-9:  # quadratic: one more step is to rounding
+                X = 0.5 * (X + C / det[:, None, None])
+                break
+        ortho = np.abs(np.swapaxes(X, 1, 2) @ X - np.eye(3)).max(axis=(1, 2))
+        good &= ortho < _KABSCH_POLAR_ORTHO_TOL
+        S = _sym3_eigenvalues_desc(X @ H)
+        sep = S[:, 3]
+        S = S[:, :3]
+        good &= (sep > _KABSCH_POLAR_SEPARATION) & (S[:, 2] > _KABSCH_POLAR_RCOND * S[:, 0])
+    return X, S, good
+
+
+def _sym3_eigenvalues_desc(P: np.ndarray) -> np.ndarray:
+    """Eigenvalues of the symmetric parts of (M, 3, 3) matrices, descending (the trigonometric closed form),
+    and a 4th column ``1 - |r|`` (how far from two equal eigenvalues: the formula's accuracy)."""
+    a, e, i = P[:, 0, 0], P[:, 1, 1], P[:, 2, 2]
+    b, c, f = 0.5 * (P[:, 0, 1] + P[:, 1, 0]), 0.5 * (P[:, 0, 2] + P[:, 2, 0]), 0.5 * (P[:, 1, 2] + P[:, 2, 1])
+    q = (a + e + i) / 3.0
+    A, E, I = a - q, e - q, i - q
+    p2 = A * A + E * E + I * I + 2.0 * (b * b + c * c + f * f)
+    p = np.sqrt(p2 / 6.0)
+    r = (A * (E * I - f * f) - b * (b * I - f * c) + c * (b * f - E * c)) / (2.0 * p**3)
+    r = np.clip(r, -1.0, 1.0)
+    phi = np.arccos(r) / 3.0
+    out = np.empty((len(P), 4))
+    out[:, 0] = q + 2.0 * p * np.cos(phi)
+    out[:, 2] = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    out[:, 1] = 3.0 * q - out[:, 0] - out[:, 2]
+    out[:, 3] = 1.0 - np.abs(r)
+    return out

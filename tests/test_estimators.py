@@ -714,3 +714,32 @@ def test_normal_equations_are_those_of_the_analytic_jacobians():
     assert cost[0] == pytest.approx(0.5 * np.sum(e * e), rel=1e-12) and pd[0]
     _, g_frozen, *_ = ml_terms(prob, T[None, :3, :3], T[None, :3, 3], np.ones((len(pp), 1)), exact=False)
     np.testing.assert_allclose(g_frozen[0], np.einsum("nij,ni->j", A, e), rtol=1e-10, atol=1e-10)
+
+
+def test_sandwich_covariance_is_its_definition():
+    """The sandwich from the moments (one batched product, no covariance rotated point by point) equals
+    H^-1 (sum w^2 J^T S J) H^-1 written out with the Jacobians of residual_jacobian_xi, one problem and a batch,
+    with and without weights and with either covariance absent."""
+    from pipeline.estimation.normal_equations import inverse_spd6, sandwich_covariance
+
+    probs = [_noisy_problem(60 + s) for s in range(3)]
+    pp, pa, Cp, Ca = (np.stack(a) for a in zip(*probs))
+    T = np.stack([estimate_closed_form(p, a).T_planned_actual for p, a, *_ in probs])
+    w = np.random.default_rng(61).uniform(0.3, 1.0, pp.shape[:2])
+    for weights in (None, w):
+        for cp, ca in ((Cp, Ca), (None, Ca), (Cp, None)):
+            cov, H = sandwich_covariance(T[:, :3, :3], T[:, :3, 3], pp, pa, cp, ca, weights)
+            for m in range(len(T)):
+                J = residual_jacobian_xi(T[m], pa[m])
+                R = T[m, :3, :3]
+                S = (0 if cp is None else cp[m]) + (0 if ca is None else R @ ca[m] @ R.T)
+                wm = np.ones(len(J)) if weights is None else weights[m]
+                Hm = np.einsum("n,nij,nik->jk", wm, J, J)
+                Bm = np.einsum("n,nij,nil,nlk->jk", wm**2, J, np.broadcast_to(S, (len(J), 3, 3)), J)
+                Hi = np.linalg.inv(Hm)
+                np.testing.assert_allclose(H[m], Hm, rtol=1e-12, atol=1e-9)
+                np.testing.assert_allclose(cov[m], Hi @ Bm @ Hi, rtol=1e-9, atol=1e-12 * np.abs(cov[m]).max())
+                one = sandwich_covariance(R, T[m, :3, 3], pp[m], pa[m], None if cp is None else cp[m],
+                                          None if ca is None else ca[m], None if weights is None else wm)[0]
+                np.testing.assert_allclose(one, cov[m], rtol=1e-12, atol=1e-15 * np.abs(cov[m]).max())
+    np.testing.assert_allclose(inverse_spd6(H) @ H, np.broadcast_to(np.eye(6), H.shape), rtol=0, atol=1e-9)

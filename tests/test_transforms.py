@@ -377,3 +377,33 @@ def test_nearest_rotation():
     assert np.all(np.linalg.norm(Rn - M, axis=(1, 2)) <= np.linalg.norm(R - M, axis=(1, 2)) + 1e-15)
     # a reflection goes to the nearest proper rotation
     assert np.linalg.det(nearest_rotation(np.diag([1.0, 1.0, -1.0]))) == pytest.approx(1.0)
+
+
+def test_kabsch_batch_polar_path_equals_the_svd():
+    """A batch takes Newton's polar iteration (and the raw moments for its cross-covariance); the trials it
+    cannot trust (reflections, rank < 3, equal singular values, clouds far from the origin) take the SVD
+    and centred points: every trial equals the SVD path of one problem to rounding."""
+    import cameras.transforms as tf
+
+    rng = np.random.default_rng(57)
+    M = 60
+    T = np.stack([make_T(exp_so3(rng.normal(0, 1.5, 3)), rng.normal(0, 50, 3)) for _ in range(M)])
+    p_b = rng.uniform(-100, 100, (M, 15, 3)) + rng.normal(0, 300, (M, 1, 3))
+    p_b[0, :, 2] = 0.0  # planar
+    p_b[1] = np.outer(np.linspace(-1, 1, 15), [1.0, 2.0, 3.0])  # collinear
+    p_b[2] = np.r_[np.eye(3), -np.eye(3), np.eye(3), -np.eye(3), np.zeros((3, 3))] * 50.0  # equal singular values
+    p_b[3] += 1e7  # far from the origin
+    p_a = apply_T(T, p_b) + rng.normal(0, 0.01, p_b.shape)
+    p_a[4, :, 2] *= -1.0  # a reflection
+    w = rng.uniform(0.2, 1.0, (M, 15))
+    for weights in (None, w):
+        R, t, s = kabsch(p_a, p_b, weights)
+        for m in range(M):
+            Rm, tm, sm = kabsch(p_a[m], p_b[m], None if weights is None else weights[m])  # one: the SVD
+            np.testing.assert_allclose(R[m], Rm, rtol=0, atol=1e-11)
+            np.testing.assert_allclose(t[m], tm, rtol=0, atol=1e-6 if m == 3 else MM_TOL)
+            np.testing.assert_allclose(s[m], sm, rtol=0, atol=1e-10 * sm[0])
+    Rp, Sp, good = tf._kabsch_polar(np.stack([np.diag([3.0, 2.0, 1.0]), np.diag([3.0, 2.0, -1.0])]))
+    assert good.tolist() == [True, False]
+    np.testing.assert_allclose(Rp[0], np.eye(3), rtol=0, atol=R_TOL)
+    np.testing.assert_allclose(Sp[0], [3.0, 2.0, 1.0], rtol=1e-13)

@@ -337,20 +337,28 @@ def unit_weight_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.
     q = pa @ np.swapaxes(R, -1, -2) + t[..., None, :]
     r = pp - q
     w = np.ones(pp.shape[:-1]) if w is None else np.asarray(w, dtype=float)
-    wq = w[..., None] * q
-    sq = wq.sum(-2)
-    qq = np.swapaxes(wq, -1, -2) @ q
-    H = np.empty(q.shape[:-2] + (6, 6))
-    H[..., :3, :3] = w.sum(-1)[..., None, None] * np.eye(3)
-    S = skew(sq)
-    H[..., :3, 3:] = -S
-    H[..., 3:, :3] = S
-    H[..., 3:, 3:] = np.trace(qq, axis1=-2, axis2=-1)[..., None, None] * np.eye(3) - qq
+    H = _information(q, w)
     n_eff = np.count_nonzero(w > 0, axis=-1)
     sigma2 = (w * (r * r).sum(-1)).sum(-1) / (3 * n_eff - 6)
     with np.errstate(all="ignore"):
         cov = _sym(np.asarray(sigma2)[..., None, None] * np.linalg.inv(H))
     return cov, sigma2, H
+
+
+def _information(q: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """``sum_n w_n K_n^T K_n`` (..., 6, 6) with ``K_n = [-I, skew(q_n)]`` of (..., N, 3) points ``q``
+    (:func:`unit_weight_covariance`'s ``H``): ``[[sum w I, -skew(sum w q)], [skew(sum w q), tr(Q) I - Q]]``,
+    ``Q = sum w q q^T``."""
+    wq = q if w is None else w[..., None] * q
+    sq = wq.sum(-2)
+    qq = np.swapaxes(wq, -1, -2) @ q
+    H = np.empty(q.shape[:-2] + (6, 6))
+    H[..., :3, :3] = (q.shape[-2] if w is None else w.sum(-1)[..., None, None]) * np.eye(3)
+    S = skew(sq)
+    H[..., :3, 3:] = -S
+    H[..., 3:, :3] = S
+    H[..., 3:, 3:] = np.trace(qq, axis1=-2, axis2=-1)[..., None, None] * np.eye(3) - qq
+    return H
 
 
 def _as_covs(C, n: int, name: str) -> np.ndarray:
@@ -952,6 +960,88 @@ def solve_ml(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
     return R, t, conv & ok, iters, cost, d2, H, ok
 
 
+#: ``K^T C K`` with ``K = [-I, skew(q)]`` in the moments of ``C`` over ``z = (1, q)``: column ``a`` of
+#: ``skew(q)`` is ``s q_e`` in row ``i`` for the ``(i, e, s)`` of ``_SKEW_COLUMNS[a]``.
+_SKEW_COLUMNS = (((1, 2, 1.0), (2, 1, -1.0)), ((2, 0, 1.0), (0, 2, -1.0)), ((0, 1, 1.0), (1, 0, -1.0)))
+#: The distinct products ``z_c z_d`` of ``z = (1, q)`` (the moments' columns) and their index.
+_Z_PAIRS = ((0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3))
+_Z_INDEX = {p: k for k, p in enumerate(_Z_PAIRS)} | {(d, c): k for k, (c, d) in enumerate(_Z_PAIRS)}
+
+
+def _gather_table(entries) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(9, k) indices ``3 i + j`` of ``C_ij``, indices of ``z_c z_d`` and signs of the moments that make each
+    entry of a 3x3 block."""
+    a = np.array(entries, dtype=float)
+    return a[..., 0].astype(int), a[..., 1].astype(int), a[..., 2]
+
+
+#: Index tables of :func:`_information_from_moments`: (``3 i + j`` of ``C_ij``, ``z_c z_d``, sign)
+#: for the top-right block ``-C skew(q)`` (2 terms an entry) and the bottom-right ``skew(q)^T C skew(q)`` (4).
+_TR_IJ, _TR_Z, _TR_SIGN = _gather_table(
+    [[(3 * i + j, _Z_INDEX[(0, 1 + e)], -s) for j, e, s in _SKEW_COLUMNS[b]] for i in range(3) for b in range(3)])
+_RR_IJ, _RR_Z, _RR_SIGN = _gather_table(
+    [[(3 * i + j, _Z_INDEX[(1 + e, 1 + f)], s * u) for i, e, s in _SKEW_COLUMNS[a] for j, f, u in _SKEW_COLUMNS[b]]
+     for a in range(3) for b in range(3)])
+
+
+def _quadratic_features(qT: np.ndarray) -> np.ndarray:
+    """The distinct products of ``z = (1, q)``, (M, 10, N), of (M, 3, N) points (the order of ``_Z_PAIRS``)."""
+    M, _, N = qT.shape
+    Z = np.empty((M, 10, N))
+    Z[:, 0] = 1.0
+    Z[:, 1:4] = qT
+    for k, (c, d) in enumerate(_Z_PAIRS[4:], start=4):
+        np.multiply(qT[:, c - 1], qT[:, d - 1], out=Z[:, k])
+    return Z
+
+
+def _information_from_moments(mom: np.ndarray) -> np.ndarray:
+    """``sum_n K_n^T C_n K_n`` (M, 6, 6), ``K_n = [-I, skew(q_n)]``, from the moments (M, 10, 9)
+    ``mom[:, k, 3 i + j] = sum_n C_n,ij (z z^T)_k`` of ``z = (1, q)`` (``k`` as in ``_Z_PAIRS``).
+
+    Every block is linear in them: ``sum C``, ``-sum C skew(q)`` and ``sum skew(q)^T C skew(q)``
+    are gathered (2 and 4 moments an entry).
+    """
+    M = len(mom)
+    out = np.empty((M, 6, 6))
+    out[:, :3, :3] = mom[:, 0].reshape(M, 3, 3)
+    tr = (mom[:, _TR_Z, _TR_IJ] * _TR_SIGN).sum(-1).reshape(M, 3, 3)
+    out[:, :3, 3:] = tr
+    out[:, 3:, :3] = np.swapaxes(tr, 1, 2)
+    out[:, 3:, 3:] = (mom[:, _RR_Z, _RR_IJ] * _RR_SIGN).sum(-1).reshape(M, 3, 3)
+    return out
+
+
+def _information_from_sums(h: np.ndarray) -> np.ndarray:
+    """:func:`_information`'s ``H`` (M, 6, 6) from ``h = sum_n w_n z_n z_n^T`` (M, 10) (``_Z_PAIRS``)."""
+    M = len(h)
+    Q = h[:, [[4, 5, 6], [5, 7, 8], [6, 8, 9]]]
+    H = np.zeros((M, 6, 6))
+    H[:, :3, :3] = h[:, :1, None] * np.eye(3)
+    S = skew(h[:, 1:4])
+    H[:, :3, 3:] = -S
+    H[:, 3:, :3] = S
+    H[:, 3:, 3:] = (h[:, 4] + h[:, 7] + h[:, 9])[:, None, None] * np.eye(3) - Q
+    return H
+
+
+def inverse_spd6(H: np.ndarray) -> np.ndarray:
+    """Inverses of symmetric positive-definite (..., 6, 6) matrices by their 3x3 blocks (cofactor inverses of
+    the top-left block and of its Schur complement; NaN or inf where singular, no exception)."""
+    A, B, D = H[..., :3, :3], H[..., :3, 3:], H[..., 3:, 3:]
+    with np.errstate(all="ignore"):
+        Ai = inverse_sym3(A)
+        AiB = Ai @ B
+        Pi = inverse_sym3(D - np.swapaxes(B, -1, -2) @ AiB)
+        X = -AiB @ Pi
+        out = np.empty(H.shape)
+        out[..., :3, :3] = Ai - X @ np.swapaxes(AiB, -1, -2)
+        out[..., :3, 3:] = X
+        out[..., 3:, :3] = np.swapaxes(X, -1, -2)
+        out[..., 3:, 3:] = Pi
+    return out
+
+
 def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.ndarray, cp, ca,
                         w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The covariance of a (weighted) least-squares fit under the points' own covariances: a sandwich.
@@ -967,6 +1057,11 @@ def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.nda
     honest covariance of an unweighted fit to anisotropic points, where the
     unit-weight ``sigma^2 H^-1`` of :func:`unit_weight_covariance` assumes
     isotropic noise.
+
+    The meat and ``H`` are linear in the moments of ``S`` (and of 1) over ``z = (1, q)``,
+    ``q = R pa + t``: one batched product of the points' products with the covariances,
+    the ``ca`` part's moments turned by ``R kron R`` (no covariance is rotated point by
+    point), the blocks gathered (:func:`_information_from_moments`).
 
     Parameters
     ----------
@@ -989,40 +1084,18 @@ def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.nda
     R = np.asarray(R, dtype=float).reshape(M, 3, 3)
     t = np.asarray(t, dtype=float).reshape(M, 3)
     pa = np.asarray(pa, dtype=float).reshape(M, N, 3)
-    _, _, H = unit_weight_covariance(R, t, pp.reshape(M, N, 3), pa, None if w is None else np.reshape(w, (M, N)))
-    if M * N <= ML_SMALL_ELEMENTS:  # few problems: the matrix form (fewer numpy calls)
-        Rt = np.swapaxes(R, -1, -2)
-        S = np.zeros((M, N, 3, 3))
-        if cp is not None:
-            S += np.broadcast_to(np.asarray(cp, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3)
-        if ca is not None:
-            S += R[:, None] @ np.broadcast_to(np.asarray(ca, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3) \
-                @ Rt[:, None]
-        q = pa @ Rt + t[:, None, :]
-        K = np.zeros((M, N, 3, 6))
-        K[..., :3] = -np.eye(3)
-        K[..., 3:] = skew(q)
-        KSK = np.swapaxes(K, -1, -2) @ S @ K
-        B = KSK.sum(1) if w is None else np.einsum("mn,mnij->mij", np.reshape(np.asarray(w, float) ** 2, (M, N)), KSK)
-        with np.errstate(all="ignore"):
-            Hi = np.linalg.inv(H)
-        return _sym(Hi @ B @ Hi).reshape(lead + (6, 6)), H.reshape(lead + (6, 6))
-    cp = None if cp is None else np.broadcast_to(np.asarray(cp, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3)
-    ca = None if ca is None else np.broadcast_to(np.asarray(ca, dtype=float), lead + (N, 3, 3)).reshape(M, N, 3, 3)
-    w2 = None if w is None else np.reshape(np.asarray(w, dtype=float) ** 2, (M, N))
-    B = np.empty((M, 6, 6))
-    step = max(1, ML_BLOCK_ELEMENTS // N)
-    for a in range(0, M, step):  # in blocks of trials: the planes stay in cache
-        b = slice(a, min(a + step, M))
-        Rc, tc = _planes(R[b], t[b], N)
-        q = _rotate_points(Rc, tc, _trials_last(pa[b]))
-        S = np.zeros((6, N, len(R[b])))
-        if cp is not None:
-            S += _sym_trials_last(cp[b])
-        if ca is not None:
-            S += _rot_sym(Rc, _sym_trials_last(ca[b]))
-        B[b] = information_sum(S, q, None if w2 is None else w2[b].T)
-    with np.errstate(all="ignore"):
-        Hi = np.linalg.inv(H)
-    cov = _sym(Hi @ B @ Hi)
+    w = None if w is None else np.reshape(np.asarray(w, dtype=float), (M, N))
+    Z = _quadratic_features(R @ np.swapaxes(pa, 1, 2) + t[:, :, None])  # z = (1, q), q = R pa + t
+    H = _information_from_sums(Z.sum(-1) if w is None else (Z @ w[:, :, None])[..., 0])
+    if w is not None:
+        Z *= (w * w)[:, None, :]
+    mom = np.zeros((M, 10, 9))
+    if cp is not None:
+        mom += Z @ np.broadcast_to(np.asarray(cp, dtype=float), lead + (N, 3, 3)).reshape(M, N, 9)
+    if ca is not None:  # the moments of R ca R^T: (R kron R) on those of ca
+        RR = (R[:, :, None, :, None] * R[:, None, :, None, :]).reshape(M, 9, 9)
+        mom += (Z @ np.broadcast_to(np.asarray(ca, dtype=float), lead + (N, 3, 3)).reshape(M, N, 9)) \
+            @ np.swapaxes(RR, 1, 2)
+    Hi = inverse_spd6(H)
+    cov = _sym(Hi @ _information_from_moments(mom) @ Hi)
     return cov.reshape(lead + (6, 6)), H.reshape(lead + (6, 6))
