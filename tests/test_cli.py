@@ -338,3 +338,20 @@ def test_demo_out_inside_the_embedded_dataset_refused():
     p = basecal("demo", "--out", demo / "x")
     assert_clean_failure(p, "inside the input dataset")
     assert not (demo / "x").exists()
+
+
+@pytest.mark.parametrize("argv", [["run", "{ds}", "--out", "{out}", "--json"], ["validate", "{ds}", "--json"],
+                                  ["validate", "{ds}"]], ids=["run --json", "validate --json", "validate"])
+def test_stdout_closed_by_its_reader_exits_quietly(ds, tmp_path, argv):
+    """``basecal run DS --json | head -c 5``: the reader closes the pipe before basecal writes; exit 141
+    (128 + SIGPIPE, as a shell reports it), nothing on stderr, no traceback."""
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl")
+    env.pop("BASECAL_DEBUG", None)
+    args = [a.format(ds=ds, out=tmp_path / "out") for a in argv]
+    p = subprocess.Popen([sys.executable, "-m", "synth.app.cli", *args], cwd=REPO, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p.stdout.close()  # the reader goes away first
+    err = p.stderr.read()
+    rc = p.wait(timeout=CLI_TIMEOUT_S)
+    assert rc == 141, (rc, err)
+    assert err == "", err

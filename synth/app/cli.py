@@ -14,6 +14,7 @@ unless ``BASECAL_DEBUG=1`` is set.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import re
@@ -76,7 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not at exit
+        return rc
+    except BrokenPipeError:
+        return _stdout_closed()
     except KeyboardInterrupt:
         print("basecal: interrupted", file=sys.stderr)
         return 130
@@ -86,8 +91,29 @@ def main(argv: list[str] | None = None) -> int:
         msg = user_message(exc)
         print(f"basecal: error: {msg}", file=sys.stderr)
         if getattr(args, "json", False):  # scripts get an object on stdout too
-            print(json.dumps({"ok": False, "error": msg}))
+            try:
+                print(json.dumps({"ok": False, "error": msg}))
+                sys.stdout.flush()
+            except BrokenPipeError:
+                _stdout_closed()
         return 2
+
+
+#: Exit status when the reader of stdout went away (``basecal run --json | head -c 5``): 128 + SIGPIPE,
+#: what a shell reports for a command that a closed pipe stopped.
+EXIT_BROKEN_PIPE = 141
+
+
+def _stdout_closed() -> int:
+    """The reader closed stdout: nothing more is printed, and Python's flush at exit must not
+    complain either, so stdout is pointed at devnull (the recipe of Python's ``signal`` docs)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError, io.UnsupportedOperation):  # stdout is not a file (tests)
+        pass
+    return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":  # pragma: no cover
