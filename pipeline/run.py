@@ -38,7 +38,7 @@ from pipeline.estimation.estimators import DegenerateGeometryError
 from pipeline.estimation.pairs import pair_points
 from pipeline.estimation.stages import Fusion, estimate_sensor, fuse_sensors
 from pipeline.io.dataset import Dataset, load_dataset
-from pipeline.io.result import estimate_json, fusion_json, result_to_json, sensor_json, write_result
+from pipeline.io.result import best_estimate, estimate_json, result_to_json, sensors_json, write_result
 from pipeline.model import ModelCorrection, apply_model
 from pipeline.robot import robot_from_dataset
 from pipeline.robot.encoders import EncoderPoints, measure_encoder_points
@@ -140,10 +140,7 @@ class RunResult:
     @property
     def sensors(self) -> dict:
         """``result.json``'s ``sensors``: every estimate as JSON, by sensor."""
-        out = {s: sensor_json(e) for s, e in self.estimates.items() if s in self.requested}
-        if self.fusion is not None:
-            out["fused"] = fusion_json(self.fusion)
-        return out
+        return sensors_json(self)
 
     @property
     def fused(self) -> dict | None:
@@ -161,18 +158,21 @@ class RunResult:
 
     def best(self) -> dict:
         """The fused estimate, else the first sensor that ran."""
-        sensors = self.sensors
-        for key in ("fused", "encoders", "camera"):
-            if key in sensors and key in self.requested:
-                return sensors[key]
-        raise RunError("no estimate")
+        best = best_estimate(self.sensors, self.requested)
+        if best is None:
+            raise RunError("no estimate")
+        return best
 
     @property
     def frames_used(self) -> list:
+        return list(self.iter_frames_used())
+
+    def iter_frames_used(self):
+        """:attr:`frames_used` one at a time (``result.json`` is written from it)."""
         cam = set() if self.camera is None else set(self.camera.frames.tolist())
         enc = set() if self.encoders is None else set(self.encoders.frames.tolist())
-        return [{**_label(f), "camera": f.index in cam, "encoders": f.index in enc}
-                for f in self.ds.frames if f.index in cam or f.index in enc]
+        return ({**_label(f), "camera": f.index in cam, "encoders": f.index in enc}
+                for f in self.ds.frames if f.index in cam or f.index in enc)
 
     @property
     def frames_rejected(self) -> list:
