@@ -264,6 +264,7 @@ def run_pipeline(
     self_calibrate: bool = False,
     reference: bool = True,
     model=None,
+    progress=None,
 ) -> RunResult:
     """Estimate ``T_planned_actual`` from a dataset folder.
 
@@ -288,6 +289,9 @@ def run_pipeline(
         instead of the manifest's (:func:`pipeline.model.apply_model`), or a
         function of the loaded ``Dataset`` that returns one (``basecal run
         --model FILE``); recorded on the result.
+    progress : callable, optional
+        ``progress(done, total)`` as each image's target is measured (stage 2,
+        :func:`pipeline.vision.targets.extract_targets`; a progress bar's update).
 
     Returns
     -------
@@ -317,7 +321,7 @@ def run_pipeline(
     want_camera = "camera" in sensors or "fused" in sensors
     want_encoders = "encoders" in sensors or "fused" in sensors or self_calibrate
     clock.lap("load")
-    run.blobs = extract_targets(ds) if want_camera else None
+    run.blobs = extract_targets(ds, progress=progress) if want_camera else None
     clock.lap("blobs")
     if want_encoders:
         run.encoders = measure_encoder_points(robot_from_dataset(ds), ds, joint_std=noise.joint_std)

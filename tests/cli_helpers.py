@@ -82,3 +82,10 @@ def assert_ok(res: tuple[int, str, str]) -> str:
     rc, out, err = res
     assert rc == 0 and "Traceback" not in err, (rc, out, err)
     return out
+
+
+class TerminalStream(io.StringIO):
+    """A captured stream that says it is a terminal (progress bars are drawn on one only)."""
+
+    def isatty(self) -> bool:
+        return True

@@ -8,7 +8,9 @@ on stderr starting with ``basecal: error:`` and no traceback.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -21,6 +23,8 @@ import pytest
 
 from cameras.transforms import invert_T, log_se3, rotation_angle, vec6_from_T
 from pipeline.io.dataset import load_truth
+
+from cli_helpers import TerminalStream
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO = REPO / "datasets" / "demo"
@@ -355,3 +359,20 @@ def test_stdout_closed_by_its_reader_exits_quietly(ds, tmp_path, argv):
     rc = p.wait(timeout=CLI_TIMEOUT_S)
     assert rc == 141, (rc, err)
     assert err == "", err
+
+
+@pytest.mark.parametrize("flags,bar", [([], True), (["--quiet"], False), (["--json"], False)],
+                         ids=["terminal", "--quiet", "--json"])
+def test_run_progress_bar_on_a_terminal_only_and_not_quiet(ds, tmp_path, flags, bar):
+    """``basecal run``: a bar over the images' extraction on a terminal's stderr; none under --quiet or --json
+    (and none when stderr is not a terminal: every other test of this file)."""
+    from synth.app.cli import main
+
+    out, err = io.StringIO(), TerminalStream()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(["run", str(ds), "--out", str(tmp_path / "out"), *flags])
+    assert rc == 0, err.getvalue()
+    assert ("measuring targets" in err.getvalue() and f"/{N_FRAMES} " in err.getvalue()) if bar \
+        else err.getvalue() == "", err.getvalue()
+    if "--json" in flags:
+        assert json.loads(out.getvalue())["ok"] is True

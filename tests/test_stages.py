@@ -93,6 +93,16 @@ def test_blobs_parallel_and_in_memory_agree(ds, blobs):
         np.testing.assert_array_equal(other.area_px2, blobs.area_px2)
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_blobs_progress_counts_every_frame_as_it_arrives(ds, blobs, workers):
+    """``progress(done, total)`` in the calling process, once a frame, 1..N in order, serial or forked."""
+    calls = []
+    out = extract_targets(ds, workers=workers, progress=lambda done, total: calls.append((done, total)))
+    n = len(blobs.targets)
+    assert calls == [(k, n) for k in range(1, n + 1)]
+    np.testing.assert_array_equal(out.centroid_uv, blobs.centroid_uv)
+
+
 def test_blobs_refusals_name_file_and_frame(tmp_path):
     d = Path(shutil.copytree(DEMO, tmp_path / "ds"))
     m = json.loads((d / "dataset.json").read_text())

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -154,6 +154,7 @@ def extract_targets(
     params: BlobParams = DEFAULT_BLOB_PARAMS,
     images: Mapping[str, np.ndarray] | None = None,
     workers: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> Blobs:
     """The target in every image of a dataset.
 
@@ -171,6 +172,9 @@ def extract_targets(
         images or more (forked, so they inherit the loaded dataset), else 1.
         Each worker reads and measures its frames, a few at a time; results
         come back in frame order whatever the scheduling.
+    progress : callable, optional
+        Called as ``progress(done, total)`` in this process as each frame's
+        result arrives (``done`` frames of ``total`` measured; a progress bar's update).
 
     Returns
     -------
@@ -184,13 +188,25 @@ def extract_targets(
     n = _n_workers() if workers is None else int(workers)
     if images is not None or len(frames) < PARALLEL_MIN_IMAGES and workers is None or n <= 1 \
             or "fork" not in mp.get_all_start_methods():
-        return Blobs(tuple(_measure(ds, f, params, images) for f in frames), params)
+        return Blobs(_reported((_measure(ds, f, params, images) for f in frames), len(frames), progress), params)
     n = min(n, 8, len(frames))
     build_tables()  # once, here: the forked workers share them
     _WORK = (ds, frames, params)
     try:
         with mp.get_context("fork").Pool(n) as pool:
-            out = tuple(pool.imap(_measure_one, range(len(frames)), chunksize=_chunk(len(frames), n)))
+            out = _reported(pool.imap(_measure_one, range(len(frames)), chunksize=_chunk(len(frames), n)),
+                            len(frames), progress)
     finally:
         _WORK = None
     return Blobs(out, params)
+
+
+def _reported(results: Iterable[FrameTarget], total: int, progress) -> tuple[FrameTarget, ...]:
+    """The results as a tuple, ``progress(done, total)`` called as each arrives."""
+    if progress is None:
+        return tuple(results)
+    out = []
+    for t in results:
+        out.append(t)
+        progress(len(out), total)
+    return tuple(out)

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["CLIError", "DEMO_DATASET", "parse_vec", "dataset_root", "refuse_inside", "refuse_overlap",
-           "output_path", "input_path", "emit_json", "progress_enabled", "progress_bar", "add_output_flags",
+           "output_path", "input_path", "emit_json", "progress_enabled", "progress_bar", "ProgressCallback",
+           "add_quiet_flag", "add_output_flags",
            "add_max_frames_flag", "frame_cap_of"]
 
 #: The embedded default dataset.
@@ -118,10 +119,39 @@ def progress_bar(total: int, desc: str, enabled: bool, unit: str = "file"):
     return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False)
 
 
+class ProgressCallback:
+    """A ``progress(done, total)`` callback that opens a :func:`progress_bar` at its first
+    call (when the total is known, and only from ``min_total``) and closes it at the end of
+    its ``with`` block; does nothing when not ``enabled``."""
+
+    def __init__(self, desc: str, enabled: bool, unit: str = "file", min_total: int = 0) -> None:
+        self.desc, self.enabled, self.unit, self.min_total = desc, enabled, unit, min_total
+        self.bar = None
+
+    def __call__(self, done: int, total: int) -> None:
+        if self.bar is None and self.enabled and total >= self.min_total:
+            self.bar = progress_bar(total, self.desc, True, unit=self.unit)
+        if self.bar is not None:
+            self.bar.update(done - self.bar.n)
+
+    def __enter__(self) -> "ProgressCallback":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def add_quiet_flag(p) -> None:
+    """``--quiet`` on a sub-command."""
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary (errors still on stderr)")
+
+
 def add_output_flags(p, what: str = "the summary") -> None:
     """``--json`` and ``--quiet`` on a sub-command."""
     p.add_argument("--json", action="store_true", help=f"print one JSON object instead of {what} (for scripts)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary (errors still on stderr)")
+    add_quiet_flag(p)
 
 
 def add_max_frames_flag(p) -> None:

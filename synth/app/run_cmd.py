@@ -12,8 +12,8 @@ from pipeline.io.dataset import DatasetError, DatasetWarning
 from pipeline.run import RunError, run_pipeline, write_result
 from synth.effects import EffectError
 from synth.model_from_effects import load_model
-from synth.app.common import (CLIError, add_max_frames_flag, add_output_flags, dataset_root, emit_json, frame_cap_of,
-                              input_path, output_path, refuse_inside)
+from synth.app.common import (CLIError, ProgressCallback, add_max_frames_flag, add_output_flags, dataset_root, emit_json,
+                              frame_cap_of, input_path, output_path, progress_enabled, refuse_inside)
 
 __all__ = ["add_run_parser", "cmd_run", "format_summary", "EXIT_INCONSISTENT"]
 
@@ -73,10 +73,11 @@ def cmd_run(args) -> int:
         model_file = input_path(args.model, "--model")
         model = lambda ds: load_model(model_file, ds)  # noqa: E731 - built from the loaded dataset
     try:
-        with warnings.catch_warnings(), frame_cap_of(args):  # dropped frames: in the summary, not as warnings
-            warnings.simplefilter("ignore", DatasetWarning)
+        show = progress_enabled(args.quiet or args.json)
+        with warnings.catch_warnings(), frame_cap_of(args), ProgressCallback("measuring targets", show, "image") as bar:
+            warnings.simplefilter("ignore", DatasetWarning)  # dropped frames: in the summary, not as warnings
             result = run_pipeline(root, sensors=sensors, depth=args.depth, self_calibrate=args.self_calibrate,
-                                  model=model)
+                                  model=model, progress=bar if show else None)
     except (DatasetError, RunError, EffectError) as exc:
         raise CLIError(str(exc)) from None
     except np.linalg.LinAlgError as exc:  # numerically unusable input that the plausibility bounds let through

@@ -28,6 +28,7 @@ from synth.app.common import (
     emit_json,
     frame_cap_of,
     input_path,
+    ProgressCallback,
     progress_bar,
     progress_enabled,
 )
@@ -149,24 +150,13 @@ def validate_dataset(path, *, progress: bool = False) -> ValidationReport:
     ValidationReport
     """
     rep = ValidationReport(dataset=str(dataset_root(Path(path))))
-    bars: list = []
-
-    def loading(done: int, total: int) -> None:
-        if not bars and total > 1000:
-            bars.append(progress_bar(total, "checking the manifest", progress, unit="frame"))
-        if bars and bars[0] is not None:
-            bars[0].update(done - bars[0].n)
-
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), ProgressCallback("checking the manifest", progress, "frame", 1001) as loading:
             warnings.simplefilter("ignore", DatasetWarning)
             ds = load_dataset(path, check_images=False, on_bad_frame="drop", progress=loading)  # images below
     except DatasetError as exc:
         rep.problems.append(Problem.from_error(exc))
         return rep
-    finally:
-        if bars and bars[0] is not None:
-            bars[0].close()
     rep.n_frames = len(ds.manifest.get("frames", []))
     for i, reason in ds.rejected_frames:
         rep.problems.append(Problem.from_error(reason, i))
