@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import shutil
 import csv
 import json
 from pathlib import Path
@@ -49,6 +52,7 @@ from pipeline.replanning.replan import (
 )
 from pipeline.replanning.control import _quat_error_vec
 from synth.app.cli import main as basecal_main
+from cli_helpers import TerminalStream
 from synth.app.replan_cmd import ReplanError, add_replan_parser, grid_from_dataset
 from pipeline.replanning.trajectory import CircleTrajectory, default_circle
 from pipeline.defaults import default_grid
@@ -437,3 +441,33 @@ def test_cli_replan_unreachable_is_one_line_with_time_and_reason(demo_result, tm
     assert len(err) == 1 and err[0].startswith("basecal: error: trajectory unreachable") and "t = 0.000 s" in err[0]
     assert basecal_main(["replan", "/nonexistent/result.json", "--out", str(tmp_path / "y")]) == 2
     assert "no such result file" in capsys.readouterr().err
+
+
+def test_cli_replan_without_truth_reports_no_world_error(demo_result, tmp_path, capsys):
+    """Without truth.json the arm is simulated at the estimated base: its error is the tracking error against
+    that base, printed under that name, and the world error is said to be unmeasurable (not scored 1e-10 mm)."""
+    result, _, _ = demo_result
+    ds = Path(shutil.copytree(DEMO, tmp_path / "ds", ignore=shutil.ignore_patterns("truth.json")))
+    out = tmp_path / "pose"
+    assert basecal_main(["replan", str(result), "--dataset", str(ds), "--mode", "pose", "--t-end", "0.5",
+                         "--no-plots", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "world error: steady state" not in text
+    assert "tracking error against the estimated base: steady state" in text
+    assert "world error: not measurable without truth.json" in text
+    s = json.loads((out / "summary.json").read_text())
+    assert s["truth"]["known"] is False and "no truth.json" in s["truth"]["source"] and s["estimate_error"] is None
+
+
+def test_cli_replan_progress_bar_on_a_terminal_and_quiet(demo_result, tmp_path):
+    """A bar over the simulation's steps on a terminal's stderr; --quiet: no bar and no summary."""
+    result, _, _ = demo_result
+
+    for flags, bar in (([], True), (["--quiet"], False)):
+        out, err = io.StringIO(), TerminalStream()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            rc = basecal_main(["replan", str(result), "--dataset", str(DEMO), "--mode", "pose", "--t-end", "0.3",
+                               "--no-plots", "--out", str(tmp_path / f"o{len(flags)}"), *flags])
+        assert rc == 0, err.getvalue()
+        assert ("simulating" in err.getvalue()) == bar and (out.getvalue() != "") == bar, (flags, err.getvalue())
+        assert (tmp_path / f"o{len(flags)}" / "summary.json").is_file()

@@ -12,6 +12,7 @@ the paper's symbols: the glossary in ``docs/replanning.md``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -43,6 +44,8 @@ MODES = ("none", "position", "pose", "velocity-space")
 #: Largest joint rate the simulation accepts before it reports the trajectory
 #: (a singularity or an unreachable pose drives the rates up), rad/s.
 MAX_JOINT_RATE = 5.0
+#: Steps of the integration between two calls of :func:`simulate`'s ``progress``.
+PROGRESS_EVERY = 100
 
 
 # =========================================================================== #
@@ -202,6 +205,7 @@ def simulate(
     precheck_dt: float = 0.05,
     singular_cond: float = SINGULAR_COND,
     max_joint_rate: float = MAX_JOINT_RATE,
+    progress: Callable[[int, int], None] | None = None,
 ) -> Simulation:
     """Simulate the arm at its true actual base following a replanning scheme.
 
@@ -260,6 +264,9 @@ def simulate(
         Conditioning below which the run stops as singular.
     max_joint_rate : float, rad/s
         Joint rate above which the run stops.
+    progress : callable, optional
+        Called as ``progress(done, n_steps)`` every :data:`PROGRESS_EVERY`
+        steps of the integration and at its end (a progress bar's update).
 
     Returns
     -------
@@ -394,6 +401,8 @@ def simulate(
                 f"joint rates reach {rmax:.2f} rad/s (limit {max_joint_rate:g} rad/s; conditioning {c:.2e}, "
                 f"{singularity_kind(vmin)}): the path is at or near a singularity or out of reach",
                 t_s=k * dt, reason="joint rates", base="actual")
+        if progress is not None and (k % PROGRESS_EVERY == 0 or k == n_steps):
+            progress(k, n_steps)
         if k == n_steps:
             break
         k2 = rate(q + h2 * k1, j + 1, lam2=lam2)[0]  # the step keeps the damping of its first stage

@@ -5,7 +5,9 @@
 ``T_planned_actual`` from ``result.json`` (of ``basecal run``), replans the
 trajectory (the paper's circle by default) for the arm at the actual base,
 simulates the arm at its *true* actual base (``truth.json`` of the dataset
-when present, else the estimate itself) and writes into ``--out``:
+when present; without it the arm is simulated at the estimated base, and the
+error is then only the tracking error against that base: the world error is
+not measurable, and the summary says so) and writes into ``--out``:
 
 * ``replanned_trajectory.csv``: ``t, q1..qn`` (rad) and the tool pose in the
   actual frame ``x, y, z`` (mm), ``qw, qx, qy, qz`` (the replanned joint
@@ -44,7 +46,8 @@ from pipeline.replanning.replan import TrajectoryError, simulate, velocity_space
 from pipeline.replanning.trajectory import Trajectory, default_circle, load_trajectory_csv
 from pipeline.robot import robot_from_dataset
 from pipeline.robot.kinematics import DHRobot, fk_batch
-from synth.app.common import dataset_root, input_path, output_path, refuse_inside
+from synth.app.common import (ProgressCallback, add_quiet_flag, dataset_root, input_path, output_path,
+                              progress_enabled, refuse_inside)
 
 __all__ = [
     "ReplanError",
@@ -62,6 +65,10 @@ __all__ = [
 ]
 
 MODES_CLI = ("position", "pose", "velocity-space", "none")
+
+
+#: ``summary.json``'s ``truth.source`` without a ``truth.json``.
+NO_TRUTH = "none (no truth.json): the arm simulated at the estimated base"
 
 
 class ReplanError(RuntimeError):
@@ -211,6 +218,7 @@ def replan(
     n_intervals: int = 50,
     grid: str = "virtual",
     dt: float = 1e-3,
+    progress=None,
 ) -> ReplanOutcome:
     """Replan a trajectory from ``result.json`` and simulate it at the true base.
 
@@ -243,6 +251,8 @@ def replan(
         section 6.2) or the dataset's measured one (encoders).
     dt : float, s
         Simulation step (at most 1 ms).
+    progress : callable, optional
+        ``progress(done, total)`` over the simulation's steps (a progress bar's update).
 
     Returns
     -------
@@ -265,7 +275,7 @@ def replan(
     except DatasetError as exc:
         raise ReplanError(f"--dataset {ds_path}: {str(exc).splitlines()[0]}") from None
     robot_source = f"dataset {ds_path}"
-    T_true, robot_true, truth_source = T_est, None, "the estimate itself (no truth.json)"
+    T_true, robot_true, truth_source = T_est, None, NO_TRUTH
     notes = []
     if ds_path is not None and (ds_path / "truth.json").is_file():
         tr = load_truth(ds_path)
@@ -307,7 +317,7 @@ def replan(
         calibration = velocity_space_calibration(p0, q0, pd, qd, horizon=horizon, n_intervals=n_intervals)
     try:
         sim = simulate(robot, traj, mode, T_est, T_planned_actual_true=T_true, calibration=calibration,
-                       t_end=t_end, dt=dt, robot_true=robot_true)
+                       t_end=t_end, dt=dt, robot_true=robot_true, progress=progress)
     except TrajectoryError as exc:
         raise ReplanError(str(exc)) from None
     except ValueError as exc:
@@ -336,7 +346,7 @@ def replan(
             "pose_vec6": vec6_from_T(T_est).tolist(),
         },
         "T_planned_actual_used": T_used.tolist(),
-        "truth": {"source": truth_source, "T_planned_actual": T_true.tolist()},
+        "truth": {"source": truth_source, "known": truth_source != NO_TRUTH, "T_planned_actual": T_true.tolist()},
         "estimate_error": est_err,
         "robot": robot_source,
         "trajectory": traj_desc,
@@ -424,8 +434,9 @@ def write_outputs(outcome: ReplanOutcome, out_dir: str | os.PathLike, *, sample_
                           f"{sim.controller_error_mm[k]:.6e}"] + [f"{x:.9g}" for x in sim.calibration_signal[k]])
     files["tracking"] = str(path)
     if plots:
-        files["path_world_png"] = str(plot_path_world(sim, out / "path_world.png"))
-        files["vc_error_png"] = str(plot_vc_error(sim, out / "vc_error.png"))
+        what = error_name(outcome.summary)
+        files["path_world_png"] = str(plot_path_world(sim, out / "path_world.png", error=what))
+        files["vc_error_png"] = str(plot_vc_error(sim, out / "vc_error.png", error=what))
     outcome.files.update(files)
     outcome.summary["files"] = dict(outcome.files) | {"summary": str(out / "summary.json")}
     tmp = out / ".summary.json.tmp"
@@ -436,7 +447,7 @@ def write_outputs(outcome: ReplanOutcome, out_dir: str | os.PathLike, *, sample_
     return files
 
 
-def plot_path_world(sim, path: str | os.PathLike, title: str | None = None) -> Path:
+def plot_path_world(sim, path: str | os.PathLike, title: str | None = None, error: str = "world error") -> Path:
     """The paper's Fig. 6: planned vs executed tool path in the world (planned) frame.
 
     Two panels, the xz-plane (the circle's) and the xy-plane; the planned
@@ -449,6 +460,8 @@ def plot_path_world(sim, path: str | os.PathLike, title: str | None = None) -> P
     path : path-like
         PNG file.
     title : str, optional
+    error : str
+        What the error is called (:func:`error_name`).
 
     Returns
     -------
@@ -478,7 +491,7 @@ def plot_path_world(sim, path: str | os.PathLike, title: str | None = None) -> P
     m = sim.metrics()
     ts = m["settling_time_s"]
     settle = f"{ts:.2f} s" if ts is not None else "never"
-    fig.suptitle(title or f"{sim.mode}: steady-state world error {m['steady_state_error_mm']:.3g} mm, settling {settle}",
+    fig.suptitle(title or f"{sim.mode}: steady-state {error} {m['steady_state_error_mm']:.3g} mm, settling {settle}",
                  fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -486,7 +499,7 @@ def plot_path_world(sim, path: str | os.PathLike, title: str | None = None) -> P
     return Path(path)
 
 
-def plot_vc_error(sim, path: str | os.PathLike, title: str | None = None) -> Path:
+def plot_vc_error(sim, path: str | os.PathLike, title: str | None = None, error: str = "world error") -> Path:
     """The paper's Fig. 5: the calibration signal ``v_c(t)`` and the world error over time.
 
     Panels: (a) linear part ``v_c`` (mm/s) and (b) angular part ``omega_c``
@@ -498,6 +511,8 @@ def plot_vc_error(sim, path: str | os.PathLike, title: str | None = None) -> Pat
     sim : pipeline.replanning.replan.Simulation
     path : path-like
     title : str, optional
+    error : str
+        What the error is called (:func:`error_name`).
 
     Returns
     -------
@@ -530,11 +545,11 @@ def plot_vc_error(sim, path: str | os.PathLike, title: str | None = None) -> Pat
                    transform=a.transAxes)
             a.set_axis_off()
     ax[2].plot(sim.t, sim.error_mm, color="C3")
-    ax[2].set_title("(c) world position error")
+    ax[2].set_title(f"(c) {error}, position")
     ax[2].set_ylabel("mm")
     ax[3].semilogy(sim.t, np.maximum(sim.error_mm, 1e-12), color="C3", label="position (mm)")
     ax[3].semilogy(sim.t, np.maximum(sim.orientation_error_rad, 1e-15), color="C0", lw=0.8, label="orientation (rad)")
-    ax[3].set_title("(d) world error, log scale")
+    ax[3].set_title(f"(d) {error}, log scale")
     ax[3].legend(fontsize=8)
     for a in ax[2:]:
         a.set_xlabel("t (s)")
@@ -547,19 +562,30 @@ def plot_vc_error(sim, path: str | os.PathLike, title: str | None = None) -> Pat
     return Path(path)
 
 
+def error_name(summary: dict) -> str:
+    """What the simulation's error measures: the world error with a known true base (``truth.json``),
+    else only the tracking of the arm simulated at the estimated base."""
+    return "world error" if summary["truth"].get("known", True) else "tracking error against the estimated base"
+
+
 def format_replan_summary(outcome: ReplanOutcome) -> str:
     """A few lines for the terminal (what ``basecal replan`` prints)."""
     s = outcome.summary
     m = outcome.metrics
     st = m["settling_time_s"]
+    known = s["truth"].get("known", True)
     lines = [
         f"replan ({s['mode']}) of {s['trajectory']['kind']} over {s['simulation']['t_end_s']:.2f} s "
         f"at dt = {s['simulation']['dt_s'] * 1e3:g} ms; truth: {s['truth']['source']}",
-        f"world error: steady state {m['steady_state_error_mm']:.4g} mm (from t = {m['steady_state_from_s']:.2f} s), "
+        f"{error_name(s)}: steady state {m['steady_state_error_mm']:.4g} mm (from t = {m['steady_state_from_s']:.2f} s), "
         f"peak {m['peak_error_mm']:.4g} mm, settling (< {m['settling_band_mm']:g} mm) "
         + (f"{st:.3f} s" if st is not None else "never"),
-        f"without replanning: peak {s['no_replanning']['peak_error_mm']:.4g} mm",
     ]
+    if not known:
+        lines.append("world error: not measurable without truth.json (the true base is unknown; the arm was "
+                     "simulated at the estimated base)")
+    lines.append(f"without replanning: peak {s['no_replanning']['peak_error_mm']:.4g} mm"
+                 + ("" if known else " (the estimated displacement's effect on the tool)"))
     if s.get("estimate_error"):
         lines.append(f"estimate error: {s['estimate_error']['translation_error_mm']:.4g} mm, "
                      f"{s['estimate_error']['rotation_error_rad']:.3g} rad")
@@ -615,6 +641,7 @@ def add_replan_parser(subparsers) -> argparse.ArgumentParser:
     r.add_argument("--dt", type=float, default=1e-3, help="simulation step, s (at most 0.001)")
     r.add_argument("--sample-dt", type=float, default=0.01, help="CSV row spacing, s (0: every step)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    add_quiet_flag(r)
     r.set_defaults(func=cmd_replan)
     return r
 
@@ -643,20 +670,24 @@ def cmd_replan(args) -> int:
     T_est, info = load_result_transform(input_path(args.result, "RESULT"), args.sensor)
     ds_path = dataset_of(info, args.dataset)
     refuse_inside(out, dataset_root(ds_path))  # the input dataset is never written to
-    outcome = replan(
-        args.result,
-        dataset=args.dataset,
-        trajectory=args.trajectory,
-        mode=args.mode,
-        sensor=args.sensor,
-        centre=centre,
-        t_end=args.t_end,
-        horizon=args.horizon,
-        n_intervals=args.intervals,
-        grid=args.grid,
-        dt=args.dt,
-    )
+    show = progress_enabled(args.quiet)
+    with ProgressCallback("simulating", show, "step") as bar:
+        outcome = replan(
+            args.result,
+            dataset=args.dataset,
+            trajectory=args.trajectory,
+            mode=args.mode,
+            sensor=args.sensor,
+            centre=centre,
+            t_end=args.t_end,
+            horizon=args.horizon,
+            n_intervals=args.intervals,
+            grid=args.grid,
+            dt=args.dt,
+            progress=bar if show else None,
+        )
     files = write_outputs(outcome, out, sample_dt=args.sample_dt, plots=not args.no_plots)
-    print(format_replan_summary(outcome))
-    print(f"outputs written to {out}: " + ", ".join(Path(p).name for p in files.values()))
+    if not args.quiet:
+        print(format_replan_summary(outcome))
+        print(f"outputs written to {out}: " + ", ".join(Path(p).name for p in files.values()))
     return 0
