@@ -743,3 +743,22 @@ def test_sandwich_covariance_is_its_definition():
                                           None if ca is None else ca[m], None if weights is None else wm)[0]
                 np.testing.assert_allclose(one, cov[m], rtol=1e-12, atol=1e-15 * np.abs(cov[m]).max())
     np.testing.assert_allclose(inverse_spd6(H) @ H, np.broadcast_to(np.eye(6), H.shape), rtol=0, atol=1e-9)
+
+
+def test_paper_step_in_floats_is_the_normal_equations_step():
+    """The single estimate's step of eq 6 (Python floats, through the normal equations' structure) equals
+    beta * solve(J^T J, J^T f) of paper_normal_equations, far from and near the solution."""
+    from pipeline.estimation.estimators import _paper_moments
+    from pipeline.estimation.normal_equations import euler_zyx_R_floats, paper_step, paper_step_constants
+
+    pp, pa, _, _ = _noisy_problem(70)
+    moments = _paper_moments(pp, pa)
+    constants = paper_step_constants(moments)
+    x_hat = vec6_from_T(estimate_closed_form(pp, pa).T_planned_actual)
+    for x in (np.zeros(6), x_hat, x_hat + [5.0, -3.0, 2.0, 0.4, -0.3, 0.2], np.array([1.0, 2.0, 3.0, 2.5, 1.2, -2.8])):
+        JtJ, Jtf, R = paper_normal_equations(x, moments)
+        R_f, trig = euler_zyx_R_floats(*x[3:].tolist())
+        np.testing.assert_allclose(np.array(R_f), R, rtol=0, atol=1e-15)
+        step = np.array(paper_step(x.tolist(), R_f, trig, constants, 0.75))
+        ref = 0.75 * np.linalg.solve(JtJ, Jtf)
+        np.testing.assert_allclose(step, ref, rtol=1e-9, atol=1e-11)  # (mm, rad: the rounding floor near x_hat)

@@ -292,7 +292,7 @@ def check_point_pairs(p_planned, p_actual) -> tuple[np.ndarray, np.ndarray]:
     return pp, pa
 
 
-def _check_euler_rank(x: np.ndarray, what: str, hint: str = "") -> None:
+def _check_euler_rank(x, what: str, hint: str = "") -> None:
     """Raise when the paper's Jacobian ``J_f`` (eq 5) at ``x`` is rank deficient.
 
     ``J_f = [-I, skew(R p_i) E]`` = (the ``xi`` Jacobian, of full rank for the
@@ -300,9 +300,10 @@ def _check_euler_rank(x: np.ndarray, what: str, hint: str = "") -> None:
     ``diag(I, E)``, so ``J_f`` loses rank exactly where the Euler-rate matrix
     ``E`` (:func:`euler_zyx_rate_matrix`) does: its singular values are
     ``sqrt(1 +- sin theta)`` and 1, their ratio ``|cos theta| / (1 + |sin theta|)``.
+    ``x``: the (6,) pose vector (an array or a list of floats).
     """
     th = float(x[4])
-    ratio = abs(math.cos(th)) / (1.0 + abs(math.sin(th))) if math.isfinite(th) and np.all(np.isfinite(x)) else 0.0
+    ratio = abs(math.cos(th)) / (1.0 + abs(math.sin(th))) if all(map(math.isfinite, map(float, x))) else 0.0
     if not ratio >= JACOBIAN_RCOND:
         raise DegenerateGeometryError(
             f"{what} is rank deficient (Euler-rate singular-value ratio {ratio:.3g} < {JACOBIAN_RCOND:g}): "

@@ -268,6 +268,70 @@ def paper_normal_equations(x: np.ndarray, moments: tuple, partials=None) -> tupl
     return JtJ, Jtf, R
 
 
+def paper_step_constants(moments: tuple) -> tuple:
+    """What :func:`paper_step` needs of one problem's :func:`_paper_moments`, as Python floats:
+    ``N``, ``sum pa``, ``sum pp``, ``Sc^-1`` (rows) with ``Sc = tr(C_aa) I - C_aa`` and the centred
+    ``C_pa = sum (pp - mean pp)(pa - mean pa)^T`` (rows), ``C_aa`` likewise of ``pa``.
+    Raises ``numpy.linalg.LinAlgError`` when ``Sc`` is singular (collinear points)."""
+    N, S1, Sp, S2, X = moments
+    c = S1 / N
+    Caa = S2 - np.outer(S1, c)
+    Sc = np.trace(Caa) * np.eye(3) - Caa
+    return float(N), S1.tolist(), Sp.tolist(), np.linalg.inv(Sc).tolist(), (X - np.outer(Sp, c)).tolist()
+
+
+def euler_zyx_R_floats(phi: float, theta: float, psi: float) -> tuple[list, tuple]:
+    """``R = Rz(phi) Ry(theta) Rx(psi)`` of one pose in Python floats (rows), and ``(cos, sin)`` of phi and
+    theta; NaN where an angle is not finite. The rotation of :func:`euler_zyx_partials`."""
+    if not (math.isfinite(phi) and math.isfinite(theta) and math.isfinite(psi)):
+        nan = math.nan
+        return [[nan] * 3 for _ in range(3)], (nan, nan, nan, nan)
+    ca, sa, cb, sb, cc, sc = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), \
+        math.sin(psi)
+    R = [[ca * cb, ca * sb * sc - sa * cc, ca * sb * cc + sa * sc],
+         [sa * cb, sa * sb * sc + ca * cc, sa * sb * cc - ca * sc],
+         [-sb, cb * sc, cb * cc]]
+    return R, (ca, sa, cb, sb)
+
+
+def paper_step(x: list, R: list, trig: tuple, constants: tuple, beta: float) -> list:
+    """The step ``beta (J^T J)^-1 J^T f`` of eq 6 at one pose vector ``x`` (6 Python floats), in Python floats.
+
+    The normal equations of :func:`paper_normal_equations` (tested equal), solved through their
+    structure rather than as a 6x6 system. With ``J_i = [-I, skew(q_i) E]`` (``q_i = R pa_i``, ``E``
+    the Euler-rate matrix of :func:`euler_zyx_rate_matrix`) the translation block is ``N I``; its
+    Schur complement is ``E^T R Sc R^T E`` (``Sc`` of :func:`paper_step_constants`: the trace is
+    rotation invariant) and the reduced right-hand side ``E^T R axial(R^T C_pa)`` (the translation
+    drops out), so the angular step in ``xi`` is ``omega = R Sc^-1 axial(R^T C_pa)``, the Euler step
+    ``E^-1 omega`` (written out) and the translation step ``(a + N t - sum pp + a x omega) / N``,
+    ``a = R sum pa``. ``R`` and ``trig``: :func:`euler_zyx_R_floats` at ``x``.
+    """
+    N, S1, Sp, Si, C = constants
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    ca, sa, cb, sb = trig
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C
+    # axial(Z) of Z = R^T C: (Z12 - Z21, Z20 - Z02, Z01 - Z10)
+    z0 = (r01 * c02 + r11 * c12 + r21 * c22) - (r02 * c01 + r12 * c11 + r22 * c21)
+    z1 = (r02 * c00 + r12 * c10 + r22 * c20) - (r00 * c02 + r10 * c12 + r20 * c22)
+    z2 = (r00 * c01 + r10 * c11 + r20 * c21) - (r01 * c00 + r11 * c10 + r21 * c20)
+    (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = Si
+    y0 = i00 * z0 + i01 * z1 + i02 * z2
+    y1 = i10 * z0 + i11 * z1 + i12 * z2
+    y2 = i20 * z0 + i21 * z1 + i22 * z2
+    o0 = r00 * y0 + r01 * y1 + r02 * y2
+    o1 = r10 * y0 + r11 * y1 + r12 * y2
+    o2 = r20 * y0 + r21 * y1 + r22 * y2
+    s0, s1, s2 = S1
+    a0 = r00 * s0 + r01 * s1 + r02 * s2
+    a1 = r10 * s0 + r11 * s1 + r12 * s2
+    a2 = r20 * s0 + r21 * s1 + r22 * s2
+    d_psi = (ca * o0 + sa * o1) / cb
+    b = beta / N
+    return [b * (a0 + N * x[0] - Sp[0] + a1 * o2 - a2 * o1), b * (a1 + N * x[1] - Sp[1] + a2 * o0 - a0 * o2),
+            b * (a2 + N * x[2] - Sp[2] + a0 * o1 - a1 * o0), beta * (o2 + sb * d_psi), beta * (ca * o1 - sa * o0),
+            beta * d_psi]
+
+
 def _paper_covariance(x: np.ndarray, R: np.ndarray, JtJ: np.ndarray, pp: np.ndarray, pa: np.ndarray):
     """``sigma^2 (J^T J)^-1`` at the solution, ``sigma^2 = |f|^2 / (3N - 6)``, mapped to ``xi``; (cov, sigma2)."""
     r = pp - pa @ np.swapaxes(R, -1, -2) - x[..., None, :3]
@@ -1012,22 +1076,38 @@ def _information_from_moments(mom: np.ndarray) -> np.ndarray:
     return out
 
 
+#: :func:`_information_from_sums`: the entries of ``H`` (rows, columns) filled from ``h`` (index, sign):
+#: ``sum w`` on the translation diagonal, ``-skew(s)`` top right and its transpose (``s = sum w q``), ``-Q``
+#: bottom right (whose diagonal then gains ``tr Q``).
+_H_SKEW = ((0, 4, 2, 1.0), (0, 5, 1, -1.0), (1, 3, 2, -1.0), (1, 5, 0, 1.0), (2, 3, 1, 1.0), (2, 4, 0, -1.0))
+_H_ROWS, _H_COLS, _H_SRC, _H_SIGN = (np.array(a) for a in zip(
+    *[(i, i, 0, 1.0) for i in range(3)],
+    *[(r, c, 1 + e, s) for r, c, e, s in _H_SKEW],
+    *[(c, r, 1 + e, s) for r, c, e, s in _H_SKEW],
+    *[(3 + i, 3 + j, _Z_INDEX[(1 + i, 1 + j)], -1.0) for i in range(3) for j in range(3)]))
+
+
 def _information_from_sums(h: np.ndarray) -> np.ndarray:
     """:func:`_information`'s ``H`` (M, 6, 6) from ``h = sum_n w_n z_n z_n^T`` (M, 10) (``_Z_PAIRS``)."""
-    M = len(h)
-    Q = h[:, [[4, 5, 6], [5, 7, 8], [6, 8, 9]]]
-    H = np.zeros((M, 6, 6))
-    H[:, :3, :3] = h[:, :1, None] * np.eye(3)
-    S = skew(h[:, 1:4])
-    H[:, :3, 3:] = -S
-    H[:, 3:, :3] = S
-    H[:, 3:, 3:] = (h[:, 4] + h[:, 7] + h[:, 9])[:, None, None] * np.eye(3) - Q
+    H = np.zeros((len(h), 6, 6))
+    H[:, _H_ROWS, _H_COLS] = h[:, _H_SRC] * _H_SIGN
+    tr = h[:, 4] + h[:, 7] + h[:, 9]
+    for i in (3, 4, 5):
+        H[:, i, i] += tr
     return H
 
 
+#: :func:`inverse_spd6` inverts batches of at least this many by blocks (fewer: one LAPACK call is cheaper).
+SPD6_BLOCK_MIN = 64
+
+
 def inverse_spd6(H: np.ndarray) -> np.ndarray:
-    """Inverses of symmetric positive-definite (..., 6, 6) matrices by their 3x3 blocks (cofactor inverses of
-    the top-left block and of its Schur complement; NaN or inf where singular, no exception)."""
+    """Inverses of symmetric positive-definite (..., 6, 6) matrices: for many, by their 3x3 blocks (cofactor
+    inverses of the top-left block and of its Schur complement, elementwise over the batch; NaN or inf where
+    singular); for few (below :data:`SPD6_BLOCK_MIN`), LAPACK's."""
+    if H.size < 36 * SPD6_BLOCK_MIN:
+        with np.errstate(all="ignore"):
+            return np.linalg.inv(H)
     A, B, D = H[..., :3, :3], H[..., :3, 3:], H[..., 3:, 3:]
     with np.errstate(all="ignore"):
         Ai = inverse_sym3(A)
@@ -1089,13 +1169,14 @@ def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.nda
     H = _information_from_sums(Z.sum(-1) if w is None else (Z @ w[:, :, None])[..., 0])
     if w is not None:
         Z *= (w * w)[:, None, :]
-    mom = np.zeros((M, 10, 9))
-    if cp is not None:
-        mom += Z @ np.broadcast_to(np.asarray(cp, dtype=float), lead + (N, 3, 3)).reshape(M, N, 9)
+    def flat(C):  # (M, N, 9)
+        C = np.asarray(C, dtype=float)
+        return (C if C.shape == lead + (N, 3, 3) else np.broadcast_to(C, lead + (N, 3, 3))).reshape(M, N, 9)
+
+    mom = np.zeros((M, 10, 9)) if cp is None else Z @ flat(cp)
     if ca is not None:  # the moments of R ca R^T: (R kron R) on those of ca
         RR = (R[:, :, None, :, None] * R[:, None, :, None, :]).reshape(M, 9, 9)
-        mom += (Z @ np.broadcast_to(np.asarray(ca, dtype=float), lead + (N, 3, 3)).reshape(M, N, 9)) \
-            @ np.swapaxes(RR, 1, 2)
+        mom += (Z @ flat(ca)) @ np.swapaxes(RR, 1, 2)
     Hi = inverse_spd6(H)
     cov = _sym(Hi @ _information_from_moments(mom) @ Hi)
     return cov.reshape(lead + (6, 6)), H.reshape(lead + (6, 6))

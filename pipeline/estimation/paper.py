@@ -28,10 +28,11 @@ from pipeline.estimation.base import (
 from pipeline.estimation.normal_equations import (
     _as_covs,
     _paper_covariance,
-    _paper_f_J,
     _paper_moments,
-    euler_zyx_partials,
+    euler_zyx_R_floats,
     paper_normal_equations,
+    paper_step,
+    paper_step_constants,
     sandwich_covariance,
 )
 
@@ -70,45 +71,50 @@ class PaperGaussNewton(Estimator):
             "use method='closed-form' or 'weighted', which do not use Euler angles"
         )
         moments = _paper_moments(pp, pa)
-        partials = euler_zyx_partials(x[3:])
-        f = _paper_f_J(x, pp, pa, partials, jacobian=False)[0]
-        history = [x.copy()]
-        cost_history = [0.5 * float(f @ f)]
+        constants = paper_step_constants(moments)
+        xs = x.tolist()  # the iteration in Python floats (numpy's per-call cost dominates a 6x6 step)
+        R, trig = euler_zyx_R_floats(*xs[3:])
+        iterates, rotations = [xs], [R]
         step_norms: list[float] = []
         iterations_practical = None
         converged = False
         k = 0
         for k in range(1, max_iter + 1):
-            _check_euler_rank(x, f"the paper's Jacobian J_f at iteration {k}", hint)
-            JtJ, Jtf, _ = paper_normal_equations(x, moments, partials)
-            step = beta * np.linalg.solve(JtJ, Jtf)  # = beta * pinv(J) @ f, eq 6
-            x = x - step
-            partials = euler_zyx_partials(x[3:])
-            f = _paper_f_J(x, pp, pa, partials, jacobian=False)[0]
-            history.append(x.copy())
-            cost_history.append(0.5 * float(f @ f))
-            s2 = step * step
-            step_norms.append(math.sqrt(float(s2.sum())))
-            if (
-                iterations_practical is None
-                and math.sqrt(float(s2[:3].sum())) < practical_tol_mm
-                and math.sqrt(float(s2[3:].sum())) < practical_tol_rad
-            ):
+            _check_euler_rank(xs, f"the paper's Jacobian J_f at iteration {k}", hint)
+            step = paper_step(xs, R, trig, constants, beta)  # = beta * pinv(J) @ f, eq 6
+            xs = [a - b for a, b in zip(xs, step)]
+            R, trig = euler_zyx_R_floats(*xs[3:])
+            iterates.append(xs)
+            rotations.append(R)
+            st2 = step[0] * step[0] + step[1] * step[1] + step[2] * step[2]
+            sr2 = step[3] * step[3] + step[4] * step[4] + step[5] * step[5]
+            step_norms.append(math.sqrt(st2 + sr2))
+            if iterations_practical is None and math.sqrt(st2) < practical_tol_mm and \
+                    math.sqrt(sr2) < practical_tol_rad:
                 iterations_practical = k
             if step_norms[-1] < tol:
                 converged = True
                 break
+        history = np.array(iterates)
+        f = pp - pa @ np.swapaxes(np.array(rotations), 1, 2)  # every iterate's residual (eq 4), at once
+        f -= history[:, None, :3]
+        cost_history = (0.5 * np.einsum("kni,kni->k", f, f)).tolist()
+        history = list(history)
+        x = np.array(xs)
         if not np.all(np.isfinite(x)):
             raise DegenerateGeometryError("the paper's Gauss-Newton diverged to non-finite values; check the inputs")
 
         _check_euler_rank(x, "the paper's Jacobian J_f at the solution", hint)
-        JtJ, _, R = paper_normal_equations(x, moments, partials)
-        cov, sigma2 = _paper_covariance(x, R, JtJ, pp, pa)
-        kind = "unit-weight"
-        if cov_planned is not None or cov_actual is not None:
+        if cov_planned is not None or cov_actual is not None:  # the sandwich (and |f|^2 / (3N - 6) for the record)
+            R = np.array(rotations[-1])
+            sigma2 = 2.0 * cost_history[-1] / (3 * n - 6)
             cov = sandwich_covariance(R, x[:3], pp, pa, _covs_or_none(cov_planned, n, "cov_planned"),
                                       _covs_or_none(cov_actual, n, "cov_actual"))[0]
             kind = "sandwich"
+        else:
+            JtJ, _, R = paper_normal_equations(x, moments)
+            cov, sigma2 = _paper_covariance(x, R, JtJ, pp, pa)
+            kind = "unit-weight"
         T = make_T(R, x[:3])
         return unweighted_result(
             T, cov, pp, pa,
