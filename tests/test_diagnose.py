@@ -61,6 +61,19 @@ def test_verdict_without_truth_json(tilted, tmp_path, monkeypatch):
     fitted, true = d.verdict[0].fit.effects[0], typical(VOCABULARY["camera_tilt"])
     assert abs(fitted.tilt - true.tilt) < TILT_REL_TOL * true.tilt
     assert d.unexplained < 0.5 and d.verdict[0].shrink > 0.7
+    # after: every per-frame stage on held-out points (the centroid's is the verdict's own held-out
+    # gap), the two global rigid fits in-sample; unexplained is the first stage's remaining excess
+    after = {g.stage: g for g in d.after}
+    assert all(after[s].heldout for s in ("centroid", "area", "depth", "camera_point"))
+    assert not after["encoder_point"].heldout and not after["transform"].heldout
+    assert abs(after["centroid"].gap - d.verdict[0].gap_after) < 1e-9 * d.verdict[0].gap_after
+    g0 = next(g for g in d.stages if g.stage == d.first_stage)
+    excess = max(after[d.first_stage].gap - g0.noise_floor, 0.0) / (g0.gap - g0.noise_floor)
+    assert abs(d.unexplained - min(1.0, excess)) < 1e-12
+    # a truth.json put back, unreadable: the same diagnosis (nothing read it)
+    monkeypatch.setattr(builtins, "open", real_open)
+    (blind / "truth.json").write_text("{not json: the diagnosis must never read this")
+    assert diagnose(blind).to_json() == d.to_json()
 
 
 def test_cli_writes_json_report_and_a_usable_effects_file(tilted, tmp_path, capsys):

@@ -121,7 +121,10 @@ class CandidateFit:
     score : float
         ``cost_nominal - cost_effect - k ln(n)``.
     heldout : dict
-        Held-out predictions: ``uv`` (N, 2), ``area`` (N,), frame by frame.
+        Held-out predictions: ``uv`` (N, 2), ``area`` (N,), frame by frame;
+        ``folds`` (N,) int, each frame's fold, and ``fold_effects``, the
+        effects fitted without each fold (``{fold: tuple of Effect}``), from
+        which every stage can be measured on held-out points.
     magnitudes : tuple of float
         :func:`magnitude` of each fitted effect.
     """
@@ -207,9 +210,11 @@ def fit_candidate(obs: Observations, rig: RigModel, classes, W: np.ndarray | Non
     c_nom = c_eff = 0.0
     everything = np.arange(n)
     full, theta = _fit(obs, rig, W, everything, classes)
+    fold_effects = {}
     for k in np.unique(folds):
         train, test = np.flatnonzero(folds != k), np.flatnonzero(folds == k)
         fx, _ = _fit(obs, rig, W, train, classes, x0=theta)
+        fold_effects[int(k)] = tuple(fx)
         try:
             r_e, pr = _residuals(obs, rig, W, test, fx)
         except ValueError:  # the fold's fit cannot image a held-out frame
@@ -220,5 +225,5 @@ def fit_candidate(obs: Observations, rig: RigModel, classes, W: np.ndarray | Non
         uv_ho[test], area_ho[test] = pr.centroid_uv, pr.area_px2
     kpar = sum(len(FREE_PARAMS[c.name]) for c in classes)
     score = c_nom - c_eff - kpar * np.log(3 * n)
-    return CandidateFit(tuple(full), kpar, c_nom, c_eff, float(score), {"uv": uv_ho, "area": area_ho},
-                        tuple(magnitude(e) for e in full))
+    held = {"uv": uv_ho, "area": area_ho, "folds": np.asarray(folds), "fold_effects": fold_effects}
+    return CandidateFit(tuple(full), kpar, c_nom, c_eff, float(score), held, tuple(magnitude(e) for e in full))

@@ -13,16 +13,19 @@
    real rig has (:data:`PRACTICAL_MAGNITUDE` of its realistic minimum); when
    one is not enough, pairs are tried;
 3. **how far**: the gap at every stage before and after the verdict's
-   effects, and the share of the first stage's gap above its noise floor
-   that remains (``unexplained``). A gap that no candidate explains stays
-   unexplained; it is never forced onto the nearest candidate.
+   effects (after: on held-out points for every per-frame stage, each frame
+   with the effects fitted without its grid point; in-sample for the two
+   global rigid fits, ``encoder_point`` and ``transform``), and the share of
+   the first significant stage's gap above its noise floor that remains
+   (``unexplained``). A gap that no candidate explains stays unexplained; it
+   is never forced onto the nearest candidate.
 """
 
 from __future__ import annotations
 
 import os
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -32,7 +35,7 @@ from synth.diagnosis.candidates import CandidateFit, fit_candidate, fold_of_poin
 from synth.diagnosis.forward import RigModel, predict_blobs
 from synth.diagnosis.photometric import (PHOTOMETRIC, fit_combination, heldout_gaps, image_stage, measure_photometry,
                                         photometric_candidates)
-from synth.diagnosis.stages import StageGap, observe, stage_gaps
+from synth.diagnosis.stages import StageGap, observe, stage_gaps, stage_statistics
 from synth.model_from_effects import model_from_effects
 
 __all__ = ["Diagnosis", "CandidateReport", "diagnose", "PRACTICAL_MAGNITUDE", "MIN_SCORE", "MIN_SHRINK",
@@ -101,10 +104,12 @@ class Diagnosis:
     verdict : list of CandidateReport
         The effects that explain the gap (empty when none does, or no gap).
     after : list of StageGap
-        Every stage with the verdict's effects in the simulator (empty without a verdict).
+        Every stage with the verdict's effects in the simulator (empty without
+        a verdict); each says whether it is measured on held-out points.
     unexplained : float
-        Share of the first stage's gap above its noise floor that remains on
-        held-out points (1 when nothing explains it, 0 without a gap).
+        Share of the first significant stage's gap above its noise floor that
+        remains with the verdict's effects, on held-out points where the stage
+        is per-frame (1 when nothing explains it, 0 without a gap).
     transform : dict
         The camera-only estimate before and after the verdict's effects,
         against the encoder-only one.
@@ -250,14 +255,69 @@ def _still_significant(obs, rig, effects, gaps, rng, photometry) -> bool:
     return any(by[s].significant for s in HELDOUT_STAGES)
 
 
+def _corrected_run(path, effects):
+    """``basecal run --model`` with ``effects`` (its warnings silenced: the diagnosis reports its own)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DatasetWarning)
+        return run_pipeline(path, reference=False, model=lambda ds: model_from_effects(ds, list(effects)))
+
+
+def _heldout_stages(path, obs, verdict) -> dict[str, float]:
+    """The per-frame geometric stages on held-out points: each frame measured with the verdict's
+    effects as fitted without its fold (its grid point), by ``basecal run --model``.
+
+    Returns ``{stage: statistic}`` for centroid, area, depth and camera_point
+    (the statistics of :func:`synth.diagnosis.stages.stage_statistics`, over
+    all frames); empty when the verdict has no geometric part or a fold's
+    model cannot run.
+    """
+    held = verdict[0].fit.heldout
+    fold_effects, folds = held.get("fold_effects"), held.get("folds")
+    if not fold_effects:
+        return {}
+    image_fx = [e for e in verdict[0].fit.effects if type(e) in PHOTOMETRIC]
+    n = len(obs)
+    vals = {s: np.full(n, np.nan) for s in ("centroid", "area", "depth", "camera_point")}
+    for k, fx in fold_effects.items():
+        try:
+            fixed = _corrected_run(path, tuple(fx) + tuple(image_fx))
+            obs_k = observe(fixed)
+        except (ValueError, RuntimeError):
+            return {}
+        st = stage_statistics(obs_k, RigModel.nominal(fixed.ds), obs_k.uv, obs_k.area, obs_k.p_encoders,
+                              obs_k.cov_encoders, obs_k.p_camera_base, obs_k.z_camera, keep=True)
+        f = st["_fields"]
+        pos = {int(fr): i for i, fr in enumerate(obs_k.frames)}
+        for j in np.flatnonzero(folds == k):
+            i = pos.get(int(obs.frames[j]))
+            if i is None:  # the fold's model loses this frame
+                continue
+            vals["centroid"][j] = np.linalg.norm(f["d_uv"][i])
+            vals["area"][j] = abs(f["area_rel"][i])
+            vals["depth"][j] = abs(f["depth_mm"][i])
+            vals["camera_point"][j] = np.linalg.norm(f["camera_point_mm"][i])
+    return {s: float(np.nanmedian(v)) for s, v in vals.items() if np.isfinite(v).sum() >= max(3, n // 2)}
+
+
+def _heldout_image_gap(verdict) -> float | None:
+    """The image stage's held-out gap with the verdict's photometric effects, if it has any."""
+    held = verdict[0].fit.heldout
+    ph = held if "gap_after" in held else held.get("photometric")
+    return None if ph is None else float(ph["gap_after"])
+
+
 def _after(obs, rig, run, gaps, verdict, rng, path, photometry):
     """Every stage with the verdict's effects in the model, the unexplained share, the transform before/after.
 
     The stages after are those of ``basecal run --model`` with the verdict's
-    effects (fitted on all frames): the camera points, the encoder points and
-    both single-sensor estimates made with the corrected model, compared with
-    the corrected simulator. The unexplained share is held out (the
-    candidates' cross-validated predictions).
+    effects, compared with the corrected simulator. Each per-frame stage
+    (image, centroid, area, depth, camera_point) is measured on held-out
+    points: a frame with the effects fitted without its fold (its grid
+    point); ``encoder_point`` and ``transform``, which are global rigid fits
+    of all frames, with the effects fitted on all frames (``heldout`` false).
+    Their noise floors are the corrected simulator's. The unexplained share
+    is the first significant stage's held-out gap above its noise floor,
+    after against before.
     """
     by = {g.stage: g for g in gaps}
     first = next(g for g in gaps if g.significant)
@@ -266,9 +326,7 @@ def _after(obs, rig, run, gaps, verdict, rng, path, photometry):
     effects = [e for c in verdict for e in c.fit.effects]
     transform = _transform(run)
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DatasetWarning)
-            fixed = run_pipeline(path, reference=False, model=lambda ds: model_from_effects(ds, effects))
+        fixed = _corrected_run(path, effects)
         obs2 = observe(fixed)
         after = stage_gaps(obs2, RigModel.nominal(fixed.ds), rng,
                            image_gap=image_stage(obs, rig, rng=rng, photometry=photometry, effects=effects))
@@ -279,10 +337,20 @@ def _after(obs, rig, run, gaps, verdict, rng, path, photometry):
     except (ValueError, RuntimeError):  # the corrected model cannot run (e.g. an image effect only): predictions only
         after = stage_gaps(obs, rig.with_effects(effects), rng, camera_chain=False,
                            image_gap=image_stage(obs, rig, rng=rng, photometry=photometry, effects=effects))
-    stage = first.stage if first.stage in HELDOUT_STAGES else verdict[0].stage
-    g0 = by[stage]
-    best = verdict[0]
-    excess_before = max(best.gap_before - g0.noise_floor, 1e-300)
-    excess_after = max(best.gap_after - g0.noise_floor, 0.0)
+    held = _heldout_stages(path, obs, verdict)
+    image_gap = _heldout_image_gap(verdict)
+    if image_gap is not None:
+        held["image"] = image_gap
+    after = [replace(g, gap=held[g.stage], heldout=True) if g.stage in held else replace(g, heldout=False)
+             for g in after]
+    after = [replace(g, significant=bool(g.gap > g.threshold)) for g in after]
+    a = {g.stage: g for g in after}.get(first.stage)
+    if a is None:  # the first stage has no counterpart after (e.g. depth with an image effect only)
+        stage = verdict[0].stage
+        g0, gap_before, gap_after = by[stage], verdict[0].gap_before, verdict[0].gap_after
+    else:
+        g0, gap_before, gap_after = first, first.gap, a.gap
+    excess_before = max(gap_before - g0.noise_floor, 1e-300)
+    excess_after = max(gap_after - g0.noise_floor, 0.0)
     unexplained = float(min(1.0, excess_after / excess_before))
     return after, unexplained, transform

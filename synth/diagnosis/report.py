@@ -143,9 +143,10 @@ def render_html(d, plots: list[dict]) -> str:
     for g in d.stages:
         a = after.get(g.stage)
         rows.append([g.stage, g.chain, g.unit, num(g.gap), num(g.noise_floor), num(g.ratio, "{:.2f}"),
-                     "yes" if g.significant else "no", num(a.gap) if a else "-", num(a.ratio, "{:.2f}") if a else "-"])
+                     "yes" if g.significant else "no", num(a.gap) if a else "-", num(a.ratio, "{:.2f}") if a else "-",
+                     ("held out" if a.heldout else "in-sample") if a else "-"])
     body.append("<h2>Stages</h2>" + table(["stage", "chain", "unit", "gap", "noise floor", "ratio", "significant",
-                                            "gap after", "ratio after"], rows, left=3))
+                                            "gap after", "ratio after", "after measured"], rows, left=3))
     body.append("<div class=plots>" + "".join(img_tag(p["png"], p["caption"]) for p in plots) + "</div>")
     rows = [[c.fit.name, ", ".join(f"{k}={v:.4g}" for e in c.fit.effects for k, v in e.values().items()), c.stage,
              num(c.gap_before), num(c.gap_after), num(c.shrink, "{:.2f}"), num(c.fit.score, "{:.1f}"),

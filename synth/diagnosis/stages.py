@@ -158,6 +158,10 @@ class StageGap:
     significant : bool
     residuals : dict of str to ndarray
         Per-frame residual fields, for the plots.
+    heldout : bool or None
+        For a stage after a correction: whether ``gap`` is measured on
+        held-out points (each frame with the effects fitted without its grid
+        point) or in-sample; None for a stage before any correction.
     """
 
     stage: str
@@ -168,6 +172,7 @@ class StageGap:
     null_sd: float
     significant: bool
     residuals: dict = field(default_factory=dict)
+    heldout: bool | None = None
 
     @property
     def ratio(self) -> float:
@@ -180,7 +185,8 @@ class StageGap:
     def to_json(self) -> dict:
         return {"stage": self.stage, "chain": self.chain, "gap": self.gap, "unit": self.unit,
                 "noise_floor": self.noise_floor, "null_sd": self.null_sd, "threshold": self.threshold,
-                "ratio": self.ratio, "significant": self.significant}
+                "ratio": self.ratio, "significant": self.significant,
+                **({} if self.heldout is None else {"heldout": self.heldout})}
 
 
 def _fit_residuals(pp, pa, cp, ca):
