@@ -45,6 +45,13 @@ curvature beyond its shift), a sharp edge 0.12-0.13 px (the pixel's box is
 no Gaussian); ``M`` within 0.3 %; the background within 3e-4 of full scale.
 
 torch is imported inside the functions (``basecal run`` does not pay for it).
+The model is torch alone, not kornia: the fit is on the ring profile, a
+1-D function of ``d`` evaluated in closed form (an error function and
+quadrature nodes), so there is no 2-D image to filter or warp, which is what
+kornia's operators (``kornia.filters``, ``kornia.geometry``) are for; a 2-D
+rendering blurred by ``kornia.filters.gaussian_blur2d`` would fit the same
+``v`` through a sampled kernel, which biases a sub-pixel blur (the reason
+:mod:`synth.effects` renders blur with the discrete Gaussian).
 """
 
 from __future__ import annotations
