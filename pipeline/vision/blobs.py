@@ -132,9 +132,9 @@ Method (and why)
    +- 0.18 % (level -2.69 %).  Those renders shade a partly covered pixel
    once, at its centre (4x MSAA), which makes the edge pixels of a shaded
    sphere darker than their coverage: the remaining -0.3 % is that (a
-   synthetic 4x-MSAA image of a 70 %-rim sphere, R = 12.7 px, gives -0.38 %).  One
-   of basecal's 640 x 480 renders takes about 7 ms (2.7 ms with the level
-   area), an R = 30 px target 13.5 ms (5.6 ms), on a shared 2-core machine.
+   synthetic 4x-MSAA image of a 70 %-rim sphere, R = 12.7 px, gives -0.38 %).  The
+   time an image takes is measured by ``benchmarks/bench_blobs.py`` and
+   ``benchmarks/bench_extract.py`` (figures in ``benchmarks/results.json``).
 9. **Centroid.**  By default (``centroid_method='edge'``) the centre of the
    edge ellipse: the silhouette's centre, which the depth model inverts.  The
    half-level contour's centroid (``'contour'``: polygon moments of the
