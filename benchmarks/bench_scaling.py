@@ -8,7 +8,9 @@ as a whole process: wall time, CPU time (workers included), peak resident
 memory of any of its processes; the time a frame and how it grows from 1,000
 to 10,000 frames (target: at most 1.2x, linear) and the peak memory at 10,000
 frames against 100 (target: at most 1.5x, bounded: images stream through the
-workers, none is held).
+workers, none is held, and ``result.json`` is streamed from the records), and
+what is left of its growth: the memory a frame between the two largest sizes
+(the per-frame records: blobs, points, pairs, the filter's steps; reported).
 
 The Kalman filter's update is timed at the measurement level: the fused
 measurements of the source folder's run repeated to 100, 1,000 and 10,000
@@ -120,6 +122,9 @@ def main() -> None:
         figures.append(figure(f"scaling: peak memory at {rows[-1]['frames']} frames", rows[-1]["peak_rss_mib"], "MiB",
                               peer=f"the same at {rows[0]['frames']} frames", peer_value=rows[0]["peak_rss_mib"],
                               target=("ratio", "<=", TARGET_MEMORY)))
+        figures.append(figure(f"scaling: peak memory a frame from {a['frames']} to {b['frames']} frames",
+                              1024.0 * (b["peak_rss_mib"] - a["peak_rss_mib"]) / (b["frames"] - a["frames"]), "KiB",
+                              note="the per-frame records held to the end of the run; no image is held"))
     figures.append(figure(f"scaling: Kalman update at {krows[-1]['updates']} updates", krows[-1]["mean_us"], "us",
                           peer=f"the same at {krows[0]['updates']} updates", peer_value=krows[0]["mean_us"],
                           target=("ratio", "<=", TARGET_UPDATE),
