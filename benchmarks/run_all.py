@@ -185,6 +185,13 @@ def _model(d: dict) -> list[dict]:
         ok = sum(bool(r["ok_fitted"]) for r in fitted)
         out.append(figure(f"model: effects brought back within {t.get('fitted', 2.0)}x by the diagnosis's fit", ok,
                           "effects", peer="effects", peer_value=len(fitted), target=("ratio", ">=", 1.0)))
+    timing = d.get("timing") or {}
+    port, pin = timing.get("port modelled"), timing.get("pinhole (nominal)")
+    if port and pin and "total" in port and "total" in pin:
+        # issue 15: the refractive model keeps basecal run under issue 9's 1 s (in-process: start-up excluded)
+        out.append(figure("model: run_pipeline through a flat port, port modelled (2 x 50 frames, in-process)",
+                          port["total"], "s", peer="the same folder, pinhole", peer_value=pin["total"],
+                          target=("value", "<", 1.0)))
     return out
 
 
