@@ -548,19 +548,26 @@ def _kabsch_svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _cofactor_det(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The cofactor matrix (rows ``x1 x x2``, ``x2 x x0``, ``x0 x x1``) and determinant of (M, 3, 3) matrices."""
-    a, b, c = X[:, 0], X[:, 1], X[:, 2]
+    """The cofactor matrix (rows ``x1 x x2``, ``x2 x x0``, ``x0 x x1``) and determinant of (3, 3, M) matrices
+    (component first: every operation on contiguous rows of the batch)."""
+    a, b, c = X
     C = np.empty_like(X)
     for k, (u, v) in enumerate(((b, c), (c, a), (a, b))):
-        C[:, k, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
-        C[:, k, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
-        C[:, k, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
-    return C, np.einsum("mi,mi->m", a, C[:, 0])
+        np.multiply(u[1], v[2], out=C[k, 0])
+        C[k, 0] -= u[2] * v[1]
+        np.multiply(u[2], v[0], out=C[k, 1])
+        C[k, 1] -= u[0] * v[2]
+        np.multiply(u[0], v[1], out=C[k, 2])
+        C[k, 2] -= u[1] * v[0]
+    det = a[0] * C[0, 0]
+    det += a[1] * C[0, 1]
+    det += a[2] * C[0, 2]
+    return C, det
 
 
 def _kabsch_polar(H: np.ndarray, max_iter: int = 20) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The polar factor of ``H^T`` (M, 3, 3) by Newton's scaled iteration, ``S`` and where both are trusted."""
-    X = np.swapaxes(H, 1, 2).copy()
+    X = np.ascontiguousarray(np.moveaxis(H, 0, -1).swapaxes(0, 1))  # H^T as (3, 3, M)
     with np.errstate(all="ignore"):
         C, det = _cofactor_det(X)
         good = det > 0
@@ -568,17 +575,20 @@ def _kabsch_polar(H: np.ndarray, max_iter: int = 20) -> tuple[np.ndarray, np.nda
         for _ in range(max_iter):
             if scaled:  # far from the factor: det scaling (the step of X / det(X)^(1/3))
                 zeta = np.abs(det) ** (-1.0 / 3.0)
-                Xn = 0.5 * (zeta[:, None, None] * X + C / (zeta * det)[:, None, None])
+                Xn = X * (0.5 * zeta)
+                Xn += C * (0.5 / (zeta * det))
             else:
-                Xn = 0.5 * (X + C / det[:, None, None])
-            change = np.abs(Xn - X).max(axis=(1, 2))
+                Xn = X * 0.5
+                Xn += C * (0.5 / det)
+            change = np.abs(Xn - X).max(axis=(0, 1))
             X = Xn
             C, det = _cofactor_det(X)
             worst = change[good].max() if good.any() else 0.0
             scaled = scaled and worst > 1e-3
             if not worst > 1e-9:  # quadratic: one more step is to rounding
-                X = 0.5 * (X + C / det[:, None, None])
+                X = 0.5 * (X + C / det)
                 break
+        X = np.ascontiguousarray(np.moveaxis(X, -1, 0))  # (M, 3, 3)
         ortho = np.abs(np.swapaxes(X, 1, 2) @ X - np.eye(3)).max(axis=(1, 2))
         good &= ortho < _KABSCH_POLAR_ORTHO_TOL
         S = _sym3_eigenvalues_desc(X @ H)

@@ -720,7 +720,7 @@ def test_sandwich_covariance_is_its_definition():
     """The sandwich from the moments (one batched product, no covariance rotated point by point) equals
     H^-1 (sum w^2 J^T S J) H^-1 written out with the Jacobians of residual_jacobian_xi, one problem and a batch,
     with and without weights and with either covariance absent."""
-    from pipeline.estimation.normal_equations import inverse_spd6, sandwich_covariance
+    from pipeline.estimation.normal_equations import inverse_information, sandwich_covariance
 
     probs = [_noisy_problem(60 + s) for s in range(3)]
     pp, pa, Cp, Ca = (np.stack(a) for a in zip(*probs))
@@ -742,7 +742,8 @@ def test_sandwich_covariance_is_its_definition():
                 one = sandwich_covariance(R, T[m, :3, 3], pp[m], pa[m], None if cp is None else cp[m],
                                           None if ca is None else ca[m], None if weights is None else wm)[0]
                 np.testing.assert_allclose(one, cov[m], rtol=1e-12, atol=1e-15 * np.abs(cov[m]).max())
-    np.testing.assert_allclose(inverse_spd6(H) @ H, np.broadcast_to(np.eye(6), H.shape), rtol=0, atol=1e-9)
+    big = np.concatenate([H] * 30)  # enough for the block inverse
+    np.testing.assert_allclose(inverse_information(big), np.linalg.inv(big), rtol=1e-9, atol=1e-12 * np.abs(H).max() ** -1)
 
 
 def test_paper_step_in_floats_is_the_normal_equations_step():

@@ -1097,28 +1097,28 @@ def _information_from_sums(h: np.ndarray) -> np.ndarray:
     return H
 
 
-#: :func:`inverse_spd6` inverts batches of at least this many by blocks (fewer: one LAPACK call is cheaper).
+#: :func:`inverse_information` inverts batches of at least this many by blocks (fewer: LAPACK's is cheaper).
 SPD6_BLOCK_MIN = 64
 
 
-def inverse_spd6(H: np.ndarray) -> np.ndarray:
-    """Inverses of symmetric positive-definite (..., 6, 6) matrices: for many, by their 3x3 blocks (cofactor
-    inverses of the top-left block and of its Schur complement, elementwise over the batch; NaN or inf where
-    singular); for few (below :data:`SPD6_BLOCK_MIN`), LAPACK's."""
-    if H.size < 36 * SPD6_BLOCK_MIN:
+def inverse_information(H: np.ndarray) -> np.ndarray:
+    """Inverses of (M, 6, 6) matrices ``sum w K^T K`` (:func:`_information`: the top-left block ``W I``): the
+    Schur complement ``P = D - B^T B / W`` of that block by cofactors, then
+    ``[[I / W + X B^T / W, X], [X^T, P^-1]]`` with ``X = -B P^-1 / W``; LAPACK for few (:data:`SPD6_BLOCK_MIN`)."""
+    if len(H) < SPD6_BLOCK_MIN:
         with np.errstate(all="ignore"):
             return np.linalg.inv(H)
-    A, B, D = H[..., :3, :3], H[..., :3, 3:], H[..., 3:, 3:]
+    iW = 1.0 / H[:, 0, 0]
+    B = H[:, :3, 3:]
     with np.errstate(all="ignore"):
-        Ai = inverse_sym3(A)
-        AiB = Ai @ B
-        Pi = inverse_sym3(D - np.swapaxes(B, -1, -2) @ AiB)
-        X = -AiB @ Pi
+        Pi = inverse_sym3(H[:, 3:, 3:] - (np.swapaxes(B, 1, 2) @ B) * iW[:, None, None])
+        X = (B @ Pi) * -iW[:, None, None]
         out = np.empty(H.shape)
-        out[..., :3, :3] = Ai - X @ np.swapaxes(AiB, -1, -2)
-        out[..., :3, 3:] = X
-        out[..., 3:, :3] = np.swapaxes(X, -1, -2)
-        out[..., 3:, 3:] = Pi
+        out[:, :3, :3] = (X @ np.swapaxes(B, 1, 2)) * -iW[:, None, None]
+        out[:, [0, 1, 2], [0, 1, 2]] += iW[:, None]
+        out[:, :3, 3:] = X
+        out[:, 3:, :3] = np.swapaxes(X, 1, 2)
+        out[:, 3:, 3:] = Pi
     return out
 
 
@@ -1177,6 +1177,6 @@ def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.nda
     if ca is not None:  # the moments of R ca R^T: (R kron R) on those of ca
         RR = (R[:, :, None, :, None] * R[:, None, :, None, :]).reshape(M, 9, 9)
         mom += (Z @ flat(ca)) @ np.swapaxes(RR, 1, 2)
-    Hi = inverse_spd6(H)
+    Hi = inverse_information(H)
     cov = _sym(Hi @ _information_from_moments(mom) @ Hi)
     return cov.reshape(lead + (6, 6)), H.reshape(lead + (6, 6))
