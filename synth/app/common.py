@@ -3,14 +3,16 @@ write into an input, output paths, machine-readable output and progress bars."""
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CLIError", "DEMO_DATASET", "parse_vec", "dataset_root", "refuse_inside", "refuse_overlap",
+__all__ = ["CLIError", "DEMO_DATASET", "parse_vec", "parse_position", "number", "dataset_root", "refuse_inside", "refuse_overlap",
            "output_path", "input_path", "emit_json", "progress_enabled", "progress_bar", "ProgressCallback",
            "add_quiet_flag", "add_output_flags",
            "add_max_frames_flag", "frame_cap_of"]
@@ -34,6 +36,58 @@ def parse_vec(text: str, n: int, what: str) -> np.ndarray:
     if not np.all(np.isfinite(v)):
         raise CLIError(f"{what} must be {n} finite numbers, got {text!r}")
     return v
+
+
+def parse_position(text: str, flag: str) -> np.ndarray:
+    """A point x,y,z (mm) from a flag's text, within the workspace bound of :mod:`pipeline.io.limits`,
+    or a :class:`CLIError` naming the flag."""
+    from pipeline.io import limits
+
+    v = parse_vec(text, 3, flag)
+    problem = limits.translation_problem(v)
+    if problem is not None:
+        raise CLIError(f"{flag} {text}: {problem}")
+    return v
+
+
+def number(kind: type = float, *, minimum=None, maximum=None, above=None, unit: str = ""):
+    """An argparse ``type=`` for a numeric flag: a finite number within the bounds, or a refusal at
+    parsing that argparse prefixes with the flag (``argument --seed: must be a whole number >= 0, got '-1'``).
+
+    Parameters
+    ----------
+    kind : {float, int}
+    minimum, maximum : number, optional
+        Inclusive bounds.
+    above : number, optional
+        Exclusive lower bound (``--dt`` > 0).
+    unit : str
+        Named after the bounds in the refusal (``s``, ``mm``).
+    """
+    what = "a whole number" if kind is int else "a number"
+    lo = f"({above:g}" if above is not None else (f"[{minimum:g}" if minimum is not None else None)
+    if lo is not None and maximum is not None:
+        bounds = f" in {lo}, {maximum:g}]"
+    elif lo is not None:
+        bounds = f" {'>' if above is not None else '>='} {lo[1:]}"
+    else:
+        bounds = f" <= {maximum:g}" if maximum is not None else ""
+    bounds += f" {unit}" if unit else ""
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except (ValueError, OverflowError):
+            raise argparse.ArgumentTypeError(f"expected {what}{bounds}, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be a finite number{bounds}, got {text!r}")
+        if ((above is not None and not v > above) or (minimum is not None and v < minimum)
+                or (maximum is not None and v > maximum)):
+            raise argparse.ArgumentTypeError(f"must be {what}{bounds}, got {text!r}")
+        return v
+
+    parse.__name__ = kind.__name__
+    return parse
 
 
 def dataset_root(path: Path) -> Path:
@@ -68,17 +122,26 @@ def refuse_overlap(out: Path, folders=(), files=(), flag: str = "--out") -> None
                            "(choose an output folder elsewhere)")
 
 
-def output_path(text: str | None, flag: str = "--out", default: Path | None = None) -> Path:
-    """An output path given on the command line: empty refused (never silently a default)."""
+def output_path(text: str | None, flag: str = "--out", default: Path | None = None, folder: bool = True) -> Path:
+    """An output path given on the command line: empty refused (never silently a default); an output
+    folder (``folder``) that is, or lies under, an existing file refused, naming the flag."""
     if text is None:
         if default is None:
             raise CLIError(f"{flag} is required")
-        return default
-    if not text.strip():
+        out = Path(default)
+    elif not text.strip():
         raise CLIError(f"{flag} is empty; give a path" + (f" (e.g. {flag} out/mine)" if flag.startswith("--") else ""))
-    if "\0" in text:
+    elif "\0" in text:
         raise CLIError(f"{flag} contains a NUL character")
-    return Path(text)
+    else:
+        out = Path(text)
+    if folder:
+        existing = next((q for q in (out, *out.parents) if q.exists() or q.is_symlink()), None)
+        if existing is not None and not existing.is_dir():
+            where = "is" if existing == out else f"lies under {existing}, which is"
+            raise CLIError(f"{flag} {out} {where} an existing file; {flag} must be a folder (the outputs are "
+                           "written inside it)")
+    return out
 
 
 def input_path(text: str, flag: str) -> Path:
@@ -158,7 +221,7 @@ def add_max_frames_flag(p) -> None:
     """``--max-frames`` on a sub-command that loads a dataset."""
     from pipeline.io.limits import MAX_FRAMES
 
-    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+    p.add_argument("--max-frames", type=number(int, minimum=1), default=None, metavar="N",
                    help=f"refuse datasets of more frames (default {MAX_FRAMES}; a guard against runaway input)")
 
 
@@ -168,9 +231,5 @@ def frame_cap_of(args):
 
     from pipeline.io.dataset import frame_cap
 
-    n = getattr(args, "max_frames", None)
-    if n is None:
-        return contextlib.nullcontext()
-    if n < 1:
-        raise CLIError(f"--max-frames must be at least 1, got {n}")
-    return frame_cap(n)
+    n = getattr(args, "max_frames", None)  # >= 1: checked by its parser
+    return contextlib.nullcontext() if n is None else frame_cap(n)

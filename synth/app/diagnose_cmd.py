@@ -16,11 +16,14 @@ import numpy as np
 
 from pipeline.io.dataset import DatasetError
 from pipeline.run import RunError
-from synth.app.common import (CLIError, add_output_flags, dataset_root, emit_json, input_path, output_path,
+from synth.app.common import (CLIError, add_output_flags, dataset_root, emit_json, input_path, number, output_path,
                               progress_bar, progress_enabled, refuse_inside)
 from synth.diagnosis.diagnose import PAIR_TOP, diagnose
 from synth.diagnosis.report import summary_lines, write_diagnosis
 from synth.diagnosis.suite import format_table, run_suite, suite_cases
+
+#: The most cases diagnose-suite runs in parallel (each a process that renders).
+MAX_WORKERS = 64
 
 __all__ = ["add_diagnose_parser", "cmd_diagnose", "add_suite_parser", "cmd_suite"]
 
@@ -66,7 +69,7 @@ def add_diagnose_parser(subparsers) -> argparse.ArgumentParser:
                     "Never reads truth.json.")
     d.add_argument("dataset", help="dataset folder (dataset.json inside)")
     d.add_argument("--out", help="output folder (default out/diagnose-<dataset name>)")
-    d.add_argument("--seed", type=int, default=0, help="seed of the nominal simulations (default 0)")
+    d.add_argument("--seed", type=number(int, minimum=0), default=0, help="seed of the nominal simulations (default 0)")
     add_output_flags(d, "the summary")
     d.set_defaults(func=cmd_diagnose)
     return d
@@ -107,11 +110,12 @@ def add_suite_parser(subparsers) -> argparse.ArgumentParser:
                     "write the table (suite.json, suite.txt). Exit 1 when a target of issue 13 is not met. Renders "
                     "(needs EGL); the full suite takes several minutes.")
     s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
+    s.add_argument("--seed", type=number(int, minimum=0), default=0, help="seed of the draws (default 0)")
     s.add_argument("--reduced", action="store_true", help="one case of each effect at a typical size, 2 x 16 frames")
     s.add_argument("--keep-data", action="store_true", help="keep the generated datasets under OUT/cases/")
-    s.add_argument("--workers", type=int, default=max(1, min(4, os.cpu_count() or 1)),
-                   help="cases run in parallel (default: the cores, at most 4)")
+    s.add_argument("--workers", type=number(int, minimum=1, maximum=MAX_WORKERS),
+                   default=max(1, min(4, os.cpu_count() or 1)),
+                   help=f"cases run in parallel (default: the cores, at most 4; at most {MAX_WORKERS})")
     add_output_flags(s, "the table")
     s.set_defaults(func=cmd_suite)
     return s

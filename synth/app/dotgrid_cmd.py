@@ -26,6 +26,7 @@ from synth.app.common import (
     add_output_flags,
     emit_json,
     input_path,
+    number,
     output_path,
     progress_bar,
     progress_enabled,
@@ -63,7 +64,7 @@ def add_dotgrid_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("folder", metavar="FOLDER", help="the calibration folder (or its cal_data.yaml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (outside FOLDER)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic dots behind the noise floors")
+    p.add_argument("--seed", type=number(int, minimum=0), default=0, help="seed of the synthetic dots behind the noise floors")
     p.add_argument("--no-export", action="store_true", help="do not write DIR/basecal/")
     add_output_flags(p)
     p.set_defaults(func=cmd_dotgrid)

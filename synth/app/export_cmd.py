@@ -67,7 +67,7 @@ def cmd_export(args) -> int:
     if args.out is None:
         sys.stdout.write(text)
         return 0
-    out = output_path(args.out)
+    out = output_path(args.out, folder=False)
     if out.resolve() == res.path.resolve():
         raise CLIError(f"--out {out} is the result file itself; it is never overwritten")
     if out.is_dir():

@@ -3,39 +3,44 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from pipeline import defaults
-from synth.app.common import CLIError, output_path, parse_vec
+from pipeline.io import limits
+from synth.app.common import CLIError, number, output_path, parse_vec
 
 __all__ = ["add_generate_parser", "cmd_generate"]
 
 
 #: Largest image side the headless renderer is asked for, px.
 MAX_RENDER_SIDE_PX = 8192
+#: The smallest image side the generator renders (synth.generate refuses smaller), px.
+MIN_RENDER_SIDE_PX = 16
 
 
 def _check_flags(args) -> None:
     """Numbers on the command line refused, naming the flag, before anything is rendered."""
-    from pipeline.io import limits
-
-    output_path(args.out, "OUT")  # an empty path is refused, never a default
-    for flag, v in (("--pixel-std", args.pixel_std), ("--joint-std", args.joint_std),
-                    ("--image-noise-std", args.image_noise_std), ("--radius", args.radius)):
-        if not math.isfinite(v):
-            raise CLIError(f"{flag} must be a finite number, got {v}")
-    if args.seed < 0:
-        raise CLIError(f"--seed must be a whole number >= 0, got {args.seed}")
+    output_path(args.out, "OUT")  # an empty path is refused, never a default; each number by its parser
     if 2 * args.points > limits.MAX_FRAMES:
         raise CLIError(f"--points {args.points}: {2 * args.points} frames exceed the dataset cap of "
                        f"{limits.MAX_FRAMES} (basecal run refuses more)")
     if args.image_size is not None and max(args.image_size) > MAX_RENDER_SIDE_PX:
         raise CLIError(f"--image-size {args.image_size[0]} {args.image_size[1]}: beyond the renderer's largest "
                        f"image side of {MAX_RENDER_SIDE_PX} px")
+
+
+def _displacement(text: str) -> np.ndarray:
+    """``--displacement`` x,y,z (mm, within the workspace bound), phi,theta,psi (rad, within 2 pi)."""
+    v = parse_vec(text, 6, "--displacement")
+    problem = limits.translation_problem(v[:3])
+    if problem is None and np.abs(v[3:]).max() > limits.JOINT_MAX_RAD:
+        problem = f"an angle of {np.abs(v[3:]).max():g} rad is beyond 2 pi (angles are radians: degrees?)"
+    if problem is not None:
+        raise CLIError(f"--displacement {text}: {problem}")
+    return v
 
 
 def cmd_generate(args) -> int:
@@ -46,10 +51,14 @@ def cmd_generate(args) -> int:
 
     kwargs = {}
     if args.displacement is not None:
-        kwargs["T_planned_actual"] = T_from_vec6(parse_vec(args.displacement, 6, "--displacement"))
+        kwargs["T_planned_actual"] = T_from_vec6(_displacement(args.displacement))
     if args.intrinsics is not None:
         fx, fy, cx, cy = parse_vec(args.intrinsics, 4, "--intrinsics")
         kwargs["K"] = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        size = tuple(args.image_size) if args.image_size is not None else defaults.DEFAULT_IMAGE_SIZE
+        problem = limits.intrinsics_problem(kwargs["K"], size)
+        if problem is not None:
+            raise CLIError(f"--intrinsics {args.intrinsics}: {problem}")
     elif args.image_size is not None:
         # keep the focal length, centre the principal point in the new image
         w, h = args.image_size
@@ -102,18 +111,23 @@ def add_generate_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``generate`` sub-command to an ``argparse`` sub-parsers object."""
     g = subparsers.add_parser("generate", help="make a synthetic dataset folder (renders with pyrender; needs EGL)")
     g.add_argument("out", help="output dataset folder (must not exist unless --overwrite)")
-    g.add_argument("--points", type=int, default=18, help="grid points, frames per session (default 18)")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--pixel-std", type=float, default=defaults.PIXEL_STD, help=f"centroid noise, px (default {defaults.PIXEL_STD})")
-    g.add_argument("--joint-std", type=float, default=defaults.JOINT_STD, help=f"encoder noise, rad (default {defaults.JOINT_STD:g})")
-    g.add_argument("--image-noise-std", type=float, default=defaults.IMAGE_NOISE_STD, help="sensor noise, fraction of full scale")
+    g.add_argument("--points", type=number(int, minimum=3), default=18,
+                   help="grid points, frames per session (default 18)")
+    g.add_argument("--seed", type=number(int, minimum=0), default=0)
+    g.add_argument("--pixel-std", type=number(minimum=0, maximum=limits.PIXEL_STD_MAX_PX, unit="px"),
+                   default=defaults.PIXEL_STD, help=f"centroid noise, px (default {defaults.PIXEL_STD})")
+    g.add_argument("--joint-std", type=number(minimum=0, maximum=limits.JOINT_STD_MAX_RAD, unit="rad"),
+                   default=defaults.JOINT_STD, help=f"encoder noise, rad (default {defaults.JOINT_STD:g})")
+    g.add_argument("--image-noise-std", type=number(minimum=0, maximum=1), default=defaults.IMAGE_NOISE_STD,
+                   help="sensor noise, fraction of full scale")
     g.add_argument(
         "--displacement",
         help="true T_planned_actual as x,y,z,phi,theta,psi (mm, rad, ZYX); default the paper's -10,-60,0,pi/9,0,0",
     )
     g.add_argument("--shape", choices=["sphere", "disc"], default="sphere")
-    g.add_argument("--radius", type=float, default=defaults.DEFAULT_TARGET_RADIUS, help="target radius, mm")
-    g.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"))
+    g.add_argument("--radius", type=number(above=0, maximum=limits.TARGET_RADIUS_MAX_MM, unit="mm"),
+                   default=defaults.DEFAULT_TARGET_RADIUS, help="target radius, mm")
+    g.add_argument("--image-size", type=number(int, minimum=MIN_RENDER_SIDE_PX), nargs=2, metavar=("W", "H"))
     g.add_argument("--intrinsics", help="fx,fy,cx,cy in px (OpenCV convention)")
     g.add_argument("--bit-depth", type=int, choices=[8, 16], default=8)
     g.add_argument("--effect", action="append", default=[], metavar="NAME:key=value,...",

@@ -23,6 +23,7 @@ import numpy as np
 
 from pipeline.io import importers as imp
 from pipeline.io.dataset import DatasetError
+from pipeline.io import limits
 from pipeline.io.limits import joint_bounds
 from synth.app.common import (
     CLIError,
@@ -31,7 +32,9 @@ from synth.app.common import (
     emit_json,
     frame_cap_of,
     input_path,
+    number,
     output_path,
+    parse_position,
     parse_vec,
     progress_bar,
     progress_enabled,
@@ -72,13 +75,6 @@ def cmd_import(args) -> int:
         raise CLIError("--tip and --base apply to --urdf only")
     camera_file = input_path(args.camera, "--camera")
     pose_file = input_path(args.camera_pose, "--camera-pose")
-    if not (args.radius > 0 and args.radius < float("inf")):
-        raise CLIError(f"--radius must be a positive number of mm, got {args.radius}")
-    if not (args.time_tolerance >= 0 and args.time_tolerance < float("inf")):
-        raise CLIError(f"--time-tolerance must be >= 0 s, got {args.time_tolerance}")
-    for flag, v in (("--pixel-std", args.pixel_std), ("--joint-std", args.joint_std)):
-        if v is not None and not (0 <= v < float("inf")):
-            raise CLIError(f"{flag} must be a number >= 0, got {v}")
     refuse_overlap(out, folders=[planned, actual, images_dir],
                    files=[camera_file, pose_file, joints_one, jp, ja, urdf, dh, table], flag="OUT")
     if out.exists() and not args.overwrite:
@@ -114,7 +110,7 @@ def cmd_import(args) -> int:
         T_flange_tool = None
         if args.tool_offset is not None:
             T_flange_tool = np.eye(4)
-            T_flange_tool[:3, 3] = parse_vec(args.tool_offset, 3, "--tool-offset")
+            T_flange_tool[:3, 3] = parse_position(args.tool_offset, "--tool-offset")
         bar = progress_bar(len(images) + 2 + (urdf is not None), "importing", progress_enabled(args.quiet or args.json))
         try:
             with frame_cap_of(args):
@@ -162,7 +158,7 @@ def add_import_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--match", choices=imp.MATCH_MODES, default="auto",
                    help="how readings are matched to images: name (an image column), index (rows in order), time "
                         "(nearest timestamp); auto (default): name, else time, else index")
-    g.add_argument("--time-tolerance", type=float, default=imp.DEFAULT_TIME_TOLERANCE_S, metavar="S",
+    g.add_argument("--time-tolerance", type=number(minimum=0, unit="s"), default=imp.DEFAULT_TIME_TOLERANCE_S, metavar="S",
                    help=f"--match time: largest image-to-reading gap, s (default {imp.DEFAULT_TIME_TOLERANCE_S:g})")
     g.add_argument("--joint-unit", choices=("rad", "deg"), default="rad", help="unit of the readings (default rad)")
     g = r.add_argument_group("camera")
@@ -180,11 +176,14 @@ def add_import_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--tool-offset", metavar="X,Y,Z", help="the target centre in the tip (flange) frame, mm")
     g = r.add_argument_group("target")
     g.add_argument("--target", required=True, choices=("sphere", "disc"), help="the target's shape")
-    g.add_argument("--radius", required=True, type=float, help="the target's radius, mm")
+    g.add_argument("--radius", required=True, type=number(above=0, maximum=limits.TARGET_RADIUS_MAX_MM, unit="mm"),
+                   help="the target's radius, mm")
     g = r.add_argument_group("dataset")
     g.add_argument("--name", help="the dataset's name (default the folder name)")
-    g.add_argument("--pixel-std", type=float, help="centroid one-sigma, px (noise.pixel_std)")
-    g.add_argument("--joint-std", type=float, help="encoder one-sigma, rad (noise.joint_std)")
+    g.add_argument("--pixel-std", type=number(minimum=0, maximum=limits.PIXEL_STD_MAX_PX, unit="px"),
+                   help="centroid one-sigma, px (noise.pixel_std)")
+    g.add_argument("--joint-std", type=number(minimum=0, maximum=limits.JOINT_STD_MAX_RAD, unit="rad"),
+                   help="encoder one-sigma, rad (noise.joint_std)")
     g.add_argument("--link", action="store_true", help="hard-link the images instead of copying them "
                                                       "(same file system; the dataset then shares those files)")
     g.add_argument("--overwrite", action="store_true", help="replace OUT if it is a dataset folder")

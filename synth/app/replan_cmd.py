@@ -46,8 +46,8 @@ from pipeline.replanning.replan import TrajectoryError, simulate, velocity_space
 from pipeline.replanning.trajectory import Trajectory, default_circle, load_trajectory_csv
 from pipeline.robot import robot_from_dataset
 from pipeline.robot.kinematics import DHRobot, fk_batch
-from synth.app.common import (ProgressCallback, add_quiet_flag, dataset_root, input_path, output_path,
-                              progress_enabled, refuse_inside)
+from synth.app.common import (ProgressCallback, add_quiet_flag, dataset_root, input_path, number, output_path,
+                              parse_position, progress_enabled, refuse_inside)
 
 __all__ = [
     "ReplanError",
@@ -66,6 +66,12 @@ __all__ = [
 
 MODES_CLI = ("position", "pose", "velocity-space", "none")
 
+
+#: Bounds of ``--t-end``, ``--horizon`` and ``--intervals``: a 1 ms simulation runs about 1 s of
+#: simulated time a second, 1000 intervals take some 20 s; beyond, a typing slip would hang the command.
+MAX_T_END_S = 600.0
+MAX_HORIZON_S = 600.0
+MAX_INTERVALS = 1000
 
 #: ``summary.json``'s ``truth.source`` without a ``truth.json``.
 NO_TRUTH = "none (no truth.json): the arm simulated at the estimated base"
@@ -190,16 +196,6 @@ def grid_from_dataset(dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     Tp = fk_batch(robot, np.array([a.joints for a, _ in pairs]))
     Ta = fk_batch(robot, np.array([b.joints for _, b in pairs]))
     return Tp[:, :3, 3], R_to_quat(Tp[:, :3, :3]), Ta[:, :3, 3], R_to_quat(Ta[:, :3, :3])
-
-
-def _parse_vec3(text: str, what: str) -> np.ndarray:
-    try:
-        v = np.array([float(x) for x in text.split(",")], dtype=float)
-    except ValueError:
-        raise ReplanError(f"{what} must be 3 comma-separated numbers (mm), got {text!r}") from None
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise ReplanError(f"{what} must be 3 comma-separated numbers (mm), got {text!r}")
-    return v
 
 
 # --------------------------------------------------------------------------- #
@@ -632,14 +628,17 @@ def add_replan_parser(subparsers) -> argparse.ArgumentParser:
     r.add_argument("--out", default=None, help="output folder (default out/replan)")
     r.add_argument("--sensor", choices=("fused", "encoders", "camera"), help="which estimate of result.json")
     r.add_argument("--centre", help="circle centre x,y,z in mm (planned frame)")
-    r.add_argument("--t-end", type=float, help="simulated time, s (default the trajectory's duration)")
-    r.add_argument("--horizon", type=float, default=5.0, help="velocity-space horizon T, s (default 5)")
-    r.add_argument("--intervals", type=int, default=50, help="velocity-space intervals M (default 50)")
+    r.add_argument("--t-end", type=number(above=0, maximum=MAX_T_END_S, unit="s"),
+                   help=f"simulated time, s (default the trajectory's duration; at most {MAX_T_END_S:g})")
+    r.add_argument("--horizon", type=number(above=0, maximum=MAX_HORIZON_S, unit="s"), default=5.0,
+                   help=f"velocity-space horizon T, s (default 5; at most {MAX_HORIZON_S:g})")
+    r.add_argument("--intervals", type=number(int, minimum=1, maximum=MAX_INTERVALS), default=50,
+                   help=f"velocity-space intervals M (default 50; at most {MAX_INTERVALS})")
     r.add_argument("--grid", choices=("virtual", "measured"), default="virtual",
                    help="velocity-space grid: generated from the estimate (default, the paper's section 6.2) "
                         "or measured (the dataset's joints)")
-    r.add_argument("--dt", type=float, default=1e-3, help="simulation step, s (at most 0.001)")
-    r.add_argument("--sample-dt", type=float, default=0.01, help="CSV row spacing, s (0: every step)")
+    r.add_argument("--dt", type=number(above=0, maximum=1e-3, unit="s"), default=1e-3, help="simulation step, s (at most 0.001)")
+    r.add_argument("--sample-dt", type=number(minimum=0, unit="s"), default=0.01, help="CSV row spacing, s (0: every step)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     add_quiet_flag(r)
     r.set_defaults(func=cmd_replan)
@@ -659,13 +658,9 @@ def cmd_replan(args) -> int:
     ReplanError
         One-line reason (``synth.app.cli.main`` prints it as ``basecal: error: ...``).
     """
-    centre = _parse_vec3(args.centre, "--centre") if args.centre else None
+    centre = parse_position(args.centre, "--centre") if args.centre else None
     if args.trajectory != "circle" and centre is not None:
         raise ReplanError("--centre applies to --trajectory circle only")
-    if args.dt is not None and not (0 < args.dt <= 1e-3):
-        raise ReplanError(f"--dt must be in (0, 0.001] s, got {args.dt}")
-    if args.horizon <= 0 or args.intervals < 1:
-        raise ReplanError("--horizon must be positive and --intervals at least 1")
     out = output_path(args.out, "--out", Path("out") / "replan")
     T_est, info = load_result_transform(input_path(args.result, "RESULT"), args.sensor)
     ds_path = dataset_of(info, args.dataset)

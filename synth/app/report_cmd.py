@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from synth.app.common import CLIError, output_path, refuse_inside
+from synth.app.common import CLIError, number, output_path, refuse_inside
 
 __all__ = ["add_report_parser", "cmd_report", "DEFAULT_SWEEP", "DEFAULT_POINTS", "DEFAULT_TRIALS"]
 
@@ -47,6 +47,8 @@ SWEEP_BOUNDS = {"pixel_std": (0.0, 50.0), "joint_std": (0.0, 0.5), "area_std_rel
                 "n_points": (3, 10_000), "displacement": (0.0, 100.0), "image_noise_std": (0.0, 1.0)}
 #: Seconds to wait for a dask scheduler (--scheduler tcp://...) before giving up.
 SCHEDULER_TIMEOUT_S = 5.0
+#: The longest --scheduler-timeout accepted, s.
+MAX_SCHEDULER_TIMEOUT_S = 3600.0
 
 
 def add_report_parser(subparsers) -> argparse.ArgumentParser:
@@ -74,7 +76,7 @@ def add_report_parser(subparsers) -> argparse.ArgumentParser:
                         "of the area), n_points, displacement (scale of the displacement), image_noise_std "
                         f"(image level). Default {DEFAULT_SWEEP} and --points {DEFAULT_POINTS}")
     r.add_argument("--points", metavar="N1,N2,...", help="numbers of grid points to sweep, e.g. 6,12,18,50")
-    r.add_argument("--trials", type=int, help="trials a level (default 10000 measurement, 200 image)")
+    r.add_argument("--trials", type=number(int, minimum=1), help="trials a level (default 10000 measurement, 200 image)")
     r.add_argument("--level", choices=["measurement", "image"], default="measurement",
                    help="measurement: noise on centroids, areas and joints (fast); image: render and extract "
                         "every trial (about 1.5 s a trial)")
@@ -85,17 +87,18 @@ def add_report_parser(subparsers) -> argparse.ArgumentParser:
     r.add_argument("--scheduler", default="local",
                    help="'local' (default: a dask.distributed LocalCluster on all cores), 'tcp://HOST:PORT' "
                         "(a running dask scheduler), or 'inprocess'; the same seed gives the same numbers")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--chunk-size", type=int, help="trials a chunk (part of the seeding; default 1000, image 4)")
+    r.add_argument("--seed", type=number(int, minimum=0), default=0)
+    r.add_argument("--chunk-size", type=number(int, minimum=1), help="trials a chunk (part of the seeding; default 1000, image 4)")
     r.add_argument("--baseline", choices=["camera", "encoders", "both", "per_point"], default="camera",
                    help="the data of the unweighted baselines (paper's Gauss-Newton, closed form); default camera")
-    r.add_argument("--reference-trials", type=int,
+    r.add_argument("--reference-trials", type=number(int, minimum=0),
                    help="image level: measurement-level trials a level to compare with (default 2000; 0: none)")
-    r.add_argument("--scheduler-timeout", type=float, default=SCHEDULER_TIMEOUT_S, metavar="S",
+    r.add_argument("--scheduler-timeout", type=number(above=0, maximum=MAX_SCHEDULER_TIMEOUT_S, unit="s"),
+                   default=SCHEDULER_TIMEOUT_S, metavar="S",
                    help=f"seconds to wait for --scheduler tcp://... to answer (default {SCHEDULER_TIMEOUT_S:g})")
-    r.add_argument("--max-levels", type=int, default=MAX_SWEEP_LEVELS, metavar="N",
+    r.add_argument("--max-levels", type=number(int, minimum=1), default=MAX_SWEEP_LEVELS, metavar="N",
                    help=f"refuse a sweep of more levels (default {MAX_SWEEP_LEVELS})")
-    r.add_argument("--max-trials", type=int, default=None, metavar="N",
+    r.add_argument("--max-trials", type=number(int, minimum=1), default=None, metavar="N",
                    help="refuse a report of more trials in all, levels x trials (default "
                         + ", ".join(f"{v:,} {k}" for k, v in MAX_TOTAL_TRIALS.items()) + " level)")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
@@ -116,7 +119,6 @@ def cmd_report(args) -> int:
     from synth.accuracy import montecarlo as mc
 
     out = output_path(args.out)
-    _check_numbers(args)
     specs = [*args.sweep] + ([f"n_points={args.points}"] if args.points else [])
     for spec in specs:
         _check_sweep_spec(spec, args.max_levels)
@@ -164,20 +166,6 @@ def cmd_report(args) -> int:
               f"({1e3 * tm['per_trial_s']:.3g} ms a trial of compute)")
         print(f"report written to {paths['html']}")
     return 0
-
-
-def _check_numbers(args) -> None:
-    """Counts and times on the command line: refused with the flag when out of range."""
-    for flag, v, lo in (("--trials", args.trials, 1), ("--chunk-size", args.chunk_size, 1),
-                        ("--reference-trials", args.reference_trials, 0), ("--max-levels", args.max_levels, 1),
-                        ("--max-trials", args.max_trials, 1)):
-        if v is not None and v < lo:
-            raise CLIError(f"{flag} must be at least {lo}, got {v}")
-    if args.seed < 0:
-        raise CLIError(f"--seed must be a whole number >= 0, got {args.seed}")
-    t = args.scheduler_timeout
-    if not (t > 0 and t < float("inf")):
-        raise CLIError(f"--scheduler-timeout must be a positive number of seconds, got {t}")
 
 
 def _check_sweep_spec(spec: str, max_levels: int) -> None:
