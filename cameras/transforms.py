@@ -338,8 +338,13 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
     ``Rotation.from_rotvec`` costs ten times more per call.
     """
     w = np.asarray(w, dtype=float)
-    if w.ndim <= 1:
-        w = w.reshape(3)
+    if w.ndim <= 1:  # one rotation: Python floats (numpy's per-call cost dominates a 3x3)
+        x, y, z = w.reshape(3).tolist()
+        A, B, _ = _rodrigues_coefficients(x * x + y * y + z * z)
+        xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z  # W^2 = w w^T - |w|^2 I
+        return np.array([[1.0 - B * (yy + zz), B * xy - A * z, B * xz + A * y],
+                         [B * xy + A * z, 1.0 - B * (xx + zz), B * yz - A * x],
+                         [B * xz - A * y, B * yz + A * x, 1.0 - B * (xx + yy)]])
     W = skew(w)
     A, B, _ = _rodrigues_coefficients(np.einsum("...i,...i->...", w, w))
     return np.eye(3) + _mat(A) * W + _mat(B) * (W @ W)
@@ -478,7 +483,7 @@ def kabsch(p_a: np.ndarray, p_b: np.ndarray, w: np.ndarray | None = None) -> tup
     return R, t, S
 
 
-#: :func:`kabsch`'s cross-covariance from the raw moments, ``sum w p_b p_a^T - c_b c_a^T``, unless the
+#: :func:`kabsch`'s cross-covariance of a batch from the raw moments, ``sum w p_b p_a^T - c_b c_a^T``, unless the
 #: centroids are this much larger than the spread (``|c_a| |c_b| > _RAW_MOMENT_RATIO |H|``: the rounding of
 #: the difference is then above ~1e-13 relative), where the points are centred first.
 _RAW_MOMENT_RATIO = 1e3
@@ -487,6 +492,10 @@ _RAW_MOMENT_RATIO = 1e3
 def _cross_covariance(p_a, p_b, c_a, c_b, ws=None) -> np.ndarray:
     """``H = sum_i w_i (p_b_i - c_b)(p_a_i - c_a)^T`` (..., 3, 3) with normalised weights ``ws`` (uniform: None)."""
     n = p_a.shape[-2]
+    if p_a.size < 3 * n * _KABSCH_POLAR_MIN:  # few problems: centred points (fewer numpy calls)
+        Y = p_a - c_a[..., None, :]
+        Y *= (1.0 / n) if ws is None else ws[..., None]
+        return np.swapaxes(p_b - c_b[..., None, :], -1, -2) @ Y
     Pa = p_a if ws is None else ws[..., None] * p_a
     H = np.swapaxes(p_b, -1, -2) @ Pa
     if ws is None:

@@ -400,9 +400,11 @@ def test_kabsch_batch_polar_path_equals_the_svd():
         R, t, s = kabsch(p_a, p_b, weights)
         for m in range(M):
             Rm, tm, sm = kabsch(p_a[m], p_b[m], None if weights is None else weights[m])  # one: the SVD
+            np.testing.assert_allclose(s[m], sm, rtol=0, atol=1e-10 * sm[0])
+            if m == 1:
+                continue  # rank 1: the rotation is not determined (the caller sees it in s)
             np.testing.assert_allclose(R[m], Rm, rtol=0, atol=1e-11)
             np.testing.assert_allclose(t[m], tm, rtol=0, atol=1e-6 if m == 3 else MM_TOL)
-            np.testing.assert_allclose(s[m], sm, rtol=0, atol=1e-10 * sm[0])
     Rp, Sp, good = tf._kabsch_polar(np.stack([np.diag([3.0, 2.0, 1.0]), np.diag([3.0, 2.0, -1.0])]))
     assert good.tolist() == [True, False]
     np.testing.assert_allclose(Rp[0], np.eye(3), rtol=0, atol=R_TOL)

@@ -201,6 +201,9 @@ def pose_vectors(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """The paper's pose vectors ``[x, y, z, phi, theta, psi]`` (mm, rad, ZYX) of (K, 3, 3) rotations and (K, 3)
     translations, for an estimator's history: the closed formulas (``R = Rz(phi) Ry(theta) Rx(psi)``), which
     are :func:`cameras.transforms.vec6_from_T`'s angles away from gimbal lock at a fraction of its cost."""
+    if len(R) <= 16:  # a few (an estimate's history): Python floats
+        return np.array([[*tk, math.atan2(Rk[1][0], Rk[0][0]), math.asin(min(1.0, max(-1.0, -Rk[2][0]))),
+                          math.atan2(Rk[2][1], Rk[2][2])] for Rk, tk in zip(R.tolist(), t.tolist())]).reshape(-1, 6)
     ang = np.stack([np.arctan2(R[:, 1, 0], R[:, 0, 0]), np.arcsin(np.clip(-R[:, 2, 0], -1.0, 1.0)),
                     np.arctan2(R[:, 2, 1], R[:, 2, 2])], axis=1)
     return np.concatenate([t, ang], axis=1)
@@ -229,8 +232,8 @@ def _cloud_degeneracy(p: np.ndarray, name: str) -> str | None:
     """Return a description of why ``p`` (N, 3) cannot fix a rotation, or None."""
     n = len(p)
     c = p - p.mean(axis=0)
-    lam, vec = np.linalg.eigh(c.T @ c)  # the squared singular values of c, ascending (a 3x3: cheaper than c's SVD)
-    lam = np.clip(lam, 0.0, None)
+    cc = c.T @ c
+    lam = np.clip(np.linalg.eigvalsh(cc), 0.0, None)  # the squared singular values of c, ascending (cheaper than c's SVD)
     extent = np.sqrt(lam[2] / n)
     off_line = np.sqrt((lam[0] + lam[1]) / n)
     if extent < COINCIDENT_ATOL_MM:
@@ -241,7 +244,7 @@ def _cloud_degeneracy(p: np.ndarray, name: str) -> str | None:
     if off_line < COLLINEAR_RTOL * extent:
         return (
             f"need at least 3 non-collinear grid points; got {n} points in {name} spread "
-            f"{off_line:.3g} mm (RMS) off a line {np.ptp(c @ vec[:, 2]):.4g} mm long "
+            f"{off_line:.3g} mm (RMS) off a line {np.ptp(c @ np.linalg.eigh(cc)[1][:, 2]):.4g} mm long "
             f"(threshold {COLLINEAR_RTOL:g} x extent); add grid points off that line"
         )
     return None

@@ -813,13 +813,12 @@ def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
     return cost, g, H, d2, pd
 
 
-def _cross_last(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a x b`` over the last axis (np.cross's own overhead dominates for small arrays)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
+#: :func:`_ml_terms_small`: the cross product by index (``(a x b)_i = a_{i+1} b_{i+2} - a_{i+2} b_{i+1}``) and
+#: ``K = [-I, skew(q)]`` as a constant with ``skew(q)``'s entries (rows, columns, component of q, sign) set.
+_CYC1, _CYC2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+_K_BASE = np.hstack([-np.eye(3), np.zeros((3, 3))])
+_K_ROWS, _K_COLS = np.array([0, 0, 1, 1, 2, 2]), np.array([4, 5, 3, 5, 3, 4])
+_K_SRC, _K_SIGN = np.array([2, 1, 2, 0, 1, 0]), np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
 
 
 def _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
@@ -844,15 +843,14 @@ def _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich
         rho, drho = _rho(d2 / f2, loss)
         w = drho * m
         cost = 0.5 * f2 * (m * rho).sum(1)
-    v = _cross_last(u, q + (Ca @ u[..., None])[..., 0] if exact else q)
-    g = np.concatenate([-np.einsum("mn,mni->mi", w, u), np.einsum("mn,mni->mi", w, v)], axis=1)
+    x = q + (Ca @ u[..., None])[..., 0] if exact else q
+    uv = np.concatenate([-u, u[..., _CYC1] * x[..., _CYC2] - u[..., _CYC2] * x[..., _CYC1]], axis=2)  # [-u, u x x]
+    g = np.einsum("mn,mnk->mk", w, uv)
     if not hessian:
         return cost, g, None, d2.T, pd
-    K = np.zeros(q.shape + (6,))
-    K[..., :, :3] = -np.eye(3)
-    K[..., :, 3:] = skew(q)
-    WK = W @ K
-    KWK = np.swapaxes(K, -1, -2) @ WK  # (M, N, 6, 6)
+    K = np.broadcast_to(_K_BASE, q.shape + (6,)).copy()  # [-I, skew(q)]
+    K[..., _K_ROWS, _K_COLS] = q[..., _K_SRC] * _K_SIGN
+    KWK = np.swapaxes(K, -1, -2) @ (W @ K)  # (M, N, 6, 6)
     H = np.einsum("mn,mnij->mij", w, KWK)
     if sandwich:
         return cost, g, H, d2.T, pd, (H.copy() if loss == "linear" else np.einsum("mn,mnij->mij", w * w, KWK))
@@ -861,7 +859,7 @@ def _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich
         k = np.flatnonzero(lin.any(1) & (lin.sum(1) * 3 <= m.sum(1)))
         if len(k):
             ck = np.where(lin[k], w[k] / np.where(lin[k], d2[k], 1.0), 0.0)
-            u6 = np.concatenate([-u[k], v[k]], axis=2)  # (K, N, 6)
+            u6 = uv[k]  # (K, N, 6)
             H[k] -= np.swapaxes(u6 * ck[..., None], 1, 2) @ u6
     return cost, g, H, d2.T, pd
 
