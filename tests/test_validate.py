@@ -82,6 +82,38 @@ def test_structural_problem_and_unknown_key(ds):
     assert (p.file, p.frame, p.field) == ("dataset.json", 2, "joint") and "did you mean 'joints'" in p.reason
 
 
+def test_every_independent_manifest_problem_listed_not_only_the_first(ds):
+    """Manifest problems in separate parts (top-level keys, camera, robot, noise, three frames) are all listed,
+    in manifest order; a NaN found by the whole-manifest scan is not listed again by its part; the summary says
+    what is checked once the manifest is valid. ``basecal run`` still stops at the first."""
+    m = _manifest(ds)
+    m["comment"] = "x"
+    m["camera"]["K"][0][0] = -5.0
+    m["robot"]["dh"][2]["theta"] = 0.0
+    m["noise"]["pixel_std"] = 1e6
+    m["frames"][1]["joints"] = [0.0] * 5
+    m["frames"][3]["session"] = "Planned"
+    m["frames"][4]["point"] = -1
+    _save(ds, m)
+    rep = validate_dataset(ds)
+    assert [(p.frame, p.field) for p in rep.problems] == [
+        (None, "comment"), (None, "camera.K"), (None, "robot.dh[2].theta"), (None, "noise.pixel_std"),
+        (1, "joints"), (3, "session"), (4, "point")], rep.problems
+    assert not rep.manifest_ok and "7 problem(s) in the manifest" in rep.summary()
+    assert "checked once it is valid" in rep.summary()
+    rc, out, _ = basecal("validate", ds, "--json")
+    doc = json.loads(out)
+    assert rc == EXIT_PROBLEMS and len(doc["problems"]) == 7 and doc["manifest_ok"] is False
+    rc, _, err = basecal("run", ds, "--out", ds.parent / "out")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "comment" in err  # run: the first problem only
+
+    m = _manifest(ds)
+    m.pop("comment")
+    m["camera"]["K"][0][0] = float("nan")  # found by the scan of the whole manifest, and by the camera's check
+    (ds / "dataset.json").write_text(json.dumps(m))
+    assert [p.field for p in validate_dataset(ds).problems].count("camera.K") == 1
+
+
 def test_implausible_numbers_refused_with_the_field(ds):
     cases = [("camera", "T_base_camera", lambda c: c["T_base_camera"][2].__setitem__(3, 1e308), "camera.T_base_camera"),
              ("camera", "K", lambda c: c["K"][0].__setitem__(0, 1e-6), "camera.K"),

@@ -730,6 +730,41 @@ class _Checker:
         return norm
 
 
+class _Gather:
+    """Where the checks of a manifest's independent parts report: the first problem raised
+    (``sink`` None: :func:`load_dataset`), or every one gathered into ``sink`` and checking
+    going on with the next part (``basecal validate``); :meth:`done` then raises the first.
+
+    A part that depends on a refused one (the target on the camera) is not checked; a problem
+    in a field already refused (NaN found once by the whole-manifest scan, again by its part)
+    is not listed twice."""
+
+    def __init__(self, sink: list | None) -> None:
+        self.sink = sink
+
+    @contextlib.contextmanager
+    def part(self):
+        """Checks of one part: with a sink, a :class:`DatasetError` raised inside is gathered."""
+        if self.sink is None:
+            yield
+            return
+        try:
+            yield
+        except DatasetError as e:
+            self.add(e)
+
+    def add(self, e: DatasetError) -> None:
+        def nested(a: str | None, b: str | None) -> bool:
+            return a is not None and b is not None and (a == b or b.startswith((a + ".", a + "[")))
+        if not any(o.file == e.file and (nested(o.field, e.field) or nested(e.field, o.field)) for o in self.sink):
+            self.sink.append(e)
+
+    def done(self) -> None:
+        """Raise the first gathered problem, if any."""
+        if self.sink:
+            raise self.sink[0]
+
+
 def _shape_str(a: np.ndarray) -> str:
     if a.ndim == 1:
         return f"a list of {a.shape[0]} numbers"
@@ -993,8 +1028,12 @@ def _build_dataset(
     file: str = MANIFEST_NAME,
     max_frames: int | None = None,
     progress=None,
+    problems: list | None = None,
 ) -> tuple[Dataset, list[str]]:
-    """Validate a parsed manifest; return the Dataset and its warnings."""
+    """Validate a parsed manifest; return the Dataset and its warnings.
+
+    With ``problems`` (a list), every independent problem is gathered there
+    and the first raised at the end (:class:`_Gather`), not only the first."""
     if on_bad_frame not in ("raise", "drop"):
         raise ValueError(f"on_bad_frame must be 'raise' or 'drop', got {on_bad_frame!r}")
     notes: list[str] = []
@@ -1009,46 +1048,55 @@ def _build_dataset(
     ver = c.require(m, "version", "version")
     if not (isinstance(ver, int) and not isinstance(ver, bool) and ver == VERSION):
         raise c.error("version", f"unsupported version {ver!r}; this basecal reads version {VERSION}")
-    c.keys(m, "", "")
+    g = _Gather(problems)
+    with g.part():
+        c.keys(m, "", "")
 
     # NaN / infinity anywhere outside frames[] (frames are checked one by one)
     bad = _find_nonfinite({k: v for k, v in m.items() if k != "frames"}, "")
     if bad:
-        raise c.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""))
+        with g.part():
+            raise c.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""))
 
-    name = m.get("name")
-    if name is not None:
-        name = c.string(name, "name")
-    else:
-        name = root.name
+    name = root.name
+    if m.get("name") is not None:
+        with g.part():
+            name = c.string(m["name"], "name")
 
-    camera = _camera(c, c.obj(c.require(m, "camera", "camera"), "camera"))
-    target = _target(c, c.obj(c.require(m, "target", "target"), "target"), camera)
-    robot, joint_bounds, joints_from, bounds_from = _robot(c, c.obj(c.require(m, "robot", "robot"), "robot"), source)
+    camera = target = None
+    with g.part():
+        camera = _camera(c, c.obj(c.require(m, "camera", "camera"), "camera"))
+    if camera is not None:  # the target is checked against the camera
+        with g.part():
+            target = _target(c, c.obj(c.require(m, "target", "target"), "target"), camera)
+    robot, joint_bounds, joints_from, bounds_from = None, None, None, None
+    with g.part():
+        robot, joint_bounds, joints_from, bounds_from = _robot(c, c.obj(c.require(m, "robot", "robot"), "robot"),
+                                                               source)
 
     # grid
     grid = None
     if m.get("grid") is not None:
-        grid = c.array(m["grid"], "grid", "an (M, 3) list of points")
-        if grid.ndim != 2 or grid.shape[1] != 3 or grid.shape[0] == 0:
-            raise c.error("grid", f"expected an (M, 3) list of points, got {_shape_str(grid)}")
-        with np.errstate(over="ignore"):
-            far = np.flatnonzero(~(np.linalg.norm(grid, axis=1) <= limits.WORKSPACE_MM))
-        if far.size:
-            c.bounded(f"point {int(far[0])}: " + limits.translation_problem(grid[far[0]]), "grid")
+        with g.part():
+            grid = _grid(c, m["grid"])
 
-    noise = _noise(c, m.get("noise"))
+    noise = None
+    with g.part():
+        noise = _noise(c, m.get("noise"))
 
     # frames
-    frames_raw = c.require(m, "frames", "frames")
-    if not isinstance(frames_raw, list):
-        raise c.error("frames", f"expected a list of frames, got {_typename(frames_raw)}")
+    frames_raw: list = []
+    with g.part():
+        raw = c.require(m, "frames", "frames")
+        if not isinstance(raw, list):
+            raise c.error("frames", f"expected a list of frames, got {_typename(raw)}")
+        frames_raw = raw
     cap = _FRAME_CAP.get() if max_frames is None else max_frames
     if len(frames_raw) > cap:
         raise c.error("frames", f"{len(frames_raw)} frames exceed the cap of {cap} (a guard against runaway "
                                 "input; raise it with --max-frames N)")
     # a URDF's joint count is checked when its robot is built (pipeline.robot.urdf names the chain)
-    n_joints = len(robot.dh) if robot.dh is not None else None
+    n_joints = len(robot.dh) if robot is not None and robot.dh is not None else None
     seen: dict[tuple[str, int], int] = {}
     frames: list[Frame] = []
     rejected: list[tuple[int, str]] = []
@@ -1056,90 +1104,15 @@ def _build_dataset(
     for i, fr in enumerate(frames_raw):
         if progress is not None and i % 1000 == 0:
             progress(i, len(frames_raw))
-        fp = f"frames[{i}]"
-        raw_session = fr.get("session") if isinstance(fr, dict) else None
-        raw_point = fr.get("point") if isinstance(fr, dict) else None
-        if isinstance(raw_point, float) and np.isfinite(raw_point) and raw_point == int(raw_point):
-            raw_point = int(raw_point)
-        fc = c.for_frame(i, _frame_context(raw_session, raw_point))
-        if not isinstance(fr, dict):
-            raise fc.error(fp, f"expected an object, got {_typename(fr)}")
-        fc.keys(fr, "frames[]", fp)
-        session = fc.require(fr, "session", f"{fp}.session")
-        if session not in SESSIONS:
-            raise fc.error(f"{fp}.session", f"unknown session {session!r}; expected 'planned' or 'actual'")
-        point = fc.integer(fc.require(fr, "point", f"{fp}.point"), f"{fp}.point", minimum=0)
-        if point > limits.MAX_POINT_INDEX:
-            raise fc.error(f"{fp}.point", f"point {point} is beyond the largest index {limits.MAX_POINT_INDEX}")
-        if grid is not None and point >= grid.shape[0]:
-            raise fc.error(f"{fp}.point", f"point {point} is beyond the grid ({grid.shape[0]} points: 0..{grid.shape[0] - 1})")
-        if (session, point) in seen:
-            raise fc.error(
-                f"{fp}.point", f"duplicate (session, point) = ({session}, {point}): also frames[{seen[(session, point)]}]"
-            )
-        seen[(session, point)] = i
-        image = fr.get("image")
-        image_norm = None
-        if image is not None:
-            image_norm = fc.relpath(image, f"{fp}.image")
-            if not source.contained(image_norm):
-                raise fc.error(f"{fp}.image", f"path {image!r} resolves outside the dataset folder (a symlink?)")
-        joints_raw = fr.get("joints")
-        if joints_raw is not None:
-            if not isinstance(joints_raw, list) or not all(_is_number(q) for q in joints_raw):
-                raise fc.error(f"{fp}.joints", "expected a list of numbers, one a joint")
-            if n_joints is None:
-                n_joints, joints_from = len(joints_raw), f"as in frames[{i}]"
-            if len(joints_raw) != n_joints:
-                raise fc.error(f"{fp}.joints", f"expected {n_joints} numbers ({joints_from}), got {len(joints_raw)}")
-        if image is None and joints_raw is None:
-            raise fc.error(f"{fp}.image", "the frame has neither an image nor joints: it needs at least one")
-        # per-frame (droppable) problems
-        try:
-            bad = _find_nonfinite(fr, fp)
-            if (bad and on_bad_frame == "drop" and bad[0] == f"{fp}.joints" and image_norm is not None
-                    and _find_nonfinite({k: v for k, v in fr.items() if k != "joints"}, fp) is None):
-                # only the joints are bad: the frame keeps its image for the camera
-                e = fc.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""), BadFrameError)
-                rejected_joints.append((i, str(e)))
-                notes.append(f"{e} (joints dropped, image kept)")
-                joints_raw, bad = None, None
-            if bad:
-                raise fc.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""), BadFrameError)
-            if image_norm is not None and source.check_images:
-                try:
-                    w, h = source.image_size(image_norm, camera.image_size)
-                except _ImageProblem as e:
-                    raise fc.error(f"{fp}.image", str(e), BadFrameError, file=image_norm) from None
-                if (w, h) != camera.image_size:
-                    raise fc.error(
-                        f"{fp}.image",
-                        f"image is {w}x{h}, expected {camera.image_size[0]}x{camera.image_size[1]} (camera.image_size)",
-                        BadFrameError,
-                        file=image_norm,
-                    )
-        except BadFrameError as e:
-            if on_bad_frame == "raise":
-                raise
-            rejected.append((i, str(e)))
-            notes.append(f"{e} (frame dropped)")
-            continue
-        try:
-            joints = None if joints_raw is None else np.array(joints_raw, dtype=float)
-        except OverflowError:
-            raise fc.error(f"{fp}.joints", "number too large") from None
-        if joints is not None:
-            bounds = joint_bounds
-            if bounds is None or len(bounds) != len(joints):
-                bounds = limits.joint_bounds(["revolute"] * len(joints), None)
-            out = limits.joint_problem(joints, bounds, bounds_from or "no limits stated: |q| <= 2 pi rad")
-            if out is not None:
-                raise fc.error(f"{fp}.joints", out[1])
-        frames.append(Frame(index=i, session=session, point=point, image=image, joints=joints))
+        with g.part():  # a frame's problems: the next frame is still checked (validate)
+            n_joints, joints_from = _frame(c, i, fr, frames, seen, rejected, rejected_joints, notes, n_joints,
+                                           joints_from, grid, camera, joint_bounds, bounds_from, source, on_bad_frame)
 
-    js = noise["joint_std"]
+    js = None if noise is None else noise["joint_std"]
     if isinstance(js, np.ndarray) and n_joints is not None and js.shape[0] != n_joints:
-        raise c.error("noise.joint_std", f"expected {n_joints} numbers ({joints_from}), got {js.shape[0]}")
+        with g.part():
+            raise c.error("noise.joint_std", f"expected {n_joints} numbers ({joints_from}), got {js.shape[0]}")
+    g.done()
 
     # pairing
     by_session = {s: {f.point: f.index for f in frames if f.session == s} for s in SESSIONS}
@@ -1166,6 +1139,105 @@ def _build_dataset(
         rejected_joints=tuple(rejected_joints),
     )
     return ds, notes
+
+
+def _frame(c: _Checker, i: int, fr: Any, frames: list, seen: dict, rejected: list, rejected_joints: list,
+           notes: list, n_joints: int | None, joints_from: str | None, grid, camera, joint_bounds, bounds_from,
+           source, on_bad_frame: str) -> tuple[int | None, str | None]:
+    """Check ``frames[i]``: append its :class:`Frame` to ``frames`` (or, with ``on_bad_frame='drop'``,
+    a droppable problem to ``rejected``); return the joint count (``n_joints``, and where it came from)."""
+    fp = f"frames[{i}]"
+    raw_session = fr.get("session") if isinstance(fr, dict) else None
+    raw_point = fr.get("point") if isinstance(fr, dict) else None
+    if isinstance(raw_point, float) and np.isfinite(raw_point) and raw_point == int(raw_point):
+        raw_point = int(raw_point)
+    fc = c.for_frame(i, _frame_context(raw_session, raw_point))
+    if not isinstance(fr, dict):
+        raise fc.error(fp, f"expected an object, got {_typename(fr)}")
+    fc.keys(fr, "frames[]", fp)
+    session = fc.require(fr, "session", f"{fp}.session")
+    if session not in SESSIONS:
+        raise fc.error(f"{fp}.session", f"unknown session {session!r}; expected 'planned' or 'actual'")
+    point = fc.integer(fc.require(fr, "point", f"{fp}.point"), f"{fp}.point", minimum=0)
+    if point > limits.MAX_POINT_INDEX:
+        raise fc.error(f"{fp}.point", f"point {point} is beyond the largest index {limits.MAX_POINT_INDEX}")
+    if grid is not None and point >= grid.shape[0]:
+        raise fc.error(f"{fp}.point", f"point {point} is beyond the grid ({grid.shape[0]} points: 0..{grid.shape[0] - 1})")
+    if (session, point) in seen:
+        raise fc.error(
+            f"{fp}.point", f"duplicate (session, point) = ({session}, {point}): also frames[{seen[(session, point)]}]"
+        )
+    seen[(session, point)] = i
+    image = fr.get("image")
+    image_norm = None
+    if image is not None:
+        image_norm = fc.relpath(image, f"{fp}.image")
+        if not source.contained(image_norm):
+            raise fc.error(f"{fp}.image", f"path {image!r} resolves outside the dataset folder (a symlink?)")
+    joints_raw = fr.get("joints")
+    if joints_raw is not None:
+        if not isinstance(joints_raw, list) or not all(_is_number(q) for q in joints_raw):
+            raise fc.error(f"{fp}.joints", "expected a list of numbers, one a joint")
+        if n_joints is None:
+            n_joints, joints_from = len(joints_raw), f"as in frames[{i}]"
+        if len(joints_raw) != n_joints:
+            raise fc.error(f"{fp}.joints", f"expected {n_joints} numbers ({joints_from}), got {len(joints_raw)}")
+    if image is None and joints_raw is None:
+        raise fc.error(f"{fp}.image", "the frame has neither an image nor joints: it needs at least one")
+    # per-frame (droppable) problems
+    try:
+        bad = _find_nonfinite(fr, fp)
+        if (bad and on_bad_frame == "drop" and bad[0] == f"{fp}.joints" and image_norm is not None
+                and _find_nonfinite({k: v for k, v in fr.items() if k != "joints"}, fp) is None):
+            # only the joints are bad: the frame keeps its image for the camera
+            e = fc.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""), BadFrameError)
+            rejected_joints.append((i, str(e)))
+            notes.append(f"{e} (joints dropped, image kept)")
+            joints_raw, bad = None, None
+        if bad:
+            raise fc.error(bad[0], "contains NaN or infinity" + (f" (at {bad[1]})" if bad[1] else ""), BadFrameError)
+        if image_norm is not None and source.check_images and camera is not None:
+            try:
+                w, h = source.image_size(image_norm, camera.image_size)
+            except _ImageProblem as e:
+                raise fc.error(f"{fp}.image", str(e), BadFrameError, file=image_norm) from None
+            if (w, h) != camera.image_size:
+                raise fc.error(
+                    f"{fp}.image",
+                    f"image is {w}x{h}, expected {camera.image_size[0]}x{camera.image_size[1]} (camera.image_size)",
+                    BadFrameError,
+                    file=image_norm,
+                )
+    except BadFrameError as e:
+        if on_bad_frame == "raise":
+            raise
+        rejected.append((i, str(e)))
+        notes.append(f"{e} (frame dropped)")
+        return n_joints, joints_from
+    try:
+        joints = None if joints_raw is None else np.array(joints_raw, dtype=float)
+    except OverflowError:
+        raise fc.error(f"{fp}.joints", "number too large") from None
+    if joints is not None:
+        bounds = joint_bounds
+        if bounds is None or len(bounds) != len(joints):
+            bounds = limits.joint_bounds(["revolute"] * len(joints), None)
+        out = limits.joint_problem(joints, bounds, bounds_from or "no limits stated: |q| <= 2 pi rad")
+        if out is not None:
+            raise fc.error(f"{fp}.joints", out[1])
+    frames.append(Frame(index=i, session=session, point=point, image=image, joints=joints))
+    return n_joints, joints_from
+
+
+def _grid(c: _Checker, raw: Any) -> np.ndarray:
+    grid = c.array(raw, "grid", "an (M, 3) list of points")
+    if grid.ndim != 2 or grid.shape[1] != 3 or grid.shape[0] == 0:
+        raise c.error("grid", f"expected an (M, 3) list of points, got {_shape_str(grid)}")
+    with np.errstate(over="ignore"):
+        far = np.flatnonzero(~(np.linalg.norm(grid, axis=1) <= limits.WORKSPACE_MM))
+    if far.size:
+        c.bounded(f"point {int(far[0])}: " + limits.translation_problem(grid[far[0]]), "grid")
+    return grid
 
 
 def _camera(c: _Checker, cam: dict) -> CameraSpec:
@@ -1469,6 +1541,7 @@ def load_dataset(
     path: str | os.PathLike, *, check_images: bool = True, on_bad_frame: str = "raise",
     max_frames: int | None = None,
     progress=None,
+    problems: list | None = None,
 ) -> Dataset:
     """Load and validate a dataset folder.
 
@@ -1494,6 +1567,12 @@ def load_dataset(
     progress : callable, optional
         Called as ``progress(done, total)`` every 1000 frames checked (a
         progress bar for large manifests).
+    problems : list, optional
+        Gather here every independent problem of the manifest (``basecal
+        validate``): each part (top-level keys, camera, target, robot, grid,
+        noise, each frame) is checked even after another was refused; a part
+        that depends on a refused one (the target on the camera) is not. The
+        first is still raised. Without it, checking stops at the first.
 
     Returns
     -------
@@ -1527,7 +1606,7 @@ def load_dataset(
         raise DatasetError(MANIFEST_NAME, f"cannot be read ({e.strerror or e})") from None
     manifest = _parse_json(data, MANIFEST_NAME)
     ds, notes = _build_dataset(manifest, root, _DiskSource(root, check_images), on_bad_frame, max_frames=max_frames,
-                               progress=progress)
+                               progress=progress, problems=problems)
     for note in notes:
         warnings.warn(note, DatasetWarning, stacklevel=2)
     return ds

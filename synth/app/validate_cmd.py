@@ -7,6 +7,9 @@ robot (:func:`pipeline.robot.robot_from_dataset`: the URDF chain, joint
 counts), the noise figures and the pairs ``run`` needs. Prints a table of
 problems (file, frame, field, problem) and exits 1 when there is any; exits 0
 with a one-line summary otherwise. ``--json`` prints one object instead.
+Every independent problem of the manifest is listed (``load_dataset``'s
+``problems``), not only the first; the images, the robot and the pairs are
+checked once the manifest is valid, and the summary says so.
 """
 
 from __future__ import annotations
@@ -85,12 +88,18 @@ class ValidationReport:
     n_images: int = 0
     n_joints: int = 0
     pairs: dict = field(default_factory=dict)
+    #: False when the manifest was refused: the images, the robot and the pairs are then not checked.
+    manifest_ok: bool = True
 
     @property
     def ok(self) -> bool:
         return not self.problems
 
     def summary(self) -> str:
+        if not self.manifest_ok:
+            return (f"{self.dataset}: {len(self.problems)} problem(s) in the manifest; the images, the robot and "
+                    "the pairs are checked once it is valid (and a part that depends on a refused one, such as "
+                    "the target on the camera, once that one is)")
         if not self.ok:
             return f"{self.dataset}: {len(self.problems)} problem(s)"
         pairs = ", ".join(f"{k} {v}" for k, v in self.pairs.items())
@@ -98,7 +107,7 @@ class ValidationReport:
                 f"readings), pairs: {pairs}" + (f"; {len(self.warnings)} warning(s)" if self.warnings else ""))
 
     def to_json(self) -> dict:
-        return {"ok": self.ok, "dataset": self.dataset, "frames": self.n_frames, "images": self.n_images,
+        return {"ok": self.ok, "dataset": self.dataset, "manifest_ok": self.manifest_ok, "frames": self.n_frames, "images": self.n_images,
                 "joint_readings": self.n_joints, "pairs": self.pairs,
                 "problems": [p.to_json() for p in self.problems], "warnings": list(self.warnings),
                 "summary": self.summary()}
@@ -150,12 +159,15 @@ def validate_dataset(path, *, progress: bool = False) -> ValidationReport:
     ValidationReport
     """
     rep = ValidationReport(dataset=str(dataset_root(Path(path))))
+    found: list = []  # every independent problem of the manifest, not only the first
     try:
         with warnings.catch_warnings(), ProgressCallback("checking the manifest", progress, "frame", 1001) as loading:
             warnings.simplefilter("ignore", DatasetWarning)
-            ds = load_dataset(path, check_images=False, on_bad_frame="drop", progress=loading)  # images below
+            ds = load_dataset(path, check_images=False, on_bad_frame="drop", progress=loading,  # images below
+                              problems=found)
     except DatasetError as exc:
-        rep.problems.append(Problem.from_error(exc))
+        rep.problems += [Problem.from_error(e) for e in (found if exc in found else [*found, exc])]
+        rep.manifest_ok = False
         return rep
     rep.n_frames = len(ds.manifest.get("frames", []))
     for i, reason in ds.rejected_frames:
