@@ -1,6 +1,7 @@
 """The synthetic generator: determinism, the demo dataset, silhouettes (effects: tests/test_effects.py)."""
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,11 @@ DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
 AREA_REL_TOL = 0.01
 #: Rendered silhouette centroid vs the exact ellipse centre, px.
 CENTROID_TOL_PX = 0.05
+#: Regenerated demo manifest/truth numbers vs the committed ones, relative and absolute: the IK's
+#: iterations round in the last bits differently on another CPU or BLAS build (seen: 2 ulp on a joint,
+#: 2e-13 mm on a point), while the images must be identical.
+REGEN_REL_TOL = 1e-12
+REGEN_ABS_TOL = 1e-12
 
 pytestmark = pytest.mark.render
 
@@ -42,13 +48,36 @@ def test_other_seed_other_noise():
     assert not np.array_equal(a.images["planned/000.png"], b.images["planned/000.png"])
 
 
+def _assert_same_json(a, b, path):
+    """``a == b`` with floats compared to REGEN_*_TOL (every other value, key and length exactly)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and sorted(a) == sorted(b), path
+        for k in a:
+            _assert_same_json(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same_json(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert math.isclose(a, b, rel_tol=REGEN_REL_TOL, abs_tol=REGEN_ABS_TOL), (path, a, b)
+    else:
+        assert type(a) is type(b) and a == b, (path, a, b)
+
+
+def test_demo_json_comparison_catches_a_change():
+    _assert_same_json({"a": [1.0, 2, "x"]}, {"a": [1.0 + 1e-15, 2, "x"]}, "t")
+    for other in ({"a": [1.0 + 1e-9, 2, "x"]}, {"a": [1.0, 3, "x"]}, {"a": [1.0, 2]}, {"b": [1.0, 2, "x"]}):
+        with pytest.raises(AssertionError):
+            _assert_same_json({"a": [1.0, 2, "x"]}, other, "t")
+
+
 def test_demo_dataset_matches_generator():
     """datasets/demo is what `basecal generate datasets/demo --name demo --seed 2026` makes."""
     ds = generate(GeneratorConfig(seed=2026, name="demo"))
     manifest = json.loads((DEMO / "dataset.json").read_text())
     truth = json.loads((DEMO / "truth.json").read_text())
-    assert manifest == json.loads(json.dumps(ds.manifest))
-    assert truth == json.loads(json.dumps(ds.truth))
+    _assert_same_json(manifest, json.loads(json.dumps(ds.manifest)), "dataset.json")
+    _assert_same_json(truth, json.loads(json.dumps(ds.truth)), "truth.json")
     import cv2
 
     for rel, img in ds.images.items():
