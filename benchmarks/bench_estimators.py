@@ -25,7 +25,8 @@ areas and joints, points and covariances as ``basecal run`` makes them):
     iterates to what Kabsch computes in closed form).
 
   The time of one estimate is the median over problems of the best of
-  ``--repeat`` runs; a batch's is its wall time over its trials. Targets: each
+  ``--repeat`` runs; a batch's is the best of ``--repeat`` wall times over its
+  trials (on a shared machine one run can be slowed by the others' load). Targets: each
   at most 1.0x scipy's time; the weighted ML batched >= 20,000 trials/s and
   the closed form batched >= 200,000 trials/s at N = 50.
 * **(b)** consistent sensors: ``basecal run``'s consistency test (its own
@@ -198,9 +199,7 @@ def speed_rows(rig0, n_batch: int, n_single: int, repeat: int, seed: int) -> lis
             opts = {"sensors": d.labels(data)} if est.needs_sensors else {}
             if name == "closed-form":
                 opts = {"weight_by_covariance": False}
-            t0 = time.perf_counter()
-            est.estimate_batch(pp, pa, cp, ca, **opts)
-            batch_s = (time.perf_counter() - t0) / M
+            batch_s = _best(lambda: est.estimate_batch(pp, pa, cp, ca, **opts), repeat)[0] / M
             ours, peer = [], []
             for m in range(min(n_single, M)):
                 args = (pp[m], pa[m], cp[m], ca[m])
