@@ -75,7 +75,7 @@ FREEZE_ROT_STD = 1.0e-4
 so3_left_jacobian = left_jacobian_so3
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Measurement:
     """One grid point seen from both bases by one sensor.
 
@@ -102,7 +102,7 @@ class Measurement:
     frame: int = -1
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class FilterStep:
     """The online estimate after one measurement update.
 

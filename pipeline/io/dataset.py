@@ -281,6 +281,7 @@ def _values_equal(a: Any, b: Any) -> bool:
 class _ArrayEq:
     """``==`` field by field, arrays compared with ``np.array_equal``."""
 
+    __slots__ = ()  # subclasses with slots keep no __dict__
     __hash__ = None  # type: ignore[assignment]
 
     def __eq__(self, other: object) -> bool:
@@ -400,7 +401,7 @@ class RobotSpec(_ArrayEq):
         return np.array([[r["a"], r["alpha"], r["d"], r.get("offset", 0.0)] for r in self.dh], dtype=float)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, slots=True)
 class Frame(_ArrayEq):
     """One entry of ``frames[]``: a (session, grid point) record.
 

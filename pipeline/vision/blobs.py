@@ -351,7 +351,7 @@ class BlobParams:
             raise ValueError("max_candidates must be at least 1")
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, slots=True)
 class BlobEllipse:
     """Silhouette ellipse of a blob.
 
@@ -375,7 +375,7 @@ class BlobEllipse:
         return float(self.semi_axes[1] / self.semi_axes[0]) if self.semi_axes[0] > 0 else 0.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class BlobQuality:
     """How trustworthy a blob measurement is.
 
@@ -437,7 +437,7 @@ class BlobQuality:
     area_std_px2: float = math.nan
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, slots=True)
 class Blob:
     """The measured target.
 

@@ -33,7 +33,7 @@ PARALLEL_MIN_IMAGES = 24
 DEFAULT_BLOB_PARAMS = BlobParams(channel_order="bgr")
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, slots=True)
 class FrameTarget:
     """The target in one frame's image, or why there is none.
 
