@@ -41,7 +41,7 @@ import numpy as np
 from cameras.silhouette import area_law_constant
 from cameras.transforms import invert_T, make_T
 from pipeline import defaults
-from pipeline.io.dataset import write_dataset
+from pipeline.io.writer import write_dataset
 from pipeline.robot.kinematics import DHRobot, IKError, fk, ik, zebra_zero_like
 from synth.effects import Effect, FrameContext, TrueCamera
 from synth.render import CameraWarp, TargetRenderer, coverage_centroid

@@ -20,11 +20,10 @@ from pipeline.io.dataset import (
     DatasetWarning,
     load_dataset,
     load_truth,
-    manifest_from_dataset,
     read_image,
     validate_manifest,
-    write_dataset,
 )
+from pipeline.io.writer import manifest_from_dataset, write_dataset
 
 W, H = 64, 48
 DH = [

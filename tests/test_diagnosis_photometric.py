@@ -376,7 +376,7 @@ def other_renderer(tmp_path_factory):
     """basecal's folders re-rendered another way: a lamp beside the camera whose light falls off with distance,
     a textured backdrop, a disc PSF, signal-dependent noise; image effects applied as docs/effects.md defines them."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from pipeline.io.dataset import write_dataset
+    from pipeline.io.writer import write_dataset
     from pipeline.run import run_pipeline
     from synth.diagnosis.forward import RigModel
     from synth.diagnosis.stages import observe

@@ -234,7 +234,7 @@ def _demo_with_port(tmp_path, port):
 
 
 def test_camera_port_loads_and_round_trips(tmp_path):
-    from pipeline.io.dataset import manifest_from_dataset
+    from pipeline.io.writer import manifest_from_dataset
 
     ds = load_dataset(_demo_with_port(tmp_path, {**PORT_JSON, "normal": [0.01, -0.02]}), check_images=False)
     assert ds.camera.port == CameraPort(FlatPort(20.0, 10.0, 1.0, 1.49, 1.333), (0.01, -0.02))

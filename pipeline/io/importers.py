@@ -23,7 +23,7 @@ arrays in basecal's conventions (mm, rad, ``T_a_b``) or refuses it with a
   timestamp (nearest within a tolerance, refused beyond it).
 
 :func:`import_dataset` puts them together and writes the folder with
-:func:`pipeline.io.dataset.write_dataset` (the same validation as ``basecal
+:func:`pipeline.io.writer.write_dataset` (the same validation as ``basecal
 run``; atomic; images copied or hard-linked byte for byte). Sources are only
 read. The conventions are documented in ``docs/your-rig.md``.
 """
@@ -52,8 +52,8 @@ from pipeline.io.dataset import (
     SESSIONS,
     VERSION,
     DatasetError,
-    write_dataset,
 )
+from pipeline.io.writer import write_dataset
 
 __all__ = [
     "SourceError",
@@ -1326,7 +1326,7 @@ def import_dataset(
     Raises
     ------
     pipeline.io.dataset.DatasetError
-        What :func:`pipeline.io.dataset.write_dataset` refuses (naming the
+        What :func:`pipeline.io.writer.write_dataset` refuses (naming the
         image file, frame and field), nothing written.
     """
     if (dh is None) == (urdf is None):
