@@ -49,10 +49,15 @@ def _read_one(p):
 def stage_times(images, params) -> dict:
     """Thread CPU ms an image of the extraction's stages (detection, background, edge, limb fits)."""
     import pipeline.vision.blobs as B
+    import pipeline.vision.limb as L
 
-    names = ["_prepare", "_detect_once", "_refine", "_fit_background", "_ray_edges", "_edge_silhouette", "_limb_fit"]
+    # each stage wrapped where its caller looks it up: blobs' own stages and the edge fit it
+    # imports, the rays and the limb fit inside the edge fit
+    where = {"_prepare": B, "_detect_once": B, "_refine": B, "_fit_background": B, "_ray_edges": L,
+             "_edge_silhouette": B, "_limb_fit": L}
+    names = list(where)
     acc = dict.fromkeys(names, 0.0)
-    saved = {n: getattr(B, n) for n in names}
+    saved = {n: getattr(where[n], n) for n in names}
 
     def timed(n):
         f = saved[n]
@@ -67,12 +72,12 @@ def stage_times(images, params) -> dict:
 
     try:
         for n in names:
-            setattr(B, n, timed(n))
+            setattr(where[n], n, timed(n))
         for img in images:
             B.extract_blob(img, params=params)
     finally:
         for n, f in saved.items():
-            setattr(B, n, f)
+            setattr(where[n], n, f)
     return {n.strip("_"): 1000.0 * v / len(images) for n, v in acc.items()}
 
 
