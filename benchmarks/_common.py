@@ -27,6 +27,16 @@ ROOT = Path(__file__).resolve().parent.parent
 OPS = {"<=": lambda a, b: a <= b, "<": lambda a, b: a < b, ">=": lambda a, b: a >= b, ">": lambda a, b: a > b}
 
 
+def as_basecal_process() -> bool:
+    """Time this benchmark's in-process work under the settings ``basecal`` starts its process with
+    (:func:`synth.app.runtime.retain_freed_memory`: the C allocator keeps freed image buffers), so that
+    it measures what the command does; returns whether they took."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from synth.app.runtime import retain_freed_memory
+
+    return retain_freed_memory()
+
+
 def machine() -> dict:
     return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
             "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),

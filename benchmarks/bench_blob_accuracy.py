@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
+from _common import as_basecal_process, report  # noqa: E402
 
 SS = 8
 BG = 40.0
@@ -231,6 +231,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5, help="timing repeats")
     ap.add_argument("--quick", action="store_true", help="fewer looks and radii")
     args = ap.parse_args()
+    as_basecal_process()
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
     looks = list(LOOKS) if not args.quick else ["disc sharp", "disc psf1", "sphere rim0", "sphere rim30",

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
+from _common import as_basecal_process, report  # noqa: E402
 
 DEMO = Path(__file__).resolve().parent.parent / "datasets" / "demo"
 
@@ -25,6 +25,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
+    as_basecal_process()
     from pipeline.vision.blobs import BlobParams, extract_blob
     from pipeline.io.dataset import load_dataset, read_image
 

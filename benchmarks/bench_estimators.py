@@ -59,7 +59,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import figure, median, report  # noqa: E402
+from _common import as_basecal_process, figure, median, report  # noqa: E402
 
 #: Targets (issue 9 item 3, issue 14 (b)-(d)).
 SCIPY_RATIO_MAX = 1.0
@@ -351,6 +351,7 @@ def main() -> None:
     ap.add_argument("--consistency-trials", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    as_basecal_process()
     if args.quick:
         args.batch, args.single, args.repeat = 200, 3, 1
         args.bias_trials, args.draws, args.consistency_trials = 200, 30, 50

@@ -13,7 +13,8 @@ Also per image (thread CPU time, best of the repeats: this machine is shared)
 decode and extraction alone, which bound the ratio whatever the scheduling:
 with ``n`` cores it is at least ``(decode + extraction) / (n decode)``; the
 decode of the folder on every core (for reference); and the extraction's
-stages.
+stages. Everything is timed under the process settings ``basecal`` starts
+with (``synth.app.runtime``: freed image buffers stay in the process).
 
 Usage: .venv/bin/python benchmarks/bench_extract.py [--dataset DIR] [--repeat 5]
 """
@@ -28,7 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from _common import add_dataset_flag, bench_dataset, figure, median, report  # noqa: E402
+from _common import as_basecal_process, add_dataset_flag, bench_dataset, figure, median, report  # noqa: E402
 
 TARGET_RATIO = 1.3
 
@@ -86,6 +87,7 @@ def main() -> None:
     add_dataset_flag(ap)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
+    as_basecal_process()
     import multiprocessing as mp
 
     import cv2

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
+from _common import as_basecal_process, report  # noqa: E402
 
 #: The geometric effects of the vocabulary, and the sensor each one biases.
 GEOMETRIC = {
@@ -92,6 +92,7 @@ def main() -> None:
     ap.add_argument("--effects", help="comma-separated subset of the effects")
     ap.add_argument("--no-timing", action="store_true", help="leave out the 2 x 50-frame timing")
     args = ap.parse_args()
+    as_basecal_process()
     from synth.diagnosis.suite import suite_config, typical
     from synth.effects import VOCABULARY, effects_to_json
     from synth.generate import generate_to_folder

@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from _common import add_dataset_flag, basecal_command, bench_dataset, figure, report, timed_process  # noqa: E402
+from _common import as_basecal_process, add_dataset_flag, basecal_command, bench_dataset, figure, report, timed_process  # noqa: E402
 
 TARGET_LINEAR = 1.2  # time a frame at the largest size over that at the one before
 TARGET_MEMORY = 1.5  # peak memory at the largest size over that at the smallest
@@ -95,6 +95,7 @@ def main() -> None:
     ap.add_argument("--frames", default="100,1000,10000", help="comma-separated frame counts (even)")
     ap.add_argument("--no-run", action="store_true", help="the Kalman updates only")
     args = ap.parse_args()
+    as_basecal_process()
     sizes = [int(x) for x in args.frames.split(",")]
 
     rows = []

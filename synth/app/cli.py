@@ -31,6 +31,7 @@ from synth.app.validate_cmd import add_validate_parser
 from synth.app.replan_cmd import add_replan_parser
 from synth.app.report_cmd import add_report_parser
 from synth.app.run_cmd import add_run_parser
+from synth.app.runtime import retain_freed_memory
 
 __all__ = ["main", "build_parser", "DEMO_DATASET", "CLIError", "COMMANDS"]
 
@@ -74,6 +75,7 @@ def user_message(exc: BaseException) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``basecal`` console script."""
+    retain_freed_memory()  # freed image buffers stay for the next image (synth.app.runtime)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
