@@ -254,7 +254,8 @@ def bias_at_500(rig0, trials: int, seed: int, chunk: int = 500) -> dict:
     """Camera against camera at 500 pairs: Gaussian noise with the camera's covariances at the true points."""
     from cameras.transforms import invert_T, kabsch, log_se3, make_T
     from pipeline.estimation.estimators import get_estimator
-    from pipeline.estimation.normal_equations import MLProblem, _apply_step, ml_terms
+    from pipeline.estimation.ml_solver import MLProblem, ml_terms
+    from pipeline.estimation.normal_equations import _apply_step
     from synth.accuracy import montecarlo as mc
 
     rig = mc.rig_at(rig0, "n_points", 500)

@@ -614,7 +614,7 @@ from pipeline.estimation.estimators import (  # noqa: E402
     register,
     unit_weight_covariance,
 )
-from pipeline.estimation.normal_equations import MLProblem, ml_terms  # noqa: E402
+from pipeline.estimation.ml_solver import MLProblem, ml_terms  # noqa: E402
 
 #: A batch of one against the single path of the paper's method and the closed form: same core
 #: functions, rounding only (mm, rad entries of T); the weighted ML's single estimate *is* its batch

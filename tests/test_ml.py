@@ -31,7 +31,8 @@ from pipeline.estimation.estimators import (
     estimate_weighted,
     get_estimator,
 )
-from pipeline.estimation.normal_equations import MLProblem, _apply_step, ml_covariance, ml_terms, solve_ml
+from pipeline.estimation.ml_solver import MLProblem, ml_covariance, ml_terms, solve_ml
+from pipeline.estimation.normal_equations import _apply_step
 
 #: Draws of the stationarity test (the benchmark runs 1,000), and the issue's bound (sigmas).
 STATIONARY_DRAWS = 300

@@ -71,7 +71,7 @@ Monte-Carlo trials and returns a :class:`BatchEstimate`. Both run the same
 code, a single problem being the batch of one: :func:`cameras.transforms.kabsch`
 and, in :mod:`pipeline.estimation.normal_equations`, :func:`unit_weight_covariance`,
 :func:`sandwich_covariance`, :func:`paper_normal_equations` and the weighted
-estimator's :func:`~pipeline.estimation.normal_equations.solve_ml` (every
+estimator's :func:`~pipeline.estimation.ml_solver.solve_ml` (every
 problem its own Levenberg-Marquardt damping, acceptance and convergence test);
 the single path adds what only it needs (input checks naming the fault, a
 rank test per iteration, histories). The paper's batched form runs a fixed
@@ -129,6 +129,7 @@ from pipeline.estimation.ml import (
     WeightedML,
     choose_fallback,
 )
+from pipeline.estimation.ml_solver import ml_terms
 from pipeline.estimation.normal_equations import (  # noqa: F401  (the private two: for the tests)
     _paper_moments,
     _residual_cholesky,
@@ -136,7 +137,6 @@ from pipeline.estimation.normal_equations import (  # noqa: F401  (the private t
     euler_zyx_partials,
     euler_zyx_rate_matrix,
     inverse_sym3,
-    ml_terms,
     paper_normal_equations,
     paper_residual_and_jacobian,
     residual_jacobian_xi,

@@ -19,7 +19,7 @@ Registered (by :mod:`pipeline.estimation.estimators`):
 One implementation for one problem and for M
 --------------------------------------------
 :meth:`WeightedML.estimate` is the batch of one of :meth:`WeightedML.estimate_batch`:
-both run :func:`_weighted_ml`, i.e. :func:`pipeline.estimation.normal_equations.solve_ml`
+both run :func:`_weighted_ml`, i.e. :func:`pipeline.estimation.ml_solver.solve_ml`
 (Levenberg-Marquardt with every problem's own damping, steps and acceptance
 on the exact cost, converged at its stationary point); the single form adds
 the input checks that name the fault, the rank test per iteration and the
@@ -49,16 +49,13 @@ from pipeline.estimation.base import (
 )
 from pipeline.estimation.consistency import CONSISTENCY_LEVEL, _chi2_ppf, disagreement, residual_p_value
 from pipeline.estimation.fusion import Measurement, kalman_fuse
+from pipeline.estimation.ml_solver import ML_BLOCK_ELEMENTS, MLProblem, ml_covariance, solve_ml
 from pipeline.estimation.normal_equations import (
     _LOSSES,
-    ML_BLOCK_ELEMENTS,
-    MLProblem,
     _as_covs,
     _residual_cholesky,
     _sym,
     inverse_sym3,
-    ml_covariance,
-    solve_ml,
 )
 
 __all__ = ["WeightedML", "GaussianML", "FusedML", "KalmanFused", "ML_TOL_SIGMA", "ML_MAX_ITER", "ML_BLOCK_ELEMENTS",
@@ -160,14 +157,14 @@ class WeightedML(Estimator):
     ``sum rho' J^T S^-1 J`` (with the Huber loss's Newton curvature where few
     pairs are in its linear zone), steps accepted where the same cost does not
     rise, converged when the step to the stationary point is below
-    :data:`ML_TOL_SIGMA` sigmas (:func:`pipeline.estimation.normal_equations.ml_terms`,
-    :func:`~pipeline.estimation.normal_equations.solve_ml`). The start is the
+    :data:`ML_TOL_SIGMA` sigmas (:func:`pipeline.estimation.ml_solver.ml_terms`,
+    :func:`~pipeline.estimation.ml_solver.solve_ml`). The start is the
     closed form weighted by ``1 / trace(S_i)`` (trace is rotation invariant).
     Then pairs with ``d_i > outlier_threshold`` are flagged, excluded and the
     problem is re-solved once from the current estimate. The covariance is the
     inverse Fisher information of the inliers at the solution,
     ``(sum J^T S^-1 J)^-1``, with a robust loss the M-estimator's sandwich
-    with its weights ``rho'`` (:func:`~pipeline.estimation.normal_equations.ml_covariance`:
+    with its weights ``rho'`` (:func:`~pipeline.estimation.ml_solver.ml_covariance`:
     the same where no pair is beyond the Huber corner, a little larger, and
     honest, where some are).
 

@@ -1,0 +1,524 @@
+"""The weighted maximum likelihood's batched solver: its exact cost, gradient and matrix, and Levenberg-Marquardt.
+
+What :class:`pipeline.estimation.ml.WeightedML` (and the Gaussian and fused
+estimators on it) solves with, one problem being the batch of one: the exact
+Gaussian cost of the points' residuals under ``S(R) = cp + R ca R^T``, its
+gradient (with the ``dS/dR`` term) and Gauss-Newton matrix, :func:`ml_terms`
+(:class:`MLProblem` holds a batch's points and covariances); the
+Levenberg-Marquardt that every problem of a batch runs on them,
+:func:`solve_ml`; the covariance at the estimate, :func:`ml_covariance`;
+:func:`information_sum`, ``sum w K^T C K`` on the planes.
+
+Layout: a vector field is (3, N, M) and a symmetric 3x3 field (6, N, M) in the
+order xx, yy, zz, xy, xz, yz (component first, trial last), and a per-trial
+rotation (3, 3, M): every operation is then an elementwise one on contiguous
+(N, M) planes with the trial's numbers broadcast along the fast axis, and a
+sum over the points is a sum over axis 0. Few problems (at most
+:data:`ML_SMALL_ELEMENTS` points x trials) run in a matrix form on (M, N, ...)
+arrays instead (:func:`_ml_terms_small`; the same numbers to rounding).
+
+Part of :mod:`pipeline.estimation.normal_equations` until it was split by idea;
+it takes the residual algebra it shares (``_sym``, the robust losses ``_rho``,
+the pose update ``_apply_step``) from there. Pure numpy; no file I/O.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.estimation.normal_equations import _apply_step, _rho, _sym
+
+__all__ = [
+    "MLProblem",
+    "ml_terms",
+    "ml_covariance",
+    "solve_ml",
+    "information_sum",
+]
+
+#: Packed index of entry (i, j) of a symmetric 3x3 field.
+_SYM_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+_SYM_INDEX = ((0, 3, 4), (3, 1, 5), (4, 5, 2))
+#: Levenberg-Marquardt: the damping of a first rejected step (every problem starts undamped, at
+#: Gauss-Newton's step; a rejected step multiplies the damping by 10, an accepted one divides it by 10,
+#: down to 0 below ``LM_LAMBDA_MIN``) and the damping at which a problem gives up.
+LM_LAMBDA0 = 1e-4
+LM_LAMBDA_MIN = 1e-9
+LM_LAMBDA_MAX = 1e12
+#: Problems of at most this many points x trials are evaluated in the matrix form (:class:`MLProblem`).
+ML_SMALL_ELEMENTS = 2048
+#: Points x trials of a block of the trial-last planes (they stay in cache): the batched estimators
+#: solve in blocks of about this size.
+ML_BLOCK_ELEMENTS = 16_000
+
+
+def _trials_last(a: np.ndarray) -> np.ndarray:
+    """(M, N, 3) -> (3, N, M) contiguous."""
+    return np.ascontiguousarray(np.moveaxis(a, (0, 1, 2), (2, 1, 0)))
+
+
+def _sym_trials_last(C: np.ndarray) -> np.ndarray:
+    """(M, N, 3, 3) symmetric -> (6, N, M) contiguous (off the diagonal ``0.5 (C_ij + C_ji)``, as
+    :func:`_as_covs` symmetrises one problem's)."""
+    out = np.empty((6, C.shape[1], C.shape[0]))
+    for k, (i, j) in enumerate(_SYM_PAIRS):
+        out[k] = C[:, :, i, j].T if i == j else (0.5 * (C[:, :, i, j] + C[:, :, j, i])).T
+    return out
+
+
+def _rot_sym(Rc: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``R C R^T`` of a (6, N, M) field with (3, 3, N, M) rotations (:func:`_planes`)."""
+    c = [[C[_SYM_INDEX[i][j]] for j in range(3)] for i in range(3)]
+    A = []  # A = R C, row by row
+    for i in range(3):
+        row = []
+        for j in range(3):
+            a = Rc[i, 0] * c[0][j]
+            a += Rc[i, 1] * c[1][j]
+            a += Rc[i, 2] * c[2][j]
+            row.append(a)
+        A.append(row)
+    out = np.empty_like(C)
+    for k, (i, j) in enumerate(_SYM_PAIRS):
+        o = out[k]
+        np.multiply(A[i][0], Rc[j, 0], out=o)
+        o += A[i][1] * Rc[j, 1]
+        o += A[i][2] * Rc[j, 2]
+    return out
+
+
+def _inv_sym(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of a (6, ...) symmetric field and whether each matrix is positive definite."""
+    a, e, i, b, c, f = S
+    W = np.empty_like(S)
+    A, B, C, E, F, I = W[0], W[3], W[4], W[1], W[5], W[2]
+    np.multiply(e, i, out=A)
+    A -= f * f
+    np.multiply(c, f, out=B)
+    B -= b * i
+    np.multiply(b, f, out=C)
+    C -= c * e
+    np.multiply(a, i, out=E)
+    E -= c * c
+    np.multiply(c, b, out=F)
+    F -= a * f
+    np.multiply(a, e, out=I)
+    I -= b * b
+    det = a * A
+    det += b * B
+    det += c * C
+    pd = (a > 0) & (I > 0) & (det > 0)
+    det[~pd] = np.nan
+    np.divide(1.0, det, out=det)
+    W *= det
+    return W, pd
+
+
+def _sym_mv(S: np.ndarray, v) -> list:
+    """``S v`` of a (6, ...) symmetric field and a 3-vector field."""
+    out = []
+    for i in range(3):
+        k0, k1, k2 = _SYM_INDEX[i]
+        o = S[k0] * v[0]
+        o += S[k1] * v[1]
+        o += S[k2] * v[2]
+        out.append(o)
+    return out
+
+
+def _cross(a, b) -> list:
+    out = []
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        o = a[j] * b[k]
+        o -= a[k] * b[j]
+        out.append(o)
+    return out
+
+
+def _planes(R: np.ndarray, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A trial's rotation and translation repeated over its ``n`` points: (3, 3, n, M) and (3, n, M)
+    (an elementwise operation with a full plane is ~3x faster than one broadcasting a row)."""
+    M = R.shape[0]
+    Rc = np.empty((3, 3, n, M))
+    Rc[...] = np.moveaxis(R, 0, -1)[:, :, None, :]
+    tc = np.empty((3, n, M))
+    tc[...] = t.T[:, None, :]
+    return Rc, tc
+
+
+def _rotate_points(Rc: np.ndarray, tc: np.ndarray, p: np.ndarray) -> list:
+    """``R p + t`` of a (3, N, M) field with (3, 3, N, M) rotations and (3, N, M) translations (:func:`_planes`)."""
+    out = []
+    for i in range(3):
+        o = Rc[i, 0] * p[0]
+        o += Rc[i, 1] * p[1]
+        o += Rc[i, 2] * p[2]
+        o += tc[i]
+        out.append(o)
+    return out
+
+
+def information_sum(C: np.ndarray, q, w: np.ndarray | None = None) -> np.ndarray:
+    """``sum_n w_n K_n^T C_n K_n`` (M, 6, 6) for a (6, N, M) symmetric field, ``K_n = [-I, skew(q_n)]``.
+
+    ``K`` is the residual Jacobian of :func:`residual_jacobian_xi`, so the
+    blocks are ``[[C, -C skew(q)], [skew(q) C, -skew(q) C skew(q)]]``. With
+    ``C = S^-1`` it is the weighted estimator's normal matrix
+    (``sum J^T W J``); with ``C = S`` the meat of a sandwich covariance.
+    """
+    Cw = C if w is None else C * w
+    rows = [[Cw[_SYM_INDEX[i][j]] for j in range(3)] for i in range(3)]
+    P = [_cross(rows[i], q) for i in range(3)]  # P = C skew(q): row i is c_i x q
+    M = C.shape[-1]
+    H = np.empty((M, 6, 6))
+    for k, (i, j) in enumerate(_SYM_PAIRS):
+        H[:, i, j] = H[:, j, i] = Cw[k].sum(0)
+        # bottom-right: -skew(q) P, entry (i, j) = -(q x P[:, j])_i
+        a, b = (i + 1) % 3, (i + 2) % 3
+        d = q[a] * P[b][j]
+        d -= q[b] * P[a][j]
+        H[:, 3 + i, 3 + j] = H[:, 3 + j, 3 + i] = -d.sum(0)
+    for i in range(3):
+        for j in range(3):
+            H[:, i, 3 + j] = H[:, 3 + j, i] = -P[i][j].sum(0)
+    return H
+
+
+class MLProblem:
+    """M problems of paired points, built once per solve: in the trial-last layout (see above) for
+    many, as (M, N, ...) arrays for few (at most :data:`ML_SMALL_ELEMENTS` points x trials, e.g. one
+    problem: there numpy's per-call cost dominates, and the matrix form makes fewer calls).
+
+    Parameters
+    ----------
+    pp, pa : (M, N, 3) float, mm
+    cp, ca : (M, N, 3, 3) float, mm^2
+    small : bool, optional
+        The layout; default by size.
+    """
+
+    __slots__ = ("pp", "pa", "cp", "ca", "small")
+
+    def __init__(self, pp, pa, cp, ca, *, small: bool | None = None):
+        M, N = np.shape(pp)[:2]
+        self.small = M * N <= ML_SMALL_ELEMENTS if small is None else bool(small)
+        if self.small:
+            self.pp, self.pa = np.asarray(pp, dtype=float), np.asarray(pa, dtype=float)
+            self.cp, self.ca = (_sym(np.asarray(C, dtype=float)) for C in (cp, ca))
+        else:
+            self.pp, self.pa = _trials_last(pp), _trials_last(pa)
+            self.cp, self.ca = _sym_trials_last(cp), _sym_trials_last(ca)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(M, N)``."""
+        return self.pp.shape[:2] if self.small else (self.pp.shape[2], self.pp.shape[1])
+
+    def take(self, idx) -> "MLProblem":
+        """The problems ``idx`` (an index array) alone."""
+        out = object.__new__(MLProblem)
+        out.small = self.small
+        sel = (lambda a: a[idx]) if self.small else (lambda a: a[..., idx])
+        out.pp, out.pa, out.cp, out.ca = (sel(a) for a in (self.pp, self.pa, self.cp, self.ca))
+        return out
+
+
+def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, loss: str = "linear", f2: float = 1.0,
+             *, exact: bool = True, newton: bool = False, hessian: bool = True, sandwich: bool = False):
+    """The (robust) maximum-likelihood cost of M problems at ``(R, t)``, its gradient and a Gauss-Newton matrix.
+
+    The cost of a problem is ``0.5 f2 sum_n mask_n rho(d_n^2 / f2)`` with the
+    squared Mahalanobis distance ``d_n^2 = r_n^T S_n(R)^-1 r_n`` of the residual
+    ``r_n = pp_n - R pa_n - t`` and its covariance ``S_n(R) = cp_n + R ca_n R^T``
+    *at this R* (for ``loss="linear"``, ``0.5 sum d^2``: the negative log
+    likelihood with the true points eliminated, up to a constant). Its exact
+    gradient w.r.t. the left perturbation ``xi`` (``T <- exp_se3(xi) @ T``),
+    with ``u = S^-1 r`` and the IRLS weight ``w = mask rho'``::
+
+        g_rho   = -sum w u
+        g_omega =  sum w (u x q + u x (R ca R^T) u)          q = R pa + t
+
+    where the last term is ``dS/dR`` (``exact``; without it, the frozen-``S``
+    equations of iteratively re-weighted least squares, whose root is biased
+    by ``F^-1 grad(0.5 log det S)`` when both sets are anisotropic). ``H`` is
+    ``sum w J^T S^-1 J`` (Gauss-Newton, ``J`` of :func:`residual_jacobian_xi`);
+    with ``newton`` the Huber loss's curvature along the residual is removed
+    for the pairs in its linear zone (trials with at most a third of them
+    there), so that the step is Newton's near the solution.
+
+    Parameters
+    ----------
+    prob : MLProblem
+    R : (M, 3, 3), t : (M, 3)
+    mask : (N, M) float
+        1 for the pairs in the cost, 0 for the others.
+    loss : {"linear", "huber", "cauchy"}
+    f2 : float
+        The loss scale squared (Mahalanobis units).
+
+    Returns
+    -------
+    cost : (M,) float
+    g : (M, 6) float
+    H : (M, 6, 6) float or None
+        None without ``hessian``.
+    d2 : (N, M) float
+        Every pair's squared Mahalanobis distance (masked or not).
+    pd : (M,) bool
+        Every ``S_n`` positive definite.
+    B : (M, 6, 6) float
+        With ``sandwich``: ``sum w^2 J^T S^-1 J`` (the covariance of the score), as a 6th value.
+
+    The same numbers (to rounding; tested) in either of :class:`MLProblem`'s layouts.
+    """
+    if prob.small:
+        return _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
+    pa, pp = prob.pa, prob.pp
+    Rc, tc = _planes(R, t, pa.shape[1])
+    q = _rotate_points(Rc, tc, pa)
+    r = [pp[i] - q[i] for i in range(3)]
+    Ca = _rot_sym(Rc, prob.ca)
+    W, pd = _inv_sym(prob.cp + Ca)
+    u = _sym_mv(W, r)
+    d2 = u[0] * r[0]
+    d2 += u[1] * r[1]
+    d2 += u[2] * r[2]
+    pd = pd.all(0) & np.isfinite(d2).all(0)
+    if loss == "linear":
+        w = mask
+        cost = 0.5 * (mask * d2).sum(0)
+    else:
+        rho, drho = _rho(d2 / f2, loss)
+        w = drho * mask
+        cost = 0.5 * f2 * (mask * rho).sum(0)
+    if exact:  # u x q + u x (R ca R^T) u = u x (q + (R ca R^T) u)
+        v = _cross(u, [a + b for a, b in zip(q, _sym_mv(Ca, u))])
+    else:
+        v = _cross(u, q)
+    g = np.empty((R.shape[0], 6))
+    for i in range(3):
+        g[:, i] = -(w * u[i]).sum(0)
+        g[:, 3 + i] = (w * v[i]).sum(0)
+    if not hessian:
+        return cost, g, None, d2, pd
+    H = information_sum(W, q, w)
+    if sandwich:
+        return cost, g, H, d2, pd, (H.copy() if loss == "linear" else information_sum(W, q, w * w))
+    if newton and loss == "huber":
+        lin = (d2 > f2) & (mask > 0)
+        k = np.flatnonzero(lin.any(0) & (lin.sum(0) * 3 <= mask.sum(0)))
+        if len(k):
+            c = np.where(lin[:, k], w[:, k] / np.where(lin[:, k], d2[:, k], 1.0), 0.0)
+            u6 = np.stack([-u[0][:, k], -u[1][:, k], -u[2][:, k], v[0][:, k], v[1][:, k], v[2][:, k]])  # (6, N, K)
+            a = np.ascontiguousarray(np.moveaxis(u6, 2, 0))  # (K, 6, N)
+            H[k] -= (a * np.moveaxis(c, 1, 0)[:, None, :]) @ np.swapaxes(a, 1, 2)
+    return cost, g, H, d2, pd
+
+
+#: :func:`_ml_terms_small`: the cross product by index (``(a x b)_i = a_{i+1} b_{i+2} - a_{i+2} b_{i+1}``) and
+#: ``K = [-I, skew(q)]`` as a constant with ``skew(q)``'s entries (rows, columns, component of q, sign) set.
+_CYC1, _CYC2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+_K_BASE = np.hstack([-np.eye(3), np.zeros((3, 3))])
+_K_ROWS, _K_COLS = np.array([0, 0, 1, 1, 2, 2]), np.array([4, 5, 3, 5, 3, 4])
+_K_SRC, _K_SIGN = np.array([2, 1, 2, 0, 1, 0]), np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+
+
+def _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
+    """:func:`ml_terms` on (M, N, ...) arrays (few problems: fewer, larger numpy calls)."""
+    pp, pa = prob.pp, prob.pa
+    Rt = np.swapaxes(R, -1, -2)
+    q = pa @ Rt + t[:, None, :]
+    r = pp - q
+    Ca = R[:, None] @ prob.ca @ Rt[:, None]
+    S = prob.cp + Ca
+    a = S[..., 0, 0]
+    pd_n = (a > 0) & (a * S[..., 1, 1] - S[..., 0, 1] ** 2 > 0) & (np.linalg.det(S) > 0)
+    W = np.linalg.inv(np.where(pd_n[..., None, None], S, np.eye(3)))
+    u = (W @ r[..., None])[..., 0]
+    d2 = np.einsum("mni,mni->mn", u, r)
+    pd = pd_n.all(1) & np.isfinite(d2).all(1)
+    m = mask.T
+    if loss == "linear":
+        w = m
+        cost = 0.5 * (m * d2).sum(1)
+    else:
+        rho, drho = _rho(d2 / f2, loss)
+        w = drho * m
+        cost = 0.5 * f2 * (m * rho).sum(1)
+    x = q + (Ca @ u[..., None])[..., 0] if exact else q
+    uv = np.concatenate([-u, u[..., _CYC1] * x[..., _CYC2] - u[..., _CYC2] * x[..., _CYC1]], axis=2)  # [-u, u x x]
+    g = np.einsum("mn,mnk->mk", w, uv)
+    if not hessian:
+        return cost, g, None, d2.T, pd
+    K = np.broadcast_to(_K_BASE, q.shape + (6,)).copy()  # [-I, skew(q)]
+    K[..., _K_ROWS, _K_COLS] = q[..., _K_SRC] * _K_SIGN
+    KWK = np.swapaxes(K, -1, -2) @ (W @ K)  # (M, N, 6, 6)
+    H = np.einsum("mn,mnij->mij", w, KWK)
+    if sandwich:
+        return cost, g, H, d2.T, pd, (H.copy() if loss == "linear" else np.einsum("mn,mnij->mij", w * w, KWK))
+    if newton and loss == "huber":
+        lin = (d2 > f2) & (m > 0)
+        k = np.flatnonzero(lin.any(1) & (lin.sum(1) * 3 <= m.sum(1)))
+        if len(k):
+            ck = np.where(lin[k], w[k] / np.where(lin[k], d2[k], 1.0), 0.0)
+            u6 = uv[k]  # (K, N, 6)
+            H[k] -= np.swapaxes(u6 * ck[..., None], 1, 2) @ u6
+    return cost, g, H, d2.T, pd
+
+
+def ml_covariance(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, loss: str = "linear",
+                  f2: float = 1.0) -> np.ndarray:
+    """The covariance (M, 6, 6) of a (robust) maximum-likelihood estimate at ``(R, t)``.
+
+    With the IRLS weights ``w_n = mask_n rho'(d_n^2 / f2)`` at the solution,
+    the M-estimator's sandwich ``A^-1 B A^-1`` with ``A = sum w J^T S^-1 J``
+    and ``B = sum w^2 J^T S^-1 J`` (the score ``w J^T S^-1 r`` has covariance
+    ``w^2 J^T S^-1 J``); for the Gaussian loss (or no pair beyond the Huber
+    corner) ``A = B``, the Fisher information, and the covariance its inverse.
+    NaN where ``A`` is singular.
+    """
+    _, _, A, _, _, B = ml_terms(prob, R, t, mask, loss, f2, sandwich=True)
+    with np.errstate(all="ignore"):
+        Ai = np.linalg.inv(A)
+        return _sym(Ai if loss == "linear" else Ai @ B @ Ai)
+
+
+def _solve6(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``H^-1 g`` for (K, 6, 6) and (K, 6); NaN rows where ``H`` is singular or not finite."""
+    try:
+        return np.linalg.solve(H, g[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.full(g.shape, np.nan)
+        for k in range(len(H)):
+            try:
+                out[k] = np.linalg.solve(H[k], g[k])
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def solve_ml(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, loss: str = "linear", f2: float = 1.0,
+             *, max_iter: int = 50, tol: float = 1e-5, exact: bool = True, newton_after: int = 0, active=None,
+             on_iteration=None, check=None):
+    """Levenberg-Marquardt on the cost of :func:`ml_terms`, M problems at once (one is the batch of one).
+
+    Every problem has its own damping ``lam`` (0 at first: Gauss-Newton's
+    step): the step solves ``(H + lam diag(H)) delta = -g`` and is accepted
+    where it does not raise *the same cost* (``lam`` / 10, 0 below
+    :data:`LM_LAMBDA_MIN`), else ``lam`` x 10 (at least :data:`LM_LAMBDA0`)
+    and retry. A problem has
+    converged when the Gauss-Newton step to the stationary point is below
+    ``tol`` in the metric of ``H`` (the Newton decrement ``sqrt(g^T H^-1 g)``:
+    for the Gaussian loss, ``H`` is the Fisher information, so this is the
+    distance to the stationary point in sigmas of the estimate); it stops
+    unconverged at ``max_iter`` or when ``lam`` exceeds :data:`LM_LAMBDA_MAX`.
+
+    Parameters
+    ----------
+    prob : MLProblem
+    R : (M, 3, 3), t : (M, 3)
+        The start.
+    mask : (N, M) float
+    loss, f2, exact
+        As in :func:`ml_terms`.
+    max_iter : int
+    tol : float
+        Stationarity threshold, sigmas.
+    newton_after : int
+        Iterations after which the Huber loss's Newton curvature is used.
+    active : (M,) bool, optional
+        The problems to solve (the others are returned at their start, ``ok`` False).
+    on_iteration : callable, optional
+        ``on_iteration(R, t, cost)`` at the start and after every iteration (for one problem's history).
+    check : callable, optional
+        ``check(H, iteration)`` before every step (a single problem's rank test).
+
+    Returns
+    -------
+    R : (M, 3, 3), t : (M, 3)
+    converged : (M,) bool
+    iterations : (M,) int
+    cost : (M,) float
+    d2 : (N, M) float
+        Squared Mahalanobis distances at the solution.
+    H : (M, 6, 6) float
+        The Gauss-Newton matrix at the solution (the Fisher information for
+        ``loss="linear"``).
+    ok : (M,) bool
+        Finite, positive-definite problems (the others are left at their start).
+    """
+    M = R.shape[0]
+    R, t = np.array(R, dtype=float), np.array(t, dtype=float)
+    cost, g, H, d2, ok = ml_terms(prob, R, t, mask, loss, f2, exact=exact)
+    ok &= np.isfinite(cost) & np.all(np.isfinite(g), axis=1)
+    if active is not None:
+        ok &= active
+    if on_iteration is not None:
+        on_iteration(R, t, cost)
+    lam = np.zeros(M)
+    conv = np.zeros(M, dtype=bool)
+    iters = np.zeros(M, dtype=int)
+    act = np.flatnonzero(ok)
+    cur, sub, sub_mask = np.arange(M), prob, mask
+    tol2 = tol * tol
+    for it in range(max_iter):
+        if len(act) == 0:
+            break
+        every = len(act) == M  # every problem still iterating: no gathers
+        Ha, ga = (H, g) if every else (H[act], g[act])
+        if check is not None:
+            check(Ha, it + 1)
+        with np.errstate(all="ignore"):
+            d0 = _solve6(Ha, ga)
+            dec2 = (d0 * ga).sum(axis=1)
+        done = (dec2 >= 0) & (dec2 <= tol2)
+        bad = ~np.isfinite(dec2)
+        if done.any() or bad.any():
+            conv[act[done]] = True
+            ok[act[bad]] = False
+            go = ~done & ~bad
+            act, d0 = act[go], d0[go]
+            if len(act) == 0:
+                break
+            if len(act) <= len(cur) // 2:
+                cur, sub, sub_mask = act, prob.take(act), mask[:, act]
+        delta = -d0
+        lam_a = lam[act]
+        damped = np.flatnonzero(lam_a > 0)
+        if len(damped):
+            k = act[damped]
+            Hk = H[k]
+            with np.errstate(all="ignore"):
+                delta[damped] = -_solve6(Hk + lam[k, None, None] * np.einsum("kii->ki", Hk)[:, :, None] * np.eye(6),
+                                         g[k])
+        if len(act) == len(cur):  # the current problems are the active ones
+            pos = slice(None)
+            Rn, tn = _apply_step(R[act] if len(act) < M else R, t[act] if len(act) < M else t, delta)
+        else:
+            Rn, tn = R[cur].copy(), t[cur].copy()
+            pos = np.searchsorted(cur, act)
+            Rn[pos], tn[pos] = _apply_step(R[act], t[act], delta)
+        c2, g2, H2, d22, ok2 = ml_terms(sub, Rn, tn, sub_mask, loss, f2, exact=exact, newton=it >= newton_after)
+        c2p = c2[pos]
+        acc = ok2[pos] & (c2p <= cost[act])  # (a NaN cost is never <=)
+        if acc.all():
+            ia, pa_ = act, pos
+            lam[act] = np.where(lam_a * 0.1 < LM_LAMBDA_MIN, 0.0, lam_a * 0.1)
+        else:
+            ia = act[acc]
+            pa_ = np.flatnonzero(acc) if isinstance(pos, slice) else pos[acc]
+            lam[ia] = np.where(lam[ia] * 0.1 < LM_LAMBDA_MIN, 0.0, lam[ia] * 0.1)
+            rej = act[~acc]
+            lam[rej] = np.maximum(lam[rej] * 10.0, LM_LAMBDA0)
+        if isinstance(pa_, slice) and len(act) == M:
+            R, t, cost, g, H = Rn, tn, c2, g2, H2
+            d2 = d22
+        else:
+            R[ia], t[ia], cost[ia], g[ia], H[ia] = Rn[pa_], tn[pa_], c2[pa_], g2[pa_], H2[pa_]
+            d2[:, ia] = d22[:, pa_]
+        iters[act] += 1
+        if on_iteration is not None:
+            on_iteration(R, t, cost)
+        if not acc.all():
+            act = act[lam[act] <= LM_LAMBDA_MAX]
+    return R, t, conv & ok, iters, cost, d2, H, ok
