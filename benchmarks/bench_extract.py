@@ -49,13 +49,15 @@ def _read_one(p):
 
 def stage_times(images, params) -> dict:
     """Thread CPU ms an image of the extraction's stages (detection, background, edge, limb fits)."""
+    import pipeline.vision.blob_refine as R
     import pipeline.vision.blobs as B
     import pipeline.vision.limb as L
 
-    # each stage wrapped where its caller looks it up: blobs' own stages and the edge fit it
-    # imports, the rays and the limb fit inside the edge fit
-    where = {"_prepare": B, "_detect_once": B, "_refine": B, "_fit_background": B, "_ray_edges": L,
-             "_edge_silhouette": B, "_limb_fit": L}
+    # each stage wrapped where its caller looks it up: the stages extract_blob calls (in blobs),
+    # the background fit and the edge fit the refinement calls (in blob_refine), the rays and
+    # the limb fit inside the edge fit (in limb)
+    where = {"_prepare": B, "_detect_once": B, "_refine": B, "_fit_background": R, "_ray_edges": L,
+             "_edge_silhouette": R, "_limb_fit": L}
     names = list(where)
     acc = dict.fromkeys(names, 0.0)
     saved = {n: getattr(where[n], n) for n in names}
