@@ -14,6 +14,8 @@ unchanged (what is kept was in use a moment before; ``bench_scaling`` quotes it)
 It is a setting of the process, not of a library call: ``basecal`` sets it when
 it starts (forked workers inherit it); a program that calls the pipeline as a
 library may call it too. Elsewhere than on Linux with glibc it does nothing.
+The accuracy report's dask workers are spawned, not forked: they get the same
+idea through glibc's environment variables (``synth.accuracy.montecarlo``).
 """
 
 from __future__ import annotations
