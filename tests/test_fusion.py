@@ -179,3 +179,180 @@ def test_early_outlier_found_by_the_final_recheck():
     assert np.all(np.abs(d) / np.sqrt(np.diag(res.covariance)) < 1.0)
     single_pass = kalman_fuse(bad, recheck=False)
     assert not single_pass.steps[2].gated
+
+
+# --------------------------------------------------------------------------- compact records
+#: A step stored by column holds at most this many bytes (tracemalloc, numbers and flags; the measurement
+#: is referenced), and the FilterStep objects at least this many times more.
+MAX_STEP_BYTES = 600
+STEP_OBJECT_FACTOR = 1.5
+#: A measurement viewing a shared table holds at most this many bytes (its slots and ints).
+MAX_MEASUREMENT_BYTES = 260
+MEASUREMENT_OBJECT_FACTOR = 2.0
+
+
+def _traced_bytes_each(n, *makers):
+    """The bytes an item (tracemalloc) of what each of ``makers`` builds (all kept to the end), and the builds."""
+    import tracemalloc
+
+    sizes, out = [], []
+    tracemalloc.start()
+    try:
+        for make in makers:
+            a0 = tracemalloc.get_traced_memory()[0]
+            out.append(make())
+            sizes.append((tracemalloc.get_traced_memory()[0] - a0) / n)
+    finally:
+        tracemalloc.stop()
+    return sizes, out
+
+
+def _same_step(a, b):
+    ma, mb = a.measurement, b.measurement
+    assert (ma.sensor, ma.point, ma.frame) == (mb.sensor, mb.point, mb.frame)
+    for name in ("p_planned", "p_actual", "cov_planned", "cov_actual"):
+        np.testing.assert_array_equal(getattr(ma, name), getattr(mb, name))
+    np.testing.assert_array_equal(a.T_planned_actual, b.T_planned_actual)
+    assert (a.covariance is None) == (b.covariance is None)
+    if a.covariance is not None:
+        np.testing.assert_array_equal(a.covariance, b.covariance)
+    np.testing.assert_array_equal(a.innovation_mm, b.innovation_mm)
+    assert a.nis == b.nis and type(a.nis) is type(b.nis)
+    assert (a.iterations, a.observable, a.gated) == (b.iterations, b.observable, b.gated)
+    assert type(a.iterations) is int and type(a.observable) is bool and type(a.gated) is bool
+
+
+def test_measurement_round_trip_and_immutable():
+    import pickle
+
+    rng = np.random.default_rng(3)
+    pp, pa = rng.normal(size=3), rng.normal(size=3)
+    m = Measurement(list(pp), pa, CAM_COV, ENC_COV, "camera", np.int64(7), frame=12)
+    np.testing.assert_array_equal(m.p_planned, pp)
+    np.testing.assert_array_equal(m.p_actual, pa)
+    np.testing.assert_array_equal(m.cov_planned, CAM_COV)
+    np.testing.assert_array_equal(m.cov_actual, ENC_COV)
+    assert m.cov_planned.shape == (3, 3) and (m.sensor, m.point, m.frame) == ("camera", 7, 12)
+    assert type(m.point) is int and type(m.frame) is int
+    with pytest.raises(AttributeError, match="immutable"):
+        m.point = 3
+    with pytest.raises(ValueError):  # a view of the read-only row
+        m.p_planned[0] = 1.0
+    back = pickle.loads(pickle.dumps(m))
+    for name in ("p_planned", "p_actual", "cov_planned", "cov_actual"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(m, name))
+    assert (back.sensor, back.point, back.frame) == (m.sensor, m.point, m.frame)
+    assert "point=7" in repr(m)
+    with pytest.raises(ValueError, match="cov_actual must have shape"):
+        Measurement(pp, pa, CAM_COV, np.eye(2), "camera", 0)
+
+
+def test_measurements_share_their_table():
+    from pipeline.estimation.fusion import measurement_rows
+
+    n = 2000
+    rng = np.random.default_rng(4)
+    pp, pa = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    cp, ca = np.broadcast_to(CAM_COV, (n, 3, 3)).copy(), np.broadcast_to(ENC_COV, (n, 3, 3)).copy()
+    table = measurement_rows(pp, pa, cp, ca)
+    (per_shared, per_own), (shared, own) = _traced_bytes_each(
+        n, lambda: [Measurement.from_rows(table, k, "camera", 1000 + k, 3000 + k) for k in range(n)],
+        lambda: [Measurement(pp[k], pa[k], cp[k], ca[k], "camera", 1000 + k, 3000 + k) for k in range(n)])
+    assert per_shared <= MAX_MEASUREMENT_BYTES, per_shared
+    assert per_own >= MEASUREMENT_OBJECT_FACTOR * per_shared, (per_own, per_shared)
+    for k in (0, n // 2, n - 1):
+        np.testing.assert_array_equal(shared[k].p_actual, pa[k])
+        np.testing.assert_array_equal(shared[k].cov_planned, own[k].cov_planned)
+        assert shared[k].p_planned.base is not None  # a view, not a copy
+
+
+def test_filter_steps_round_trip_slices_and_pickle():
+    import pickle
+
+    from pipeline.estimation.fusion import FilterSteps, FusionResult
+
+    rng = np.random.default_rng(5)
+    ms = _measurements(DEFAULT_T_PLANNED_ACTUAL, rng)
+    kf = KalmanFusion(gate=np.inf)
+    made = [kf.update(m) for m in ms[:-1]] + [kf.refuse(ms[-1])]
+    assert made[0].covariance is None and made[0].nis is None and made[-1].gated
+    steps = kf.steps
+    assert isinstance(steps, FilterSteps) and len(steps) == len(made)
+    for a, b in zip(made, steps):
+        _same_step(a, b)
+    _same_step(steps[-1], made[-1])
+    _same_step(steps[-len(made)], made[0])
+    part = steps[2:7:2]
+    assert isinstance(part, tuple) and len(part) == 3
+    _same_step(part[1], made[4])
+    with pytest.raises(IndexError):
+        steps[len(made)]
+    np.testing.assert_array_equal(steps.gated, [s.gated for s in made])
+    np.testing.assert_array_equal(steps.iterations, [s.iterations for s in made])
+    assert steps.measurements == tuple(ms)
+    res = kf.result()
+    n = len(res.steps)
+    kf.update(ms[0])  # the result's steps do not move with the filter
+    assert len(res.steps) == n and len(kf.steps) == n + 1
+    _same_step(res.steps[-1], made[-1])
+    back = pickle.loads(pickle.dumps(res))
+    assert len(back.steps) == n
+    np.testing.assert_array_equal(back.steps[-1].T_planned_actual, made[-1].T_planned_actual)
+    # a FusionResult given a list stores it by column
+    listed = FusionResult(res.T_planned_actual, res.covariance, steps=made)
+    assert isinstance(listed.steps, FilterSteps) and len(listed.steps) == len(made)
+    _same_step(listed.steps[3], made[3])
+    assert "gated" in repr(steps)
+
+
+def test_filter_steps_memory_by_column():
+    from pipeline.estimation.fusion import FilterSteps
+
+    rng = np.random.default_rng(6)
+    ms = _measurements(DEFAULT_T_PLANNED_ACTUAL, rng)
+    kf = KalmanFusion(gate=np.inf)
+    for m in ms:
+        kf.update(m)
+    one = kf.steps[-1]
+    n = 4000
+    def columns():
+        cols = FilterSteps()
+        for _ in range(n):
+            cols.append(one)
+        return cols
+
+    (per_col, per_obj), (cols, objs) = _traced_bytes_each(
+        n, columns, lambda: [type(one)(one.measurement, one.T_planned_actual.copy(), one.covariance.copy(),
+                                       one.innovation_mm.copy(), float(one.nis), int(one.iterations), True)
+                             for _ in range(n)])
+    assert per_col <= MAX_STEP_BYTES, per_col
+    assert per_obj >= STEP_OBJECT_FACTOR * per_col, (per_obj, per_col)
+    assert len(objs) == len(cols)
+
+
+def test_filter_steps_empty_and_across_blocks():
+    import pickle
+
+    from pipeline.estimation.fusion import STEP_BLOCK, FilterSteps
+
+    empty = FilterSteps()
+    assert len(empty) == 0 and empty.gated.shape == (0,) and empty.iterations.dtype == np.int64
+    assert empty[:] == () and list(empty) == []
+    with pytest.raises(IndexError):
+        empty[0]
+    rng = np.random.default_rng(8)
+    ms = _measurements(DEFAULT_T_PLANNED_ACTUAL, rng)
+    kf = KalmanFusion(gate=np.inf)
+    made = [kf.update(m) for m in ms]
+    n = 2 * STEP_BLOCK + 3  # three blocks, the last partly written
+    many = [made[k % len(made)] for k in range(n)]
+    cols = FilterSteps(many)
+    assert len(cols) == n
+    for k in (0, STEP_BLOCK - 1, STEP_BLOCK, 2 * STEP_BLOCK, n - 1):
+        _same_step(cols[k], many[k])
+    np.testing.assert_array_equal(cols.iterations, [s.iterations for s in many])
+    back = pickle.loads(pickle.dumps(cols))
+    back.append(many[0])  # a restored sequence still grows
+    assert len(back) == n + 1
+    _same_step(back[n - 1], many[n - 1])
+    _same_step(back[n], many[0])

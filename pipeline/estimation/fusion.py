@@ -37,13 +37,15 @@ re-weighted at every update, until the rotation is known to
 
 from __future__ import annotations
 
+import operator
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from cameras.transforms import exp_so3, left_jacobian_so3, make_T, nearest_rotation, skew, vec6_from_T
 
-__all__ = ["Measurement", "FilterStep", "FusionResult", "KalmanFusion", "kalman_fuse", "so3_left_jacobian"]
+__all__ = ["Measurement", "measurement_rows", "stack_measurements", "FilterStep", "FilterSteps", "FusionResult", "KalmanFusion", "kalman_fuse", "so3_left_jacobian"]
 
 #: Gauss-Newton stopping rule: step below 1e-9 mm / 1e-12 rad, or a cost
 #: decrease below COST_RTOL of the cost (the floating-point floor of the
@@ -75,9 +77,52 @@ FREEZE_ROT_STD = 1.0e-4
 so3_left_jacobian = left_jacobian_so3
 
 
-@dataclass(frozen=True, slots=True)
+#: A measurement's numbers as one row: ``p_planned`` (3), ``p_actual`` (3), ``cov_planned`` (9, row major),
+#: ``cov_actual`` (9); :class:`Measurement` views its row of a table of these.
+_M_SLICES = {"p_planned": (slice(0, 3), (3,)), "p_actual": (slice(3, 6), (3,)),
+             "cov_planned": (slice(6, 15), (3, 3)), "cov_actual": (slice(15, 24), (3, 3))}
+MEASUREMENT_ROW = 24
+
+
+def measurement_rows(p_planned, p_actual, cov_planned, cov_actual) -> np.ndarray:
+    """The (N, 24) read-only table of N measurements' numbers (the row layout of :class:`Measurement`).
+
+    Parameters
+    ----------
+    p_planned, p_actual : (N, 3) float, mm
+    cov_planned, cov_actual : (N, 3, 3) float, mm²
+    """
+    parts = [np.asarray(a, dtype=float) for a in (p_planned, p_actual, cov_planned, cov_actual)]
+    n = len(parts[0])
+    for name, a, shape in zip(_M_SLICES, parts, ((3,), (3,), (3, 3), (3, 3))):
+        if a.shape != (n,) + shape:
+            raise ValueError(f"measurement {name} must have shape {(n,) + shape}, got {a.shape}")
+    rows = np.concatenate([a.reshape(n, -1) for a in parts], axis=1)
+    rows.flags.writeable = False
+    return rows
+
+
+def stack_measurements(ms) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The numbers of a list of measurements as arrays, in order (their rows gathered; no per-field objects).
+
+    Returns
+    -------
+    p_planned, p_actual : (N, 3) float, mm
+    cov_planned, cov_actual : (N, 3, 3) float, mm²
+    """
+    rows = np.empty((len(ms), MEASUREMENT_ROW))
+    for j, m in enumerate(ms):
+        rows[j] = m._rows[m._k]
+    return rows[:, 0:3], rows[:, 3:6], rows[:, 6:15].reshape(-1, 3, 3), rows[:, 15:24].reshape(-1, 3, 3)
+
+
 class Measurement:
     """One grid point seen from both bases by one sensor.
+
+    Immutable. Its numbers are one row of a (N, 24) table
+    (:func:`measurement_rows`): a run's thousands of measurements share their
+    sensor's table, where each of its own arrays would cost a numpy object
+    (~0.6 KiB a measurement against ~0.15 KiB).
 
     Attributes
     ----------
@@ -85,6 +130,7 @@ class Measurement:
     p_actual : (3,) float, mm, actual frame
     cov_planned : (3, 3) float, mm²
     cov_actual : (3, 3) float, mm²
+        Read-only views of the row.
     sensor : str
         ``"camera"`` or ``"encoders"``.
     point : int
@@ -93,13 +139,47 @@ class Measurement:
         Index in the manifest's ``frames[]`` of the frame whose arrival completed the pair.
     """
 
-    p_planned: np.ndarray
-    p_actual: np.ndarray
-    cov_planned: np.ndarray
-    cov_actual: np.ndarray
-    sensor: str
-    point: int
-    frame: int = -1
+    __slots__ = ("_rows", "_k", "sensor", "point", "frame")
+
+    def __init__(self, p_planned, p_actual, cov_planned, cov_actual, sensor: str, point: int, frame: int = -1):
+        rows = measurement_rows(*(np.asarray(a, dtype=float)[None] for a in (p_planned, p_actual, cov_planned,
+                                                                                cov_actual)))
+        self._set(rows, 0, sensor, point, frame)
+
+    @classmethod
+    def from_rows(cls, rows: np.ndarray, k: int, sensor: str, point: int, frame: int = -1) -> "Measurement":
+        """The measurement of row ``k`` of a table of :func:`measurement_rows` (shared, not copied)."""
+        m = object.__new__(cls)
+        m._set(rows, k, sensor, point, frame)
+        return m
+
+    def _set(self, rows, k, sensor, point, frame) -> None:
+        for name, value in (("_rows", rows), ("_k", int(k)), ("sensor", sensor), ("point", int(point)),
+                            ("frame", int(frame))):
+            object.__setattr__(self, name, value)
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"Measurement is immutable (cannot set {name!r})")
+
+    def __delattr__(self, name):
+        raise AttributeError(f"Measurement is immutable (cannot delete {name!r})")
+
+    def _view(self, name: str) -> np.ndarray:
+        cols, shape = _M_SLICES[name]
+        return self._rows[self._k, cols].reshape(shape)
+
+    p_planned = property(lambda self: self._view("p_planned"), doc="(3,) float, mm, planned frame")
+    p_actual = property(lambda self: self._view("p_actual"), doc="(3,) float, mm, actual frame")
+    cov_planned = property(lambda self: self._view("cov_planned"), doc="(3, 3) float, mm²")
+    cov_actual = property(lambda self: self._view("cov_actual"), doc="(3, 3) float, mm²")
+
+    def __reduce__(self):  # its own row only
+        return (Measurement.from_rows, (self._rows[self._k:self._k + 1].copy(), 0, self.sensor, self.point,
+                                        self.frame))
+
+    def __repr__(self) -> str:
+        return (f"Measurement(sensor={self.sensor!r}, point={self.point}, frame={self.frame}, "
+                f"p_planned={self.p_planned.tolist()}, p_actual={self.p_actual.tolist()})")
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,6 +229,127 @@ class FilterStep:
         }
 
 
+#: :class:`FilterSteps`' float row: ``T_planned_actual`` (16), ``covariance`` (36, NaN when None),
+#: ``innovation_mm`` (3), ``nis`` (NaN when None); its flags: observable, gated, has covariance, has nis.
+_S_T, _S_COV, _S_INNOV, _S_NIS = slice(0, 16), slice(16, 52), slice(52, 55), 55
+STEP_ROW = 56
+#: Rows a block of :class:`FilterSteps` holds.
+STEP_BLOCK = 256
+
+
+class FilterSteps(Sequence):
+    """The filter's steps, in arrival order, stored by column: a sequence of :class:`FilterStep`.
+
+    Each step's numbers are a row of a float table (``T``, covariance,
+    innovation, NIS: 56 numbers), its flags and iteration count rows of small
+    columns, its measurement a reference; the tables grow by blocks of
+    :data:`STEP_BLOCK` rows (no copy, at most a block unused). Indexing makes
+    the :class:`FilterStep` (copies of its arrays), a slice a tuple of them.
+    A 10,000-frame run keeps ~0.5 KiB a step instead of ~0.9 KiB of objects.
+    A row once written never changes, so :meth:`frozen` shares the blocks.
+    """
+
+    __slots__ = ("_blocks", "_m")
+
+    def __init__(self, steps: Iterable[FilterStep] = ()):
+        self._blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (floats, iterations, flags)
+        self._m: list[Measurement] = []
+        for st in steps:
+            self.append(st)
+
+    def append(self, step: FilterStep) -> None:
+        """Add a step at the end."""
+        b, k = divmod(len(self._m), STEP_BLOCK)
+        if b == len(self._blocks):
+            self._blocks.append((np.empty((STEP_BLOCK, STEP_ROW)), np.empty(STEP_BLOCK, dtype=np.int64),
+                                 np.empty((STEP_BLOCK, 4), dtype=bool)))
+        f, i, flags = self._blocks[b]
+        row = f[k]
+        row[_S_T] = np.asarray(step.T_planned_actual, dtype=float).reshape(16)
+        row[_S_COV] = np.nan if step.covariance is None else np.asarray(step.covariance, dtype=float).reshape(36)
+        row[_S_INNOV] = np.asarray(step.innovation_mm, dtype=float).reshape(3)
+        row[_S_NIS] = np.nan if step.nis is None else float(step.nis)
+        i[k] = int(step.iterations)
+        flags[k] = (bool(step.observable), bool(step.gated), step.covariance is not None, step.nis is not None)
+        self._m.append(step.measurement)
+
+    def frozen(self) -> "FilterSteps":
+        """The steps so far, sharing this one's blocks (later appends do not show)."""
+        out = object.__new__(FilterSteps)
+        out._blocks, out._m = list(self._blocks), list(self._m)
+        return out
+
+    def _column(self, c: int) -> np.ndarray:
+        """Column ``c`` (0 floats, 1 iterations, 2 flags) of every step, one array."""
+        if not self._blocks:
+            return (np.empty((0, STEP_ROW)), np.empty(0, dtype=np.int64), np.empty((0, 4), dtype=bool))[c]
+        return np.concatenate([blk[c] for blk in self._blocks])[:len(self._m)]
+
+    def __len__(self) -> int:
+        return len(self._m)
+
+    def _step(self, k: int) -> FilterStep:
+        b, j = divmod(k, STEP_BLOCK)
+        f, i, flags = self._blocks[b]
+        row, (observable, gated, has_cov, has_nis) = f[j], flags[j]
+        return FilterStep(
+            measurement=self._m[k],
+            T_planned_actual=row[_S_T].reshape(4, 4).copy(),
+            covariance=row[_S_COV].reshape(6, 6).copy() if has_cov else None,
+            innovation_mm=row[_S_INNOV].copy(),
+            nis=float(row[_S_NIS]) if has_nis else None,
+            iterations=int(i[j]),
+            observable=bool(observable),
+            gated=bool(gated),
+        )
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return tuple(self._step(j) for j in range(*k.indices(len(self))))
+        n = len(self)
+        k = operator.index(k)
+        if not -n <= k < n:
+            raise IndexError(f"step {k} out of range for {n} steps")
+        return self._step(k % n)
+
+    def __iter__(self):
+        return (self._step(k) for k in range(len(self)))
+
+    @property
+    def gated(self) -> np.ndarray:
+        """(n,) bool: the refused steps (no step made)."""
+        return self._column(2)[:, 1].copy()
+
+    @property
+    def iterations(self) -> np.ndarray:
+        """(n,) int: Gauss-Newton iterations of every step (no step made)."""
+        return self._column(1)
+
+    @property
+    def measurements(self) -> tuple:
+        """The steps' measurements, in order."""
+        return tuple(self._m)
+
+    def __getstate__(self):
+        n = len(self._m)
+        blocks = [tuple(c[:min(STEP_BLOCK, n - b * STEP_BLOCK)].copy() for c in blk)
+                  for b, blk in enumerate(self._blocks) if b * STEP_BLOCK < n]
+        return blocks, list(self._m)
+
+    def __setstate__(self, state):
+        blocks, self._m = state
+        self._blocks = []
+        for blk in blocks:  # full-size blocks again (appends write into the last)
+            full = (np.empty((STEP_BLOCK, STEP_ROW)), np.empty(STEP_BLOCK, dtype=np.int64),
+                    np.empty((STEP_BLOCK, 4), dtype=bool))
+            for dst, src in zip(full, blk):
+                dst[:len(src)] = src
+            self._blocks.append(full)
+
+    def __repr__(self) -> str:
+        return f"FilterSteps({len(self)} steps, {int(self.gated.sum())} gated)"
+
+
 @dataclass(frozen=True)
 class FusionResult:
     """Result of the Kalman fusion.
@@ -158,13 +359,18 @@ class FusionResult:
     T_planned_actual : (4, 4) float
     covariance : (6, 6) float
         Covariance of ``xi`` at the final estimate, order ``[x, y, z, rx, ry, rz]``.
-    steps : list of FilterStep
-        The online estimate after every update, in arrival order.
+    steps : FilterSteps
+        The online estimate after every update, in arrival order (a sequence
+        of :class:`FilterStep`; any iterable of them given is stored so).
     """
 
     T_planned_actual: np.ndarray
     covariance: np.ndarray
-    steps: list = field(default_factory=list)
+    steps: FilterSteps = field(default_factory=FilterSteps)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.steps, FilterSteps):
+            object.__setattr__(self, "steps", FilterSteps(self.steps))
 
     @property
     def n_updates(self) -> int:
@@ -218,7 +424,7 @@ class KalmanFusion:
         self._frozen = (self.A.copy(), self.b.copy(), 0.0, 0)
         self._settled_after = 0
         self._observable = False
-        self.steps: list[FilterStep] = []
+        self.steps = FilterSteps()
 
     # -- the accumulated cost -------------------------------------------------
     def _add(self, m: Measurement, R: np.ndarray) -> None:
@@ -232,9 +438,8 @@ class KalmanFusion:
         """
         if not ms:
             return
-        pa = np.array([m.p_actual for m in ms], float)
-        z = np.array([m.p_planned for m in ms], float)
-        S = np.array([m.cov_planned for m in ms], float) + R @ np.array([m.cov_actual for m in ms], float) @ R.T
+        z, pa, cp, ca = stack_measurements(ms)
+        S = cp + R @ ca @ R.T
         W = np.linalg.inv(S)
         c = np.hstack([pa, np.ones((len(ms), 1))])
         Wz = (W @ z[:, :, None])[:, :, 0]
@@ -400,7 +605,7 @@ class KalmanFusion:
                 f"the displacement is not observable from {len(self.steps)} measurement(s): "
                 "need at least 3 non-collinear grid points seen from both bases"
             )
-        return FusionResult(T_planned_actual=self.T.copy(), covariance=self.covariance(), steps=list(self.steps))
+        return FusionResult(T_planned_actual=self.T.copy(), covariance=self.covariance(), steps=self.steps.frozen())
 
 
 def measurement_mahalanobis2(m: Measurement, T: np.ndarray) -> float:

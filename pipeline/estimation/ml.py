@@ -48,7 +48,7 @@ from pipeline.estimation.base import (
     check_point_pairs,
 )
 from pipeline.estimation.consistency import CONSISTENCY_LEVEL, _chi2_ppf, disagreement, residual_p_value
-from pipeline.estimation.fusion import Measurement, kalman_fuse
+from pipeline.estimation.fusion import Measurement, kalman_fuse, measurement_rows
 from pipeline.estimation.ml_solver import ML_BLOCK_ELEMENTS, MLProblem, ml_covariance, solve_ml
 from pipeline.estimation.normal_equations import (
     _LOSSES,
@@ -530,17 +530,18 @@ class KalmanFused(Estimator):
         _as_covs(cov_actual, n, "cov_actual")
         Cp = np.broadcast_to(np.zeros((3, 3)) if cov_planned is None else np.asarray(cov_planned, float), (n, 3, 3))
         Ca = np.broadcast_to(np.zeros((3, 3)) if cov_actual is None else np.asarray(cov_actual, float), (n, 3, 3))
-        ms = [Measurement(pp[k], pa[k], Cp[k], Ca[k], "pair" if sensors is None else str(sensors[k]),
-                          k if points is None else int(points[k])) for k in range(n)]
+        table = measurement_rows(pp, pa, Cp, Ca)
+        ms = [Measurement.from_rows(table, k, "pair" if sensors is None else str(sensors[k]),
+                                    k if points is None else int(points[k])) for k in range(n)]
         res = kalman_fuse(ms, **fuse_options)
         T = res.T_planned_actual
         r = pp - apply_T(T, pa)
         d2 = np.einsum("ni,nij,nj->n", r, inverse_sym3(Cp + T[:3, :3] @ Ca @ T[:3, :3].T), r)
-        inliers = np.array([not st.gated for st in res.steps])
+        inliers = ~res.steps.gated
         cost = 0.5 * float(d2[inliers].sum())
         return EstimateResult(
             T_planned_actual=T, covariance=res.covariance, residuals_mm=r, residual_norms_mm=np.linalg.norm(r, axis=1),
-            mahalanobis=np.sqrt(d2), inliers=inliers, iterations=int(sum(st.iterations for st in res.steps)),
+            mahalanobis=np.sqrt(d2), inliers=inliers, iterations=int(res.steps.iterations.sum()),
             converged=True, history=[vec6_from_T(T)], cost_history=[cost], method=self.name, cost=cost,
             info={"fusion": res, "n_outliers": int(n - inliers.sum())},
         )

@@ -18,7 +18,7 @@ import numpy as np
 from cameras.transforms import invert_T, log_se3
 from pipeline.estimation.consistency import CONSISTENCY_LEVEL, Consistency
 from pipeline.estimation.estimators import EstimateResult, estimate_paper_gauss_newton, estimate_weighted
-from pipeline.estimation.fusion import FusionResult, KalmanFusion, Measurement
+from pipeline.estimation.fusion import FusionResult, KalmanFusion, Measurement, measurement_rows, stack_measurements
 from pipeline.estimation.ml import FALLBACK_RULE, SENSOR_ORDER, choose_fallback
 from pipeline.estimation.pairs import PointPairs, check_observable, combine_pairs
 
@@ -104,7 +104,8 @@ class Fusion:
     @property
     def gated(self) -> list[Measurement]:
         """The measurements the filter left out, in arrival order."""
-        return [st.measurement for st in self.result.steps if st.gated]
+        steps = self.result.steps
+        return [m for m, g in zip(steps.measurements, steps.gated) if g]
 
     @property
     def trusted(self) -> bool:
@@ -158,10 +159,10 @@ def _measurements(pairs: dict[str, PointPairs]) -> list[Measurement]:
         pr = pairs.get(sensor)
         if pr is None:
             continue
-        for k in range(len(pr)):
-            frame = int(max(pr.frame_planned[k], pr.frame_actual[k]))  # manifest order is arrival order
-            rows.append(((frame, rank), Measurement(pr.p_planned[k], pr.p_actual[k], pr.cov_planned[k],
-                                                    pr.cov_actual[k], sensor, int(pr.points[k]), frame=frame)))
+        table = measurement_rows(pr.p_planned, pr.p_actual, pr.cov_planned, pr.cov_actual)  # shared by its rows
+        frames = np.maximum(pr.frame_planned, pr.frame_actual).tolist()  # manifest order is arrival order
+        for k, (frame, point) in enumerate(zip(frames, np.asarray(pr.points).tolist())):
+            rows.append(((frame, rank), Measurement.from_rows(table, k, sensor, point, frame)))
     rows.sort(key=lambda r: r[0])
     return [m for _, m in rows]
 
@@ -233,11 +234,10 @@ def fuse_sensors(pairs: dict[str, PointPairs], estimates: dict | None = None,
             kf.refuse(m)
             excluded.append((m, why))
     fres = kf.result()
-    kept = [st.measurement for st in fres.steps if not st.gated]
+    kept = [m for m, g in zip(fres.steps.measurements, fres.steps.gated) if not g]
     # the same objective as the filter: plain weighted least squares, no robust loss
-    batch = estimate_weighted(np.array([m.p_planned for m in kept]), np.array([m.p_actual for m in kept]),
-                              np.array([m.cov_planned for m in kept]), np.array([m.cov_actual for m in kept]),
-                              T0=fres.T_planned_actual, loss="linear", outlier_threshold=None)
+    batch = estimate_weighted(*stack_measurements(kept), T0=fres.T_planned_actual, loss="linear",
+                              outlier_threshold=None)
     d = log_se3(fres.T_planned_actual @ invert_T(batch.T_planned_actual))
     # the estimate is the filter's objective solved in one batch from the filter's end point: every
     # measurement weighted at the final rotation (the filter weighs early ones at the rotation known

@@ -125,7 +125,8 @@ def fusion_json(fusion, rows: MakeRows = list) -> dict:
                                 for m, why in fusion.excluded)})
     if fusion.decision != "kalman":
         entry["filter"] = pose_json(fusion.result.T_planned_actual, fusion.result.covariance)
-    kept = [st.measurement for st in fusion.result.steps if not st.gated]
+    steps = fusion.result.steps
+    kept = [m for m, g in zip(steps.measurements, steps.gated) if not g]
     entry["batch"] = estimate_json(fusion.batch, [m.point for m in kept], "batch weighted, both sensors", rows)
     entry["batch_difference_sigma"] = np.asarray(fusion.batch_difference_sigma, float).tolist()
     return entry
