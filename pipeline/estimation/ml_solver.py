@@ -50,6 +50,9 @@ ML_SMALL_ELEMENTS = 2048
 #: Points x trials of a block of the trial-last planes (they stay in cache): the batched estimators
 #: solve in blocks of about this size.
 ML_BLOCK_ELEMENTS = 16_000
+#: :func:`ml_terms` sums the terms of problems with more points than this over blocks of this many
+#: points: the temporaries are then those of a block.
+ML_POINT_BLOCK = 2048
 
 
 def _trials_last(a: np.ndarray) -> np.ndarray:
@@ -214,6 +217,13 @@ class MLProblem:
         """``(M, N)``."""
         return self.pp.shape[:2] if self.small else (self.pp.shape[2], self.pp.shape[1])
 
+    def points(self, sl: slice) -> "MLProblem":
+        """Every problem's points ``sl`` alone (views)."""
+        out = object.__new__(MLProblem)
+        out.small = self.small
+        out.pp, out.pa, out.cp, out.ca = (a[:, sl] for a in (self.pp, self.pa, self.cp, self.ca))
+        return out
+
     def take(self, idx) -> "MLProblem":
         """The problems ``idx`` (an index array) alone."""
         out = object.__new__(MLProblem)
@@ -273,6 +283,32 @@ def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
     """
     if prob.small:
         return _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
+    M, N = prob.shape
+    if N > ML_POINT_BLOCK and not (newton and loss == "huber"):
+        return _ml_terms_by_points(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
+    return _ml_terms_planes(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
+
+
+def _ml_terms_by_points(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
+    """:func:`ml_terms` of problems with many points, :data:`ML_POINT_BLOCK` points at a time: every term
+    is a sum over the points (``d2`` a column of them, ``pd`` their conjunction), so the temporaries are
+    those of a block (a 10,000-pair problem: ~1 KiB a pair at once otherwise). Not with the Huber loss's
+    Newton curvature, whose use depends on the count of all the points in the linear zone."""
+    N = prob.shape[1]
+    parts = [_ml_terms_planes(prob.points(slice(a, min(a + ML_POINT_BLOCK, N))), R, t,
+                              mask[a:a + ML_POINT_BLOCK], loss, f2, exact, newton, hessian, sandwich)
+             for a in range(0, N, ML_POINT_BLOCK)]
+    cost, g = sum(p[0] for p in parts), sum(p[1] for p in parts)
+    H = None if not hessian else sum(p[2] for p in parts)
+    d2 = np.concatenate([p[3] for p in parts])
+    pd = np.logical_and.reduce([p[4] for p in parts])
+    if sandwich:
+        return cost, g, H, d2, pd, sum(p[5] for p in parts)
+    return cost, g, H, d2, pd
+
+
+def _ml_terms_planes(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
+    """:func:`ml_terms` in the trial-last layout of :class:`MLProblem` (many problems)."""
     pa, pp = prob.pa, prob.pp
     Rc, tc = _planes(R, t, pa.shape[1])
     q = _rotate_points(Rc, tc, pa)
