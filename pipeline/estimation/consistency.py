@@ -239,12 +239,13 @@ def check_consistency(camera, encoders, camera_points=None, encoder_points=None)
     Si_d = np.linalg.solve(S, d)
     frames, diff, pm2 = np.zeros(0, int), np.zeros((0, 3)), np.zeros(0)
     if camera_points is not None and encoder_points is not None:
-        c, e = camera_points.by_frame(), encoder_points.by_frame()
-        both = sorted(set(c) & set(e))
-        if both:
-            frames = np.array(both, int)
-            diff = np.array([c[i][0] - e[i][0] for i in both])
-            Sp = np.array([c[i][1] + e[i][1] for i in both])
+        # the frames with both points, in order (by index: no per-frame objects on a long folder)
+        both, ic, ie = np.intersect1d(np.asarray(camera_points.frames, int), np.asarray(encoder_points.frames, int),
+                                      return_indices=True)
+        if len(both):
+            frames = both
+            diff = camera_points.p_base[ic] - encoder_points.p_base[ie]
+            Sp = camera_points.cov_base[ic] + encoder_points.cov_base[ie]
             pm2 = np.einsum("ni,ni->n", diff, np.linalg.solve(Sp, diff[..., None])[..., 0])
     return Consistency(
         difference=d, covariance=S, mahalanobis2=m2, p_value=_chi2_sf(m2, 6),
