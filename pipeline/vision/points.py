@@ -413,11 +413,12 @@ class CameraPoints:
         return {int(i): (self.p_base[k], self.cov_base[k]) for k, i in enumerate(self.frames)}
 
 
-def _area_std(blobs: list) -> np.ndarray:
-    q = [b.quality for b in blobs]
-    A = np.array([b.area_px2 for b in blobs], dtype=float)
+def _area_std(targets) -> np.ndarray:
+    """:func:`default_area_std` of the accepted blobs of a :class:`pipeline.vision.targets.FrameTargets`
+    (from its columns), (N,) px²."""
     with np.errstate(invalid="ignore"):  # a broken (negative) area is refused by camera_points itself
-        return default_area_std(A, [x.noise_std for x in q], [x.plateau for x in q], [x.edge_width_px for x in q])
+        return default_area_std(targets.area_px2, targets.column("quality.noise_std"),
+                                targets.column("quality.plateau"), targets.column("quality.edge_width_px"))
 
 
 def measure_camera_points(model: CameraModel, blobs, *, pixel_std: float, depth: str = "silhouette") -> CameraPoints:
@@ -440,25 +441,28 @@ def measure_camera_points(model: CameraModel, blobs, *, pixel_std: float, depth:
     if depth not in DEPTH_MODELS:
         raise ValueError(f"depth model must be one of {DEPTH_MODELS}, got {depth!r}")
     s_px = max(float(pixel_std), 1e-3)
-    acc = blobs.accepted
+    # the accepted blobs' numbers by column (no per-frame objects: a long folder's records stay small)
+    cols = blobs.targets
+    frames_ok, uv_all, A_all = cols.frames_ok, cols.centroid_uv, cols.area_px2
+    sA_all = _area_std(cols)
     keep, rejected, whole = [], [], None
-    if acc:
-        uv, A = blobs.centroid_uv, blobs.area_px2
-        s_A = _area_std([t.blob for t in acc])
+    if len(frames_ok):
         try:
-            whole = camera_points(model, uv, A, pixel_std=s_px, area_std_px2=s_A, depth=depth, components=True)
-            keep = list(range(len(acc)))
+            whole = camera_points(model, uv_all, A_all, pixel_std=s_px, area_std_px2=sA_all, depth=depth,
+                                  components=True)
+            keep = list(range(len(frames_ok)))
         except ValueError:  # find the blobs that fail and refuse those alone
-            for k, t in enumerate(acc):
+            for k, t in enumerate(blobs.accepted):
                 try:
-                    camera_points(model, uv[k:k + 1], A[k:k + 1], pixel_std=s_px, area_std_px2=s_A[k:k + 1], depth=depth)
+                    camera_points(model, uv_all[k:k + 1], A_all[k:k + 1], pixel_std=s_px,
+                                  area_std_px2=sA_all[k:k + 1], depth=depth)
                     keep.append(k)
                 except ValueError as exc:
                     rejected.append((t.frame, f"{t.image}: frames[{t.frame}]: no 3-D point from the blob: {exc}"))
     n = len(keep)
-    uv = blobs.centroid_uv[keep] if n else np.zeros((0, 2))
-    A = blobs.area_px2[keep] if n else np.zeros(0)
-    s_A = _area_std([acc[k].blob for k in keep]) if n else np.zeros(0)
+    uv = uv_all[keep] if n else np.zeros((0, 2))
+    A = A_all[keep] if n else np.zeros(0)
+    s_A = sA_all[keep] if n else np.zeros(0)
     if whole is not None:  # every blob gave a point: the first computation stands
         p, C, C_lat, C_area = whole
     elif n:
@@ -467,7 +471,7 @@ def measure_camera_points(model: CameraModel, blobs, *, pixel_std: float, depth:
         p, C_lat, C_area = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
         C = C_lat
     return CameraPoints(
-        frames=np.array([acc[k].frame for k in keep], dtype=int), centroid_uv=uv, area_px2=A, area_std_px2=s_A,
+        frames=np.asarray(frames_ok[keep], dtype=int) if n else np.zeros(0, dtype=int), centroid_uv=uv, area_px2=A, area_std_px2=s_A,
         pixel_std=s_px, p_camera=apply_T(invert_T(model.T_base_camera), p), p_base=p, cov_base=C,
         cov_lateral=C_lat, cov_area=C_area, depth_model=depth, model=model, rejected=tuple(rejected),
     )
