@@ -544,15 +544,12 @@ def _kabsch_rotation(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _kabsch_svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     U, S, Vt = np.linalg.svd(H)
-    V = np.swapaxes(Vt, -1, -2)
-    Ut = np.swapaxes(U, -1, -2)
-    R = V @ Ut
-    d = np.linalg.det(R)  # +-1: flip the last singular direction where V U^T is a reflection
-    flip = d < 0
-    if np.any(flip):
-        V = V.copy()
+    R = np.swapaxes(U @ Vt, -1, -2)  # V U^T
+    flip = np.linalg.det(R) < 0  # +-1: flip the last singular direction where V U^T is a reflection
+    if flip.any():
+        V = np.swapaxes(Vt, -1, -2).copy()
         V[..., :, 2] = np.where(flip[..., None], -V[..., :, 2], V[..., :, 2])
-        R = V @ Ut
+        R = V @ np.swapaxes(U, -1, -2)
     return R, S
 
 

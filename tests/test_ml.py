@@ -240,6 +240,29 @@ def test_a_bad_step_is_refused_and_damped():
     assert np.sqrt(d @ np.linalg.solve(ref.covariance, d)) < 3 * ML_TOL_SIGMA
 
 
+def test_a_problem_whose_residual_covariance_is_not_positive_definite_is_flagged_alone():
+    """The matrix form's fast path (one factorisation for all) falls back per pair: a non-positive-definite
+    S_n, or a NaN, flags its own problem (``pd`` False) and leaves the others' numbers unchanged."""
+    rng = np.random.default_rng(12)
+    probs = [anisotropic_problem(rng, 18) for _ in range(3)]
+    pp, pa, Cp, Ca = (np.stack(a) for a in zip(*[p[1:] for p in probs]))
+    T = np.stack([p[0] for p in probs])
+    mask = np.ones((18, 3))
+    good = [ml_terms(MLProblem(pp[:1], pa[:1], Cp[:1], Ca[:1], small=True), T[:1, :3, :3], T[:1, :3, 3],
+                     mask[:, :1], "linear")]
+    Cp, Ca = Cp.copy(), Ca.copy()
+    Cp[1, 4], Ca[1, 4] = -np.eye(3), np.zeros((3, 3))  # S = -I: not positive definite
+    Cp[2, 7, 0, 0] = np.nan
+    for small in (True, False):
+        with np.errstate(invalid="ignore"):  # the NaN's own problem
+            cost, g, H, d2, pd = ml_terms(MLProblem(pp, pa, Cp, Ca, small=small), T[:, :3, :3], T[:, :3, 3], mask,
+                                          "linear")
+        assert pd.tolist() == [True, False, False]
+        np.testing.assert_allclose(cost[0], good[0][0][0], rtol=ROUNDING)
+        np.testing.assert_allclose(H[0], good[0][2][0], rtol=ROUNDING, atol=ROUNDING * np.abs(H[0]).max())
+        np.testing.assert_allclose(d2[:, 0], good[0][3][:, 0], rtol=ROUNDING)
+
+
 def test_the_two_layouts_give_the_same_numbers():
     """MLProblem's matrix form (few problems) and trial-last planes (many): one cost, gradient, matrix."""
     rng = np.random.default_rng(10)

@@ -276,19 +276,30 @@ def check_point_pairs(p_planned, p_actual) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(
             f"p_planned and p_actual must pair point for point: got {len(pp)} and {len(pa)} points"
         )
-    for name, p in (("p_planned", pp), ("p_actual", pa)):
-        bad = ~np.all(np.isfinite(p), axis=1)
-        if bad.any():
-            rows = np.flatnonzero(bad).tolist()
-            raise DegenerateGeometryError(
-                f"{name} has NaN or infinite coordinates at rows {rows[:10]}{'...' if len(rows) > 10 else ''}; "
-                "drop those pairs from both sets before estimating"
-            )
-    if len(pp) < 3:
+    both = np.stack([pp, pa])  # (2, N, 3): both sets' tests at once (one estimate's fixed cost)
+    if not np.isfinite(both).all():
+        for name, p in (("p_planned", pp), ("p_actual", pa)):
+            bad = ~np.all(np.isfinite(p), axis=1)
+            if bad.any():
+                rows = np.flatnonzero(bad).tolist()
+                raise DegenerateGeometryError(
+                    f"{name} has NaN or infinite coordinates at rows {rows[:10]}{'...' if len(rows) > 10 else ''}; "
+                    "drop those pairs from both sets before estimating"
+                )
+    n = len(pp)
+    if n < 3:
         raise DegenerateGeometryError(
-            f"need at least 3 non-collinear grid points; got {len(pp)} point pair(s)"
+            f"need at least 3 non-collinear grid points; got {n} point pair(s)"
         )
-    for name, p in (("p_planned", pp), ("p_actual", pa)):
+    c = both - both.sum(axis=1, keepdims=True) / n
+    ok = True
+    for l0, l1, l2 in np.linalg.eigvalsh(np.swapaxes(c, 1, 2) @ c).tolist():  # as in _cloud_degeneracy
+        extent = math.sqrt(max(l2, 0.0) / n)
+        off_line = math.sqrt((max(l0, 0.0) + max(l1, 0.0)) / n)
+        ok = ok and extent >= COINCIDENT_ATOL_MM and off_line >= COLLINEAR_RTOL * extent
+    if ok:
+        return pp, pa
+    for name, p in (("p_planned", pp), ("p_actual", pa)):  # which set, and why, in words
         why = _cloud_degeneracy(p, name)
         if why is not None:
             raise DegenerateGeometryError(why)

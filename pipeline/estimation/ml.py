@@ -87,13 +87,14 @@ def _blocks(M: int, N: int):
 
 
 def _weighted_ml(pp, pa, cp, ca, R, t, ok, loss: str, f2: float, threshold, max_iter: int, tol: float, *, mask=None,
-                 on_iteration=None, check=None, validate_inliers=None) -> dict:
+                 on_iteration=None, check=None, validate_inliers=None, symmetric: bool = False) -> dict:
     """Solve M problems from ``(R, t)``: LM on every pair, the outlier test, LM again without the outliers.
 
     In blocks of trials (:func:`_blocks`); the trials whose outlier test
     flags a pair are re-solved together, whatever block they came from.
     Returns a dict of ``R, t, cov, info, ok, converged, iterations, cost, d2 (N, M), mask (N, M), n_out,
     resolved``. ``validate_inliers(mask (N,))`` (one problem) may raise before the re-solve.
+    ``symmetric``: the covariances are symmetric already (:class:`MLProblem`).
     """
     M, N = pp.shape[:2]
     mask = np.ones((N, M)) if mask is None else np.ascontiguousarray(np.asarray(mask, dtype=float).T)
@@ -110,7 +111,7 @@ def _weighted_ml(pp, pa, cp, ca, R, t, ok, loss: str, f2: float, threshold, max_
         iters[b] += it
 
     for b in blocks:
-        probs.append(MLProblem(pp[b], pa[b], cp[b], ca[b]))
+        probs.append(MLProblem(pp[b], pa[b], cp[b], ca[b], symmetric=symmetric))
         solve(b, probs[-1], mask[:, b])
     n_out = np.zeros(M, dtype=int)
     resolved = np.zeros(M, dtype=bool)
@@ -126,7 +127,7 @@ def _weighted_ml(pp, pa, cp, ca, R, t, ok, loss: str, f2: float, threshold, max_
             resolved[redo] = True
             for b in _blocks(len(redo), N):
                 k = redo[b]
-                solve(k, MLProblem(pp[k], pa[k], cp[k], ca[k]), mask[:, k])
+                solve(k, MLProblem(pp[k], pa[k], cp[k], ca[k], symmetric=symmetric), mask[:, k])
     # the covariance: for the Gaussian loss the inverse of the solver's own matrix (the Fisher information
     # of the inliers at the solution); for a robust one the M-estimator's sandwich at the solution
     if loss == "linear":
@@ -245,7 +246,8 @@ class WeightedML(Estimator):
 
         out = _weighted_ml(pp[None], pa[None], Cp[None], Ca[None], T[None, :3, :3], T[None, :3, 3],
                            np.ones(1, dtype=bool), loss, f2, outlier_threshold, max_iter, tol,
-                           on_iteration=on_iteration, check=check, validate_inliers=validate_inliers)
+                           on_iteration=on_iteration, check=check, validate_inliers=validate_inliers,
+                           symmetric=True)  # (_as_covs symmetrised them)
         if not out["ok"][0]:
             _residual_cholesky(out["R"][0], Cp, Ca)
             raise ValueError("the weighted estimator's residual covariances became singular; check them")

@@ -198,16 +198,19 @@ class MLProblem:
     cp, ca : (M, N, 3, 3) float, mm^2
     small : bool, optional
         The layout; default by size.
+    symmetric : bool, optional
+        ``cp`` and ``ca`` are symmetric already (validated ones): the small layout takes them as given.
     """
 
     __slots__ = ("pp", "pa", "cp", "ca", "small")
 
-    def __init__(self, pp, pa, cp, ca, *, small: bool | None = None):
+    def __init__(self, pp, pa, cp, ca, *, small: bool | None = None, symmetric: bool = False):
         M, N = np.shape(pp)[:2]
         self.small = M * N <= ML_SMALL_ELEMENTS if small is None else bool(small)
         if self.small:
             self.pp, self.pa = np.asarray(pp, dtype=float), np.asarray(pa, dtype=float)
-            self.cp, self.ca = (_sym(np.asarray(C, dtype=float)) for C in (cp, ca))
+            self.cp, self.ca = (np.asarray(C, dtype=float) if symmetric else _sym(np.asarray(C, dtype=float))
+                                for C in (cp, ca))
         else:
             self.pp, self.pa = _trials_last(pp), _trials_last(pa)
             self.cp, self.ca = _sym_trials_last(cp), _sym_trials_last(ca)
@@ -359,6 +362,26 @@ _K_ROWS, _K_COLS = np.array([0, 0, 1, 1, 2, 2]), np.array([4, 5, 3, 5, 3, 4])
 _K_SRC, _K_SIGN = np.array([2, 1, 2, 0, 1, 0]), np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
 
 
+def _whiten_small(S: np.ndarray, r: np.ndarray):
+    """``W = S^-1``, ``u = W r``, ``d2 = r^T W r`` (M, N, ...) and ``pd`` (M,): every ``S_n`` of a problem
+    positive definite and its ``d2`` finite; an ``S_n`` that is not is replaced by ``I`` (its problem not pd)."""
+    try:  # the usual case: one factorisation says every S_n is positive definite
+        np.linalg.cholesky(S)
+        W = np.linalg.inv(S)
+        u = (W @ r[..., None])[..., 0]
+        d2 = np.einsum("mni,mni->mn", u, r)
+        if np.isfinite(d2).all():  # (a NaN passes the factorisation: then the test below)
+            return W, u, d2, np.ones(len(S), dtype=bool)
+    except np.linalg.LinAlgError:
+        pass
+    a = S[..., 0, 0]  # Sylvester's criterion, each S_n
+    pd_n = (a > 0) & (a * S[..., 1, 1] - S[..., 0, 1] ** 2 > 0) & (np.linalg.det(S) > 0)
+    W = np.linalg.inv(np.where(pd_n[..., None, None], S, np.eye(3)))
+    u = (W @ r[..., None])[..., 0]
+    d2 = np.einsum("mni,mni->mn", u, r)
+    return W, u, d2, pd_n.all(1) & np.isfinite(d2).all(1)
+
+
 def _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
     """:func:`ml_terms` on (M, N, ...) arrays (few problems: fewer, larger numpy calls)."""
     pp, pa = prob.pp, prob.pa
@@ -367,12 +390,7 @@ def _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich
     r = pp - q
     Ca = R[:, None] @ prob.ca @ Rt[:, None]
     S = prob.cp + Ca
-    a = S[..., 0, 0]
-    pd_n = (a > 0) & (a * S[..., 1, 1] - S[..., 0, 1] ** 2 > 0) & (np.linalg.det(S) > 0)
-    W = np.linalg.inv(np.where(pd_n[..., None, None], S, np.eye(3)))
-    u = (W @ r[..., None])[..., 0]
-    d2 = np.einsum("mni,mni->mn", u, r)
-    pd = pd_n.all(1) & np.isfinite(d2).all(1)
+    W, u, d2, pd = _whiten_small(S, r)
     m = mask.T
     if loss == "linear":
         w = m

@@ -429,8 +429,10 @@ def _as_covs(C, n: int, name: str) -> np.ndarray:
         C = np.broadcast_to(C, (n, 3, 3))
     if C.shape != (n, 3, 3):
         raise ValueError(f"{name} must have shape ({n}, 3, 3) or (3, 3) (mm^2), got {C.shape}")
-    if not np.all(np.isfinite(C)):
+    if not np.isfinite(C).all():
         raise ValueError(f"{name} contains NaN or infinity")
+    if np.array_equal(C, np.swapaxes(C, 1, 2)):  # symmetric as given (the usual case): a copy, as below
+        return np.array(C)
     asym = np.abs(C - np.swapaxes(C, 1, 2)).max(axis=(1, 2))
     scale = np.abs(C).max(axis=(1, 2))
     bad = asym > 1e-9 * np.maximum(scale, 1e-300)
