@@ -485,8 +485,11 @@ def client_for(scheduler):
         environ = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}),
                    "MALLOC_TRIM_THRESHOLD_": 1 << 30, "MALLOC_MMAP_THRESHOLD_": 1 << 28}
         with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+            # the workers' own log is silenced to CRITICAL: a task's failure reaches the client (and the
+            # user) as its exception; what else they log at ERROR is their heartbeat failing while an
+            # interrupted run shuts the scheduler down (a traceback on the terminal after "interrupted")
             cluster = LocalCluster(n_workers=os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR)
+                                   dashboard_address=None, silence_logs=logging.CRITICAL)
         client = Client(cluster)
 
         def close():
