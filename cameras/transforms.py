@@ -544,7 +544,7 @@ def _kabsch_rotation(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _kabsch_svd(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     U, S, Vt = np.linalg.svd(H)
-    R = np.swapaxes(U @ Vt, -1, -2)  # V U^T
+    R = np.ascontiguousarray(np.swapaxes(U @ Vt, -1, -2))  # V U^T (C order: later products round as before)
     flip = np.linalg.det(R) < 0  # +-1: flip the last singular direction where V U^T is a reflection
     if flip.any():
         V = np.swapaxes(Vt, -1, -2).copy()
