@@ -29,3 +29,20 @@ def test_cli_start_up_imports_no_heavy_library():
     mods = set(json.loads(out.stdout))
     loaded = sorted(h for h in HEAVY if h in mods)
     assert loaded == [], f"imported at start-up: {loaded}"
+
+
+def test_a_command_loads_its_own_module_only():
+    """``basecal run`` builds its own parser alone: the other commands' modules (the replanner, the
+    diagnosis, the exporters) are not imported; ``basecal --help`` still lists every command."""
+    code = ("import json, sys\n"
+            "from synth.app.cli import COMMANDS, _command_of, build_parser\n"
+            "p = build_parser(_command_of(['run', 'x']))\n"
+            "mods = sorted(m for m in sys.modules if m.startswith(('synth.app.', 'pipeline.replanning')))\n"
+            "names = [a.dest for a in p._subparsers._group_actions[0]._choices_actions]\n"
+            "full = sorted(build_parser()._subparsers._group_actions[0].choices)\n"
+            "print(json.dumps({'mods': mods, 'names': names, 'full': full, 'all': sorted(n for n, _, _ in COMMANDS)}))")
+    out = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    others = [m for m in out["mods"] if m.endswith(("_cmd", ".demo")) and m != "synth.app.run_cmd"]
+    assert others == [] and not any(m.startswith("pipeline.replanning") for m in out["mods"]), out["mods"]
+    assert "synth.app.run_cmd" in out["mods"] and out["names"] == ["run"]
+    assert out["full"] == out["all"]

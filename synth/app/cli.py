@@ -20,25 +20,27 @@ import os
 import re
 import sys
 
+import importlib
+
 from synth.app.common import DEMO_DATASET, CLIError
-from synth.app.demo import add_demo_parser
-from synth.app.diagnose_cmd import add_diagnose_parser, add_suite_parser
-from synth.app.dotgrid_cmd import add_dotgrid_parser
-from synth.app.export_cmd import add_export_parser
-from synth.app.generate_cmd import add_generate_parser
-from synth.app.import_cmd import add_import_parser
-from synth.app.validate_cmd import add_validate_parser
-from synth.app.replan_cmd import add_replan_parser
-from synth.app.report_cmd import add_report_parser
-from synth.app.run_cmd import add_run_parser
 from synth.app.runtime import retain_freed_memory
 
 __all__ = ["main", "build_parser", "DEMO_DATASET", "CLIError", "COMMANDS"]
 
-#: The sub-commands, in the order ``basecal --help`` lists them.
-COMMANDS = (add_generate_parser, add_run_parser, add_replan_parser, add_report_parser, add_demo_parser,
-            add_import_parser, add_validate_parser, add_export_parser, add_diagnose_parser, add_suite_parser,
-            add_dotgrid_parser)
+#: The sub-commands, in the order ``basecal --help`` lists them: ``(name, module, parser function)``.
+#: A command's module (and what it imports) is loaded only when the command is built: ``basecal run``
+#: does not import the replanner, the diagnosis or the exporters (0.15 s of its start-up).
+COMMANDS = (("generate", "synth.app.generate_cmd", "add_generate_parser"),
+            ("run", "synth.app.run_cmd", "add_run_parser"),
+            ("replan", "synth.app.replan_cmd", "add_replan_parser"),
+            ("report", "synth.app.report_cmd", "add_report_parser"),
+            ("demo", "synth.app.demo", "add_demo_parser"),
+            ("import", "synth.app.import_cmd", "add_import_parser"),
+            ("validate", "synth.app.validate_cmd", "add_validate_parser"),
+            ("export", "synth.app.export_cmd", "add_export_parser"),
+            ("diagnose", "synth.app.diagnose_cmd", "add_diagnose_parser"),
+            ("diagnose-suite", "synth.app.diagnose_cmd", "add_suite_parser"),
+            ("dotgrid", "synth.app.dotgrid_cmd", "add_dotgrid_parser"))
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,13 +51,21 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"basecal: error: {cmd}{message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``basecal``."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of ``basecal``: every command, or ``command``'s alone (one of :data:`COMMANDS`)."""
     p = _Parser(prog="basecal", description="Calibrate a manipulator's base displacement T_planned_actual.")
     sub = p.add_subparsers(dest="command", required=True)
-    for add in COMMANDS:
-        add(sub)
+    for name, module, function in COMMANDS:
+        if command is None or name == command:
+            getattr(importlib.import_module(module), function)(sub)
     return p
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The command a command line names (its first word, when it is one of :data:`COMMANDS`), else None:
+    ``basecal --help``, a mistyped command and the like get the parser of every command."""
+    first = argv[0] if argv else None
+    return first if first in {name for name, _, _ in COMMANDS} else None
 
 
 #: Exceptions whose message is written for the user (the rest are internal and say so).
@@ -76,7 +86,8 @@ def user_message(exc: BaseException) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``basecal`` console script."""
     retain_freed_memory()  # freed image buffers stay for the next image (synth.app.runtime)
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     try:
         rc = int(args.func(args) or 0)
