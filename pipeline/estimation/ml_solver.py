@@ -292,6 +292,15 @@ def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
     return _ml_terms_planes(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
 
 
+def _weights_and_cost(d2: np.ndarray, mask: np.ndarray, loss: str, f2: float, axis: int):
+    """The IRLS weights ``w = mask rho'(d2 / f2)`` and the cost ``0.5 f2 sum mask rho`` over the points'
+    ``axis`` (the linear loss: ``mask`` and ``0.5 sum mask d2``), in either layout of :class:`MLProblem`."""
+    if loss == "linear":
+        return mask, 0.5 * (mask * d2).sum(axis)
+    rho, drho = _rho(d2 / f2, loss)
+    return drho * mask, 0.5 * f2 * (mask * rho).sum(axis)
+
+
 def _ml_terms_by_points(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
     """:func:`ml_terms` of problems with many points, :data:`ML_POINT_BLOCK` points at a time: every term
     is a sum over the points (``d2`` a column of them, ``pd`` their conjunction), so the temporaries are
@@ -323,13 +332,7 @@ def _ml_terms_planes(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwic
     d2 += u[1] * r[1]
     d2 += u[2] * r[2]
     pd = pd.all(0) & np.isfinite(d2).all(0)
-    if loss == "linear":
-        w = mask
-        cost = 0.5 * (mask * d2).sum(0)
-    else:
-        rho, drho = _rho(d2 / f2, loss)
-        w = drho * mask
-        cost = 0.5 * f2 * (mask * rho).sum(0)
+    w, cost = _weights_and_cost(d2, mask, loss, f2, 0)
     if exact:  # u x q + u x (R ca R^T) u = u x (q + (R ca R^T) u)
         v = _cross(u, [a + b for a, b in zip(q, _sym_mv(Ca, u))])
     else:
@@ -392,13 +395,7 @@ def _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich
     S = prob.cp + Ca
     W, u, d2, pd = _whiten_small(S, r)
     m = mask.T
-    if loss == "linear":
-        w = m
-        cost = 0.5 * (m * d2).sum(1)
-    else:
-        rho, drho = _rho(d2 / f2, loss)
-        w = drho * m
-        cost = 0.5 * f2 * (m * rho).sum(1)
+    w, cost = _weights_and_cost(d2, m, loss, f2, 1)
     x = q + (Ca @ u[..., None])[..., 0] if exact else q
     uv = np.concatenate([-u, u[..., _CYC1] * x[..., _CYC2] - u[..., _CYC2] * x[..., _CYC1]], axis=2)  # [-u, u x x]
     g = np.einsum("mn,mnk->mk", w, uv)
