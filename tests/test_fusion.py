@@ -292,12 +292,16 @@ def test_filter_steps_round_trip_slices_and_pickle():
     assert steps.measurements == tuple(ms)
     res = kf.result()
     n = len(res.steps)
-    kf.update(ms[0])  # the result's steps do not move with the filter
+    kf.update(ms[0])  # the result's steps do not move with the filter, nor the filter's with the result
     assert len(res.steps) == n and len(kf.steps) == n + 1
     _same_step(res.steps[-1], made[-1])
     back = pickle.loads(pickle.dumps(res))
     assert len(back.steps) == n
     np.testing.assert_array_equal(back.steps[-1].T_planned_actual, made[-1].T_planned_actual)
+    after = kf.steps[n]
+    res.steps.append(made[0])
+    _same_step(kf.steps[n], after)
+    _same_step(res.steps[n], made[0])
     # a FusionResult given a list stores it by column
     listed = FusionResult(res.T_planned_actual, res.covariance, steps=made)
     assert isinstance(listed.steps, FilterSteps) and len(listed.steps) == len(made)

@@ -45,7 +45,8 @@ import numpy as np
 
 from cameras.transforms import exp_so3, left_jacobian_so3, make_T, nearest_rotation, skew, vec6_from_T
 
-__all__ = ["Measurement", "measurement_rows", "stack_measurements", "FilterStep", "FilterSteps", "FusionResult", "KalmanFusion", "kalman_fuse", "so3_left_jacobian"]
+__all__ = ["Measurement", "measurement_rows", "stack_measurements", "FilterStep", "FilterSteps", "FusionResult",
+           "KalmanFusion", "kalman_fuse", "so3_left_jacobian"]
 
 #: Gauss-Newton stopping rule: step below 1e-9 mm / 1e-12 rad, or a cost
 #: decrease below COST_RTOL of the cost (the floating-point floor of the
@@ -173,9 +174,9 @@ class Measurement:
     cov_planned = property(lambda self: self._view("cov_planned"), doc="(3, 3) float, mm²")
     cov_actual = property(lambda self: self._view("cov_actual"), doc="(3, 3) float, mm²")
 
-    def __reduce__(self):  # its own row only
-        return (Measurement.from_rows, (self._rows[self._k:self._k + 1].copy(), 0, self.sensor, self.point,
-                                        self.frame))
+    def __reduce__(self):  # its own row only (through the constructor: a read-only row of its own)
+        return (Measurement, (self.p_planned, self.p_actual, self.cov_planned, self.cov_actual, self.sensor,
+                              self.point, self.frame))
 
     def __repr__(self) -> str:
         return (f"Measurement(sensor={self.sensor!r}, point={self.point}, frame={self.frame}, "
@@ -246,7 +247,7 @@ class FilterSteps(Sequence):
     :data:`STEP_BLOCK` rows (no copy, at most a block unused). Indexing makes
     the :class:`FilterStep` (copies of its arrays), a slice a tuple of them.
     A 10,000-frame run keeps ~0.5 KiB a step instead of ~0.9 KiB of objects.
-    A row once written never changes, so :meth:`frozen` shares the blocks.
+    A row once written never changes, so :meth:`frozen` shares the full blocks.
     """
 
     __slots__ = ("_blocks", "_m")
@@ -274,9 +275,13 @@ class FilterSteps(Sequence):
         self._m.append(step.measurement)
 
     def frozen(self) -> "FilterSteps":
-        """The steps so far, sharing this one's blocks (later appends do not show)."""
+        """The steps so far: later appends to either do not show in the other (the full blocks, never
+        written again, are shared; the partly written last one is copied)."""
         out = object.__new__(FilterSteps)
-        out._blocks, out._m = list(self._blocks), list(self._m)
+        blocks = list(self._blocks)
+        if len(self._m) % STEP_BLOCK:
+            blocks[-1] = tuple(c.copy() for c in blocks[-1])
+        out._blocks, out._m = blocks, list(self._m)
         return out
 
     def _column(self, c: int) -> np.ndarray:
