@@ -263,6 +263,41 @@ def test_a_problem_whose_residual_covariance_is_not_positive_definite_is_flagged
         np.testing.assert_allclose(d2[:, 0], good[0][3][:, 0], rtol=ROUNDING)
 
 
+def test_a_singular_residual_covariance_is_named_as_such():
+    """A rank-2 covariance on one side and none on the other: S_0 singular (Cholesky may still pass on a
+    rounding-sized pivot); the estimator says the covariances are singular, not that the geometry is."""
+    rng = np.random.default_rng(1)
+    pa = rng.normal(size=(6, 3)) * 100
+    pp = pa + [1.0, 2.0, 3.0] + 0.01 * rng.normal(size=(6, 3))
+    Cp, Ca = np.tile(0.01 * np.eye(3), (6, 1, 1)), np.tile(0.01 * np.eye(3), (6, 1, 1))
+    v = rng.normal(size=(2, 3))
+    Cp[0], Ca[0] = v.T @ v, np.zeros((3, 3))
+    with pytest.raises(ValueError, match="singular"):
+        estimate_weighted(pp, pa, Cp, Ca, loss="linear", outlier_threshold=None)
+
+
+def test_terms_summed_by_blocks_of_points_match_one_pass():
+    """A problem of more than ML_POINT_BLOCK points: the blocked sums are the one-pass terms (to rounding),
+    with and without the matrices."""
+    from pipeline.estimation import ml_solver
+
+    rng = np.random.default_rng(13)
+    n = 2 * ml_solver.ML_POINT_BLOCK + 100
+    T, pp, pa, Cp, Ca = anisotropic_problem(rng, n)
+    prob = MLProblem(pp[None], pa[None], Cp[None], Ca[None], small=False)
+    args = (prob, T[None, :3, :3], T[None, :3, 3], np.ones((n, 1)), "huber", DEFAULT_F_SCALE**2)
+    for kw in ({"sandwich": True}, {"hessian": False, "sandwich": True}, {}):
+        blocked = ml_terms(*args, **kw)
+        whole = ml_solver._ml_terms_planes(*args, exact=True, newton=False, hessian=kw.get("hessian", True),
+                                           sandwich=kw.get("sandwich", False))
+        assert len(blocked) == len(whole)
+        for a, b in zip(blocked, whole):
+            if b is None:
+                assert a is None
+            else:
+                np.testing.assert_allclose(a, b, rtol=ROUNDING, atol=ROUNDING * np.abs(b).max())
+
+
 def test_the_two_layouts_give_the_same_numbers():
     """MLProblem's matrix form (few problems) and trial-last planes (many): one cost, gradient, matrix."""
     rng = np.random.default_rng(10)

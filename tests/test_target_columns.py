@@ -216,6 +216,9 @@ def test_blobs_pickle_round_trip():
     for r, g in zip(recs, back.targets, strict=True):
         assert_same(r, g, "unpickled")
     _assert_blobs_match(back, recs)
+    for name in ("frame", "point", "ok"):  # the columns handed out stay read-only
+        with pytest.raises(ValueError, match="read-only"):
+            getattr(back.targets, name)[0] = 1
 
 
 # ------------------------------------------------------------------ every field has a column

@@ -314,7 +314,7 @@ def _ml_terms_by_points(prob, R, t, mask, loss, f2, exact, newton, hessian, sand
     H = None if not hessian else sum(p[2] for p in parts)
     d2 = np.concatenate([p[3] for p in parts])
     pd = np.logical_and.reduce([p[4] for p in parts])
-    if sandwich:
+    if sandwich and hessian:  # (as _ml_terms_planes: no matrices without the Hessian)
         return cost, g, H, d2, pd, sum(p[5] for p in parts)
     return cost, g, H, d2, pd
 
@@ -367,22 +367,15 @@ _K_SRC, _K_SIGN = np.array([2, 1, 2, 0, 1, 0]), np.array([-1.0, 1.0, 1.0, -1.0, 
 
 def _whiten_small(S: np.ndarray, r: np.ndarray):
     """``W = S^-1``, ``u = W r``, ``d2 = r^T W r`` (M, N, ...) and ``pd`` (M,): every ``S_n`` of a problem
-    positive definite and its ``d2`` finite; an ``S_n`` that is not is replaced by ``I`` (its problem not pd)."""
-    try:  # the usual case: one factorisation says every S_n is positive definite
-        np.linalg.cholesky(S)
-        W = np.linalg.inv(S)
-        u = (W @ r[..., None])[..., 0]
-        d2 = np.einsum("mni,mni->mn", u, r)
-        if np.isfinite(d2).all():  # (a NaN passes the factorisation: then the test below)
-            return W, u, d2, np.ones(len(S), dtype=bool)
-    except np.linalg.LinAlgError:
-        pass
-    a = S[..., 0, 0]  # Sylvester's criterion, each S_n
+    positive definite (Sylvester's criterion) and its ``d2`` finite; an ``S_n`` that is not is replaced by
+    ``I`` (its problem not pd)."""
+    a = S[..., 0, 0]
     pd_n = (a > 0) & (a * S[..., 1, 1] - S[..., 0, 1] ** 2 > 0) & (np.linalg.det(S) > 0)
-    W = np.linalg.inv(np.where(pd_n[..., None, None], S, np.eye(3)))
+    every = pd_n.all()
+    W = np.linalg.inv(S if every else np.where(pd_n[..., None, None], S, np.eye(3)))  # (all: the usual case)
     u = (W @ r[..., None])[..., 0]
     d2 = np.einsum("mni,mni->mn", u, r)
-    return W, u, d2, pd_n.all(1) & np.isfinite(d2).all(1)
+    return W, u, d2, (pd_n.all(1) if not every else np.ones(len(S), dtype=bool)) & np.isfinite(d2).all(1)
 
 
 def _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):

@@ -294,6 +294,13 @@ class FrameTargets(Sequence):
     def __repr__(self) -> str:
         return f"FrameTargets({len(self)} frames, {int(self._ok.sum())} accepted)"
 
+    def __setstate__(self, state: dict) -> None:
+        """Unpickled: the columns read-only again (the column properties hand them out as they are)."""
+        self.__dict__.update(state)
+        for v in self.__dict__.values():
+            if isinstance(v, np.ndarray):
+                v.setflags(write=False)
+
     def _blob(self, i: int) -> Blob:
         row = self._values[i]
         uv = row[_UV_COLUMNS].reshape(-1, 2)  # a copy of its own, the blob's arrays views of it
