@@ -228,14 +228,19 @@ def _as_points(p, name: str) -> np.ndarray:
     return p
 
 
+def _spread(lam, n: int) -> tuple[float, float]:
+    """RMS extent and RMS distance off the best line of N points, from the eigenvalues (ascending) of
+    their centred scatter matrix (the squared singular values of the centred points)."""
+    l0, l1, l2 = (max(float(v), 0.0) for v in lam)
+    return math.sqrt(l2 / n), math.sqrt((l0 + l1) / n)
+
+
 def _cloud_degeneracy(p: np.ndarray, name: str) -> str | None:
     """Return a description of why ``p`` (N, 3) cannot fix a rotation, or None."""
     n = len(p)
     c = p - p.mean(axis=0)
     cc = c.T @ c
-    lam = np.clip(np.linalg.eigvalsh(cc), 0.0, None)  # the squared singular values of c, ascending (cheaper than c's SVD)
-    extent = np.sqrt(lam[2] / n)
-    off_line = np.sqrt((lam[0] + lam[1]) / n)
+    extent, off_line = _spread(np.linalg.eigvalsh(cc), n)  # (eigvalsh of c^T c: cheaper than c's SVD)
     if extent < COINCIDENT_ATOL_MM:
         return (
             f"{name}: all {n} points coincide (RMS spread {extent:.3g} mm); "
@@ -292,12 +297,8 @@ def check_point_pairs(p_planned, p_actual) -> tuple[np.ndarray, np.ndarray]:
             f"need at least 3 non-collinear grid points; got {n} point pair(s)"
         )
     c = both - both.sum(axis=1, keepdims=True) / n
-    ok = True
-    for l0, l1, l2 in np.linalg.eigvalsh(np.swapaxes(c, 1, 2) @ c).tolist():  # as in _cloud_degeneracy
-        extent = math.sqrt(max(l2, 0.0) / n)
-        off_line = math.sqrt((max(l0, 0.0) + max(l1, 0.0)) / n)
-        ok = ok and extent >= COINCIDENT_ATOL_MM and off_line >= COLLINEAR_RTOL * extent
-    if ok:
+    spreads = [_spread(lam, n) for lam in np.linalg.eigvalsh(np.swapaxes(c, 1, 2) @ c).tolist()]
+    if all(e >= COINCIDENT_ATOL_MM and o >= COLLINEAR_RTOL * e for e, o in spreads):
         return pp, pa
     for name, p in (("p_planned", pp), ("p_actual", pa)):  # which set, and why, in words
         why = _cloud_degeneracy(p, name)

@@ -471,7 +471,8 @@ def measure_camera_points(model: CameraModel, blobs, *, pixel_std: float, depth:
         p, C_lat, C_area = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
         C = C_lat
     return CameraPoints(
-        frames=np.asarray(frames_ok[keep], dtype=int) if n else np.zeros(0, dtype=int), centroid_uv=uv, area_px2=A, area_std_px2=s_A,
+        frames=np.asarray(frames_ok[keep], dtype=int) if n else np.zeros(0, dtype=int), centroid_uv=uv,
+        area_px2=A, area_std_px2=s_A,
         pixel_std=s_px, p_camera=apply_T(invert_T(model.T_base_camera), p), p_base=p, cov_base=C,
         cov_lateral=C_lat, cov_area=C_area, depth_model=depth, model=model, rejected=tuple(rejected),
     )
