@@ -165,20 +165,45 @@ def _conic_dist(X, Y, q, jac: bool = False):
     y = Y - q1
     gx = q2 * x + q3 * y
     gy = q3 * x + q4 * y
-    rho = np.sqrt(np.maximum(x * gx + y * gy, 1e-12))
-    gn = np.sqrt(gx * gx + gy * gy) + 1e-12
-    d = (1.0 - rho) * rho / gn
+    rho = x * gx
+    rho += y * gy
+    np.maximum(rho, 1e-12, out=rho)
+    np.sqrt(rho, out=rho)
+    gn = gx * gx
+    gn += gy * gy
+    np.sqrt(gn, out=gn)
+    gn += 1e-12
+    d = 1.0 - rho
+    d *= rho
+    d /= gn
     if not jac:
         return d
-    # from d rho^2 / dq and d |g|^2 / dq
-    f1 = (1.0 - 2.0 * rho) / (2.0 * rho * gn)
-    f2 = d / (gn * gn)
+    # from d rho^2 / dq and d |g|^2 / dq (written in place: the same operations, in the same order,
+    # as f1 = (1 - 2 rho) / (2 rho |g|), f2 = d / |g|^2, dd[0] = -2 f1 gx + f2 (gx q2 + gy q3), ...)
+    r2 = 2.0 * rho
+    f1 = 1.0 - r2
+    r2 *= gn
+    f1 /= r2
+    gn *= gn
+    f2 = d / gn
+    a2 = 2.0 * f1
     dd = np.empty((5, x.size))
-    dd[0] = -2.0 * f1 * gx + f2 * (gx * q2 + gy * q3)
-    dd[1] = -2.0 * f1 * gy + f2 * (gx * q3 + gy * q4)
-    dd[2] = x * (f1 * x - f2 * gx)
-    dd[3] = 2.0 * f1 * x * y - f2 * (gx * y + gy * x)
-    dd[4] = y * (f1 * y - f2 * gy)
+    for k, (g, c0, c1) in enumerate(((gx, q2, q3), (gy, q3, q4))):  # f2 (gx c0 + gy c1) - 2 f1 g
+        o = dd[k]
+        np.multiply(gx, c0, out=o)
+        o += gy * c1
+        o *= f2
+        o -= a2 * g
+    for k, (v, g) in ((2, (x, gx)), (4, (y, gy))):  # v (f1 v - f2 g)
+        o = dd[k]
+        np.multiply(f1, v, out=o)
+        o -= f2 * g
+        o *= v
+    o = dd[3]  # 2 f1 x y - f2 (gx y + gy x)
+    np.multiply(gx, y, out=o)
+    o += gy * x
+    o *= f2
+    np.subtract((a2 * x) * y, o, out=o)
     return d, dd
 
 
@@ -335,6 +360,18 @@ def _solve_spd(A, b):
         return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
+_FIT_INDEX: dict = {}
+
+
+def _fit_index(npar: int) -> tuple[np.ndarray, np.ndarray]:
+    """The parameters other than sigma (held on its bound), and the diagonal's indices, of a fit of
+    ``npar`` parameters (built once a size)."""
+    r = _FIT_INDEX.get(npar)
+    if r is None:
+        r = _FIT_INDEX[npar] = (np.r_[0:5, 6:npar], np.arange(npar))
+    return r
+
+
 def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15, geo: _LimbGeometry | None = None) -> dict:
     """Levenberg-Marquardt fit of the limb model: the conic q, the PSF sigma (as its
     variance, nearly linear in the model, so that a sharp edge reaches the bound at
@@ -357,8 +394,7 @@ def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15, geo: _LimbGeometry | 
     lam = 1e-3
     Jt = None
     npar = 6 + Bt.shape[0]
-    keep = np.r_[0:5, 6:npar]  # sigma held on its bound
-    diag = np.arange(npar)
+    keep, diag = _fit_index(npar)
     for _ in range(n_iter):
         dm = coef @ Dd  # d model / d distance
         Jt = np.empty((npar, z.size))
