@@ -276,30 +276,32 @@ def test_a_singular_residual_covariance_is_named_as_such():
         estimate_weighted(pp, pa, Cp, Ca, loss="linear", outlier_threshold=None)
 
 
-def test_terms_summed_by_blocks_of_points_match_one_pass():
-    """A problem of more than ML_POINT_BLOCK points: the blocked sums are the one-pass terms (to rounding),
-    with and without the matrices."""
-    from pipeline.estimation import ml_solver
-
+def test_a_problem_of_many_points_has_the_same_terms_in_both_layouts():
+    """One problem of 5,000 points: the compiled pass (many problems) and the matrix form give the
+    same cost, gradient, matrices and distances (to rounding), with and without the matrices, with the
+    Huber loss's Newton curvature and with the sandwich."""
     rng = np.random.default_rng(13)
-    n = 2 * ml_solver.ML_POINT_BLOCK + 100
+    n = 5000
     T, pp, pa, Cp, Ca = anisotropic_problem(rng, n)
-    prob = MLProblem(pp[None], pa[None], Cp[None], Ca[None], small=False)
-    args = (prob, T[None, :3, :3], T[None, :3, 3], np.ones((n, 1)), "huber", DEFAULT_F_SCALE**2)
-    for kw in ({"sandwich": True}, {"hessian": False, "sandwich": True}, {}):
-        blocked = ml_terms(*args, **kw)
-        whole = ml_solver._ml_terms_planes(*args, exact=True, newton=False, hessian=kw.get("hessian", True),
-                                           sandwich=kw.get("sandwich", False))
-        assert len(blocked) == len(whole)
-        for a, b in zip(blocked, whole):
+    mask = np.ones((n, 1))
+    mask[::7] = 0.0
+    pose = (T[None, :3, :3], T[None, :3, 3])
+    for kw in ({"sandwich": True}, {"hessian": False, "sandwich": True}, {}, {"newton": True}):
+        f2 = DEFAULT_F_SCALE**2 if "newton" not in kw else 0.2  # (Newton's curvature: pairs beyond the corner)
+        planes, matrix = (ml_terms(MLProblem(pp[None], pa[None], Cp[None], Ca[None], small=small), *pose, mask,
+                                   "huber", f2, **kw) for small in (False, True))
+        assert len(planes) == len(matrix)
+        for a, b in zip(planes, matrix):
             if b is None:
                 assert a is None
+            elif b.dtype == bool:
+                assert a.tolist() == b.tolist()
             else:
                 np.testing.assert_allclose(a, b, rtol=ROUNDING, atol=ROUNDING * np.abs(b).max())
 
 
 def test_the_two_layouts_give_the_same_numbers():
-    """MLProblem's matrix form (few problems) and trial-last planes (many): one cost, gradient, matrix."""
+    """MLProblem's matrix form (few problems) and compiled pass (many): one cost, gradient, matrix."""
     rng = np.random.default_rng(10)
     probs = [anisotropic_problem(rng, 18) for _ in range(4)]
     pp, pa, Cp, Ca = (np.stack(a) for a in zip(*[p[1:] for p in probs]))

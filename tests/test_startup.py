@@ -14,7 +14,7 @@ from pipeline import defaults
 
 #: Imported by no command at start-up (each costs 0.1 s or more; they are imported where used).
 HEAVY = ("scipy.spatial", "scipy.stats", "scipy.optimize", "scipy.sparse", "torch", "kornia", "pyrender", "trimesh",
-         "matplotlib", "dask", "yourdfpy")
+         "matplotlib", "dask", "yourdfpy", "numba")
 
 
 def test_default_displacement_written_out_to_the_bit():
@@ -46,3 +46,20 @@ def test_a_command_loads_its_own_module_only():
     assert others == [] and not any(m.startswith("pipeline.replanning") for m in out["mods"]), out["mods"]
     assert "synth.app.run_cmd" in out["mods"] and out["names"] == ["run"]
     assert out["full"] == out["all"]
+
+
+def test_a_single_estimate_of_many_points_never_loads_the_compiler():
+    """One problem, of any size (``basecal run``'s estimates): the matrix form, by blocks of points beyond
+    ML_POINT_BLOCK, so numba (~0.6 s and ~60 MiB) stays out of the process; many problems take it."""
+    code = ("import sys, numpy as np\n"
+            "from pipeline.estimation.estimators import estimate_weighted\n"
+            "from pipeline.estimation.ml_solver import ML_POINT_BLOCK\n"
+            "rng = np.random.default_rng(3)\n"
+            "n = 2 * ML_POINT_BLOCK + 10\n"
+            "pa = rng.normal(size=(n, 3)) * 100\n"
+            "C = np.tile(0.01 * np.eye(3), (n, 1, 1))\n"
+            "res = estimate_weighted(pa + [1.0, 2.0, 3.0], pa, C, C)\n"
+            "assert res.converged and np.allclose(res.T_planned_actual[:3, 3], [1, 2, 3], atol=1e-2)\n"
+            "print('numba' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False"], out.stdout + out.stderr

@@ -6,20 +6,18 @@ Gaussian cost of the points' residuals under ``S(R) = cp + R ca R^T``, its
 gradient (with the ``dS/dR`` term) and Gauss-Newton matrix, :func:`ml_terms`
 (:class:`MLProblem` holds a batch's points and covariances); the
 Levenberg-Marquardt that every problem of a batch runs on them,
-:func:`solve_ml`; the covariance at the estimate, :func:`ml_covariance`;
-:func:`information_sum`, ``sum w K^T C K`` on the planes.
+:func:`solve_ml`; the covariance at the estimate, :func:`ml_covariance`.
 
-Layout: a vector field is (3, N, M) and a symmetric 3x3 field (6, N, M) in the
-order xx, yy, zz, xy, xz, yz (component first, trial last), and a per-trial
-rotation (3, 3, M): every operation is then an elementwise one on contiguous
-(N, M) planes with the trial's numbers broadcast along the fast axis, and a
-sum over the points is a sum over axis 0. Few problems (at most
-:data:`ML_SMALL_ELEMENTS` points x trials) run in a matrix form on (M, N, ...)
-arrays instead (:func:`_ml_terms_small`; the same numbers to rounding).
+Evaluation: the terms of many problems come from one compiled pass over each
+trial's points (:mod:`pipeline.estimation.ml_kernel`). Few problems (at most
+:data:`ML_SMALL_ELEMENTS` points x trials, e.g. the single estimates of
+``basecal run``) run in a matrix form on (M, N, ...) arrays instead
+(:func:`_ml_terms_small`, plain numpy, which does not load the compiler; the
+same numbers to rounding, tested).
 
 Part of :mod:`pipeline.estimation.normal_equations` until it was split by idea;
 it takes the residual algebra it shares (``_sym``, the robust losses ``_rho``,
-the pose update ``_apply_step``) from there. Pure numpy; no file I/O.
+the pose update ``_apply_step``) from there. No file I/O.
 """
 
 from __future__ import annotations
@@ -33,192 +31,55 @@ __all__ = [
     "ml_terms",
     "ml_covariance",
     "solve_ml",
-    "information_sum",
 ]
 
-#: Packed index of entry (i, j) of a symmetric 3x3 field.
-_SYM_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-_SYM_INDEX = ((0, 3, 4), (3, 1, 5), (4, 5, 2))
 #: Levenberg-Marquardt: the damping of a first rejected step (every problem starts undamped, at
 #: Gauss-Newton's step; a rejected step multiplies the damping by 10, an accepted one divides it by 10,
 #: down to 0 below ``LM_LAMBDA_MIN``) and the damping at which a problem gives up.
 LM_LAMBDA0 = 1e-4
 LM_LAMBDA_MIN = 1e-9
 LM_LAMBDA_MAX = 1e12
-#: Problems of at most this many points x trials are evaluated in the matrix form (:class:`MLProblem`).
+#: Problems of at most this many points x trials, and any single problem, are evaluated in the matrix form
+#: (:class:`MLProblem`).
 ML_SMALL_ELEMENTS = 2048
-#: Points x trials of a block of the trial-last planes (they stay in cache): the batched estimators
-#: solve in blocks of about this size.
-ML_BLOCK_ELEMENTS = 16_000
-#: :func:`ml_terms` sums the terms of problems with more points than this over blocks of this many
-#: points: the temporaries are then those of a block.
+#: The matrix form sums the terms of a problem with more points than this over blocks of this many points:
+#: the temporaries are then those of a block (~1 KiB a pair).
 ML_POINT_BLOCK = 2048
-
-
-def _trials_last(a: np.ndarray) -> np.ndarray:
-    """(M, N, 3) -> (3, N, M) contiguous."""
-    return np.ascontiguousarray(np.moveaxis(a, (0, 1, 2), (2, 1, 0)))
-
-
-def _sym_trials_last(C: np.ndarray) -> np.ndarray:
-    """(M, N, 3, 3) symmetric -> (6, N, M) contiguous (off the diagonal ``0.5 (C_ij + C_ji)``, as
-    :func:`_as_covs` symmetrises one problem's)."""
-    out = np.empty((6, C.shape[1], C.shape[0]))
-    for k, (i, j) in enumerate(_SYM_PAIRS):
-        out[k] = C[:, :, i, j].T if i == j else (0.5 * (C[:, :, i, j] + C[:, :, j, i])).T
-    return out
-
-
-def _rot_sym(Rc: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """``R C R^T`` of a (6, N, M) field with (3, 3, N, M) rotations (:func:`_planes`)."""
-    c = [[C[_SYM_INDEX[i][j]] for j in range(3)] for i in range(3)]
-    A = []  # A = R C, row by row
-    for i in range(3):
-        row = []
-        for j in range(3):
-            a = Rc[i, 0] * c[0][j]
-            a += Rc[i, 1] * c[1][j]
-            a += Rc[i, 2] * c[2][j]
-            row.append(a)
-        A.append(row)
-    out = np.empty_like(C)
-    for k, (i, j) in enumerate(_SYM_PAIRS):
-        o = out[k]
-        np.multiply(A[i][0], Rc[j, 0], out=o)
-        o += A[i][1] * Rc[j, 1]
-        o += A[i][2] * Rc[j, 2]
-    return out
-
-
-def _inv_sym(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of a (6, ...) symmetric field and whether each matrix is positive definite."""
-    a, e, i, b, c, f = S
-    W = np.empty_like(S)
-    A, B, C, E, F, I = W[0], W[3], W[4], W[1], W[5], W[2]
-    np.multiply(e, i, out=A)
-    A -= f * f
-    np.multiply(c, f, out=B)
-    B -= b * i
-    np.multiply(b, f, out=C)
-    C -= c * e
-    np.multiply(a, i, out=E)
-    E -= c * c
-    np.multiply(c, b, out=F)
-    F -= a * f
-    np.multiply(a, e, out=I)
-    I -= b * b
-    det = a * A
-    det += b * B
-    det += c * C
-    pd = (a > 0) & (I > 0) & (det > 0)
-    det[~pd] = np.nan
-    np.divide(1.0, det, out=det)
-    W *= det
-    return W, pd
-
-
-def _sym_mv(S: np.ndarray, v) -> list:
-    """``S v`` of a (6, ...) symmetric field and a 3-vector field."""
-    out = []
-    for i in range(3):
-        k0, k1, k2 = _SYM_INDEX[i]
-        o = S[k0] * v[0]
-        o += S[k1] * v[1]
-        o += S[k2] * v[2]
-        out.append(o)
-    return out
-
-
-def _cross(a, b) -> list:
-    out = []
-    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-        o = a[j] * b[k]
-        o -= a[k] * b[j]
-        out.append(o)
-    return out
-
-
-def _planes(R: np.ndarray, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """A trial's rotation and translation repeated over its ``n`` points: (3, 3, n, M) and (3, n, M)
-    (an elementwise operation with a full plane is ~3x faster than one broadcasting a row)."""
-    M = R.shape[0]
-    Rc = np.empty((3, 3, n, M))
-    Rc[...] = np.moveaxis(R, 0, -1)[:, :, None, :]
-    tc = np.empty((3, n, M))
-    tc[...] = t.T[:, None, :]
-    return Rc, tc
-
-
-def _rotate_points(Rc: np.ndarray, tc: np.ndarray, p: np.ndarray) -> list:
-    """``R p + t`` of a (3, N, M) field with (3, 3, N, M) rotations and (3, N, M) translations (:func:`_planes`)."""
-    out = []
-    for i in range(3):
-        o = Rc[i, 0] * p[0]
-        o += Rc[i, 1] * p[1]
-        o += Rc[i, 2] * p[2]
-        o += tc[i]
-        out.append(o)
-    return out
-
-
-def information_sum(C: np.ndarray, q, w: np.ndarray | None = None) -> np.ndarray:
-    """``sum_n w_n K_n^T C_n K_n`` (M, 6, 6) for a (6, N, M) symmetric field, ``K_n = [-I, skew(q_n)]``.
-
-    ``K`` is the residual Jacobian of :func:`residual_jacobian_xi`, so the
-    blocks are ``[[C, -C skew(q)], [skew(q) C, -skew(q) C skew(q)]]``. With
-    ``C = S^-1`` it is the weighted estimator's normal matrix
-    (``sum J^T W J``); with ``C = S`` the meat of a sandwich covariance.
-    """
-    Cw = C if w is None else C * w
-    rows = [[Cw[_SYM_INDEX[i][j]] for j in range(3)] for i in range(3)]
-    P = [_cross(rows[i], q) for i in range(3)]  # P = C skew(q): row i is c_i x q
-    M = C.shape[-1]
-    H = np.empty((M, 6, 6))
-    for k, (i, j) in enumerate(_SYM_PAIRS):
-        H[:, i, j] = H[:, j, i] = Cw[k].sum(0)
-        # bottom-right: -skew(q) P, entry (i, j) = -(q x P[:, j])_i
-        a, b = (i + 1) % 3, (i + 2) % 3
-        d = q[a] * P[b][j]
-        d -= q[b] * P[a][j]
-        H[:, 3 + i, 3 + j] = H[:, 3 + j, 3 + i] = -d.sum(0)
-    for i in range(3):
-        for j in range(3):
-            H[:, i, 3 + j] = H[:, 3 + j, i] = -P[i][j].sum(0)
-    return H
+#: Points x trials of a block of problems: the batched estimators solve in blocks of about
+#: this size (each block's problems iterate until every one of them has converged).
+ML_BLOCK_ELEMENTS = 16_000
 
 
 class MLProblem:
-    """M problems of paired points, built once per solve: in the trial-last layout (see above) for
-    many, as (M, N, ...) arrays for few (at most :data:`ML_SMALL_ELEMENTS` points x trials, e.g. one
-    problem: there numpy's per-call cost dominates, and the matrix form makes fewer calls).
+    """M problems of paired points, built once per solve, as (M, N, ...) arrays, and how their terms are
+    evaluated: the compiled pass for many, the matrix form for few (at most :data:`ML_SMALL_ELEMENTS`
+    points x trials) and for one problem of any size (``basecal run``'s, which then never loads the
+    compiler: numba's import and code take ~0.6 s and ~60 MiB).
 
     Parameters
     ----------
     pp, pa : (M, N, 3) float, mm
     cp, ca : (M, N, 3, 3) float, mm^2
     small : bool, optional
-        The layout; default by size.
+        The matrix form; default by size.
     symmetric : bool, optional
-        ``cp`` and ``ca`` are symmetric already (validated ones): the small layout takes them as given.
+        ``cp`` and ``ca`` are symmetric already (validated ones): the matrix form takes them as given
+        (otherwise it symmetrises a copy; the compiled pass symmetrises as it reads).
     """
 
     __slots__ = ("pp", "pa", "cp", "ca", "small")
 
     def __init__(self, pp, pa, cp, ca, *, small: bool | None = None, symmetric: bool = False):
         M, N = np.shape(pp)[:2]
-        self.small = M * N <= ML_SMALL_ELEMENTS if small is None else bool(small)
-        if self.small:
-            self.pp, self.pa = np.asarray(pp, dtype=float), np.asarray(pa, dtype=float)
-            self.cp, self.ca = (np.asarray(C, dtype=float) if symmetric else _sym(np.asarray(C, dtype=float))
-                                for C in (cp, ca))
-        else:
-            self.pp, self.pa = _trials_last(pp), _trials_last(pa)
-            self.cp, self.ca = _sym_trials_last(cp), _sym_trials_last(ca)
+        self.small = (M * N <= ML_SMALL_ELEMENTS or M == 1) if small is None else bool(small)
+        self.pp, self.pa = np.asarray(pp, dtype=float), np.asarray(pa, dtype=float)
+        self.cp, self.ca = (_sym(np.asarray(C, dtype=float)) if self.small and not symmetric
+                            else np.asarray(C, dtype=float) for C in (cp, ca))
 
     @property
     def shape(self) -> tuple[int, int]:
         """``(M, N)``."""
-        return self.pp.shape[:2] if self.small else (self.pp.shape[2], self.pp.shape[1])
+        return self.pp.shape[:2]
 
     def points(self, sl: slice) -> "MLProblem":
         """Every problem's points ``sl`` alone (views)."""
@@ -231,8 +92,7 @@ class MLProblem:
         """The problems ``idx`` (an index array) alone."""
         out = object.__new__(MLProblem)
         out.small = self.small
-        sel = (lambda a: a[idx]) if self.small else (lambda a: a[..., idx])
-        out.pp, out.pa, out.cp, out.ca = (sel(a) for a in (self.pp, self.pa, self.cp, self.ca))
+        out.pp, out.pa, out.cp, out.ca = (a[idx] for a in (self.pp, self.pa, self.cp, self.ca))
         return out
 
 
@@ -284,17 +144,17 @@ def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
 
     The same numbers (to rounding; tested) in either of :class:`MLProblem`'s layouts.
     """
-    if prob.small:
-        return _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
-    M, N = prob.shape
-    if N > ML_POINT_BLOCK and not (newton and loss == "huber"):
+    if not prob.small:
+        return _ml_terms_many(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
+    if prob.shape[1] > ML_POINT_BLOCK and not (newton and loss == "huber"):
         return _ml_terms_by_points(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
-    return _ml_terms_planes(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
+    return _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
 
 
 def _weights_and_cost(d2: np.ndarray, mask: np.ndarray, loss: str, f2: float, axis: int):
     """The IRLS weights ``w = mask rho'(d2 / f2)`` and the cost ``0.5 f2 sum mask rho`` over the points'
-    ``axis`` (the linear loss: ``mask`` and ``0.5 sum mask d2``), in either layout of :class:`MLProblem`."""
+    ``axis`` (the linear loss: ``mask`` and ``0.5 sum mask d2``) of the matrix form (the compiled pass of many
+    problems has the same arithmetic, point by point)."""
     if loss == "linear":
         return mask, 0.5 * (mask * d2).sum(axis)
     rho, drho = _rho(d2 / f2, loss)
@@ -302,59 +162,30 @@ def _weights_and_cost(d2: np.ndarray, mask: np.ndarray, loss: str, f2: float, ax
 
 
 def _ml_terms_by_points(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
-    """:func:`ml_terms` of problems with many points, :data:`ML_POINT_BLOCK` points at a time: every term
-    is a sum over the points (``d2`` a column of them, ``pd`` their conjunction), so the temporaries are
-    those of a block (a 10,000-pair problem: ~1 KiB a pair at once otherwise). Not with the Huber loss's
-    Newton curvature, whose use depends on the count of all the points in the linear zone."""
+    """:func:`ml_terms` in the matrix form of problems with many points, :data:`ML_POINT_BLOCK` points at a
+    time: every term is a sum over the points (``d2`` a column of them, ``pd`` their conjunction), so the
+    temporaries are those of a block (a 10,000-pair problem: ~10 MiB at once otherwise). Not with the Huber
+    loss's Newton curvature, whose use depends on the count of all the points in the linear zone."""
     N = prob.shape[1]
-    parts = [_ml_terms_planes(prob.points(slice(a, min(a + ML_POINT_BLOCK, N))), R, t,
-                              mask[a:a + ML_POINT_BLOCK], loss, f2, exact, newton, hessian, sandwich)
+    parts = [_ml_terms_small(prob.points(slice(a, min(a + ML_POINT_BLOCK, N))), R, t,
+                             mask[a:a + ML_POINT_BLOCK], loss, f2, exact, newton, hessian, sandwich)
              for a in range(0, N, ML_POINT_BLOCK)]
     cost, g = sum(p[0] for p in parts), sum(p[1] for p in parts)
     H = None if not hessian else sum(p[2] for p in parts)
     d2 = np.concatenate([p[3] for p in parts])
     pd = np.logical_and.reduce([p[4] for p in parts])
-    if sandwich and hessian:  # (as _ml_terms_planes: no matrices without the Hessian)
+    if sandwich and hessian:  # (as _ml_terms_small: no matrices without the Hessian)
         return cost, g, H, d2, pd, sum(p[5] for p in parts)
     return cost, g, H, d2, pd
 
 
-def _ml_terms_planes(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
-    """:func:`ml_terms` in the trial-last layout of :class:`MLProblem` (many problems)."""
-    pa, pp = prob.pa, prob.pp
-    Rc, tc = _planes(R, t, pa.shape[1])
-    q = _rotate_points(Rc, tc, pa)
-    r = [pp[i] - q[i] for i in range(3)]
-    Ca = _rot_sym(Rc, prob.ca)
-    W, pd = _inv_sym(prob.cp + Ca)
-    u = _sym_mv(W, r)
-    d2 = u[0] * r[0]
-    d2 += u[1] * r[1]
-    d2 += u[2] * r[2]
-    pd = pd.all(0) & np.isfinite(d2).all(0)
-    w, cost = _weights_and_cost(d2, mask, loss, f2, 0)
-    if exact:  # u x q + u x (R ca R^T) u = u x (q + (R ca R^T) u)
-        v = _cross(u, [a + b for a, b in zip(q, _sym_mv(Ca, u))])
-    else:
-        v = _cross(u, q)
-    g = np.empty((R.shape[0], 6))
-    for i in range(3):
-        g[:, i] = -(w * u[i]).sum(0)
-        g[:, 3 + i] = (w * v[i]).sum(0)
-    if not hessian:
-        return cost, g, None, d2, pd
-    H = information_sum(W, q, w)
-    if sandwich:
-        return cost, g, H, d2, pd, (H.copy() if loss == "linear" else information_sum(W, q, w * w))
-    if newton and loss == "huber":
-        lin = (d2 > f2) & (mask > 0)
-        k = np.flatnonzero(lin.any(0) & (lin.sum(0) * 3 <= mask.sum(0)))
-        if len(k):
-            c = np.where(lin[:, k], w[:, k] / np.where(lin[:, k], d2[:, k], 1.0), 0.0)
-            u6 = np.stack([-u[0][:, k], -u[1][:, k], -u[2][:, k], v[0][:, k], v[1][:, k], v[2][:, k]])  # (6, N, K)
-            a = np.ascontiguousarray(np.moveaxis(u6, 2, 0))  # (K, 6, N)
-            H[k] -= (a * np.moveaxis(c, 1, 0)[:, None, :]) @ np.swapaxes(a, 1, 2)
-    return cost, g, H, d2, pd
+def _ml_terms_many(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
+    """:func:`ml_terms` of many problems: the compiled pass over each trial's points
+    (:mod:`pipeline.estimation.ml_kernel`, imported here: it brings numba)."""
+    from pipeline.estimation.ml_kernel import ml_terms_compiled
+
+    return ml_terms_compiled(prob.pp, prob.pa, prob.cp, prob.ca, R, t, mask, loss, f2, exact, newton, hessian,
+                             sandwich)
 
 
 #: :func:`_ml_terms_small`: the cross product by index (``(a x b)_i = a_{i+1} b_{i+2} - a_{i+2} b_{i+1}``) and

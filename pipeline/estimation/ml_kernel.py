@@ -1,0 +1,252 @@
+"""The weighted maximum likelihood's terms for many problems, compiled: one pass over each trial's points.
+
+:func:`pipeline.estimation.ml_solver.ml_terms` of many problems
+(:class:`~pipeline.estimation.ml_solver.MLProblem`) calls
+:func:`ml_terms_compiled`. Each trial's points are visited once, in order,
+and everything of a point (``R pa + t``, ``S = cp + R ca R^T`` and its
+inverse, ``u = S^-1 r``, ``d^2``, the loss's weight, the gradient's and the
+Gauss-Newton matrix's terms) is computed in registers and summed into the
+trial's totals: the vectorised numpy form this replaced made ~300 passes
+over (N, M) planes of memory for the same arithmetic, in seven times the time.
+
+The operations are that form's, in its order (the sums run over the points
+in order, as numpy sums an array's first axis): the cost, gradient, matrices
+and distances are its numbers to 1e-16, and those of the matrix form of few
+problems (``_ml_terms_small``) to rounding (tested). The robust losses are
+``_rho``'s (:mod:`pipeline.estimation.normal_equations`), written per point.
+Compiled by numba on first use and cached beside this file (a few seconds
+once; later processes load it in tens of milliseconds).
+
+No file I/O, no randomness; numba is imported here only (``basecal run``'s
+single estimates use the matrix form and never import it).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["ml_terms_compiled", "LOSS_CODES"]
+
+#: The robust losses by the code the kernel takes (scipy's names, as ``_rho``).
+LOSS_CODES = {"linear": 0, "huber": 1, "cauchy": 2}
+
+
+@numba.njit(cache=True, nogil=True)
+def _kernel(R, t, pp, pa, cp, ca, mask, loss, f2, exact, hessian, sandwich, newton,
+            cost, g, H, B, d2, pd):  # pragma: no cover  (compiled; its Python form is never run)
+    M = pp.shape[0]
+    N = pp.shape[1]
+    # a trial's sums of H: top-left (6 sym), top-right (9), bottom-right (6 sym); the sandwich's B the same;
+    # the Huber curvature's correction (21: the upper triangle of the 6 x 6)
+    h = np.empty(21)
+    b = np.empty(21)
+    cn = np.empty(21)
+    for m in range(M):
+        r00, r01, r02 = R[m, 0, 0], R[m, 0, 1], R[m, 0, 2]
+        r10, r11, r12 = R[m, 1, 0], R[m, 1, 1], R[m, 1, 2]
+        r20, r21, r22 = R[m, 2, 0], R[m, 2, 1], R[m, 2, 2]
+        t0, t1, t2 = t[m, 0], t[m, 1], t[m, 2]
+        ok = True
+        csum = 0.0
+        g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+        h[:] = 0.0
+        b[:] = 0.0
+        cn[:] = 0.0
+        n_lin = 0
+        m_sum = 0.0
+        for n in range(N):
+            x0, x1, x2 = pa[m, n, 0], pa[m, n, 1], pa[m, n, 2]
+            # q = R pa + t
+            q0 = r00 * x0 + r01 * x1 + r02 * x2 + t0
+            q1 = r10 * x0 + r11 * x1 + r12 * x2 + t1
+            q2 = r20 * x0 + r21 * x1 + r22 * x2 + t2
+            e0 = pp[m, n, 0] - q0
+            e1 = pp[m, n, 1] - q1
+            e2 = pp[m, n, 2] - q2
+            # Ca = R ca R^T, ca symmetrised (0.5 (C_ij + C_ji) off the diagonal, as _sym), A = R C, then A R^T
+            c00, c11, c22 = ca[m, n, 0, 0], ca[m, n, 1, 1], ca[m, n, 2, 2]
+            c01 = 0.5 * (ca[m, n, 0, 1] + ca[m, n, 1, 0])
+            c02 = 0.5 * (ca[m, n, 0, 2] + ca[m, n, 2, 0])
+            c12 = 0.5 * (ca[m, n, 1, 2] + ca[m, n, 2, 1])
+            a00 = r00 * c00 + r01 * c01 + r02 * c02
+            a01 = r00 * c01 + r01 * c11 + r02 * c12
+            a02 = r00 * c02 + r01 * c12 + r02 * c22
+            a10 = r10 * c00 + r11 * c01 + r12 * c02
+            a11 = r10 * c01 + r11 * c11 + r12 * c12
+            a12 = r10 * c02 + r11 * c12 + r12 * c22
+            a20 = r20 * c00 + r21 * c01 + r22 * c02
+            a21 = r20 * c01 + r21 * c11 + r22 * c12
+            a22 = r20 * c02 + r21 * c12 + r22 * c22
+            k00 = a00 * r00 + a01 * r01 + a02 * r02
+            k11 = a10 * r10 + a11 * r11 + a12 * r12
+            k22 = a20 * r20 + a21 * r21 + a22 * r22
+            k01 = a00 * r10 + a01 * r11 + a02 * r12
+            k02 = a00 * r20 + a01 * r21 + a02 * r22
+            k12 = a10 * r20 + a11 * r21 + a12 * r22
+            # S = cp + Ca; W = S^-1 by cofactors, S positive definite by Sylvester's criterion
+            sa = cp[m, n, 0, 0] + k00
+            se = cp[m, n, 1, 1] + k11
+            si = cp[m, n, 2, 2] + k22
+            sb = 0.5 * (cp[m, n, 0, 1] + cp[m, n, 1, 0]) + k01
+            sc = 0.5 * (cp[m, n, 0, 2] + cp[m, n, 2, 0]) + k02
+            sf = 0.5 * (cp[m, n, 1, 2] + cp[m, n, 2, 1]) + k12
+            wA = se * si - sf * sf
+            wB = sc * sf - sb * si
+            wC = sb * sf - sc * se
+            wE = sa * si - sc * sc
+            wF = sc * sb - sa * sf
+            wI = sa * se - sb * sb
+            det = sa * wA + sb * wB + sc * wC
+            if not (sa > 0.0 and wI > 0.0 and det > 0.0):
+                ok = False
+                det = np.nan
+            idet = 1.0 / det
+            w00, w11, w22 = wA * idet, wE * idet, wI * idet
+            w01, w02, w12 = wB * idet, wC * idet, wF * idet
+            # u = W r, d2 = u . r
+            u0 = w00 * e0 + w01 * e1 + w02 * e2
+            u1 = w01 * e0 + w11 * e1 + w12 * e2
+            u2 = w02 * e0 + w12 * e1 + w22 * e2
+            dd = u0 * e0 + u1 * e1 + u2 * e2
+            d2[n, m] = dd
+            if not math.isfinite(dd):
+                ok = False
+            # the loss: weight w = mask rho'(d2 / f2), cost terms mask rho  (_weights_and_cost)
+            mk = mask[n, m]
+            if loss == 0:
+                w = mk
+                csum += mk * dd
+            else:
+                z = dd / f2
+                if loss == 1:
+                    if z > 1.0:
+                        sz = math.sqrt(z)
+                        rho, drho = 2.0 * sz - 1.0, 1.0 / sz
+                    else:
+                        rho, drho = z, 1.0
+                else:
+                    rho, drho = math.log1p(z), 1.0 / (1.0 + z)
+                w = drho * mk
+                csum += mk * rho
+            # the gradient: -sum w u, sum w u x (q + Ca u)  (exact), or u x q
+            if exact:
+                y0 = q0 + (k00 * u0 + k01 * u1 + k02 * u2)
+                y1 = q1 + (k01 * u0 + k11 * u1 + k12 * u2)
+                y2 = q2 + (k02 * u0 + k12 * u1 + k22 * u2)
+            else:
+                y0, y1, y2 = q0, q1, q2
+            v0 = u1 * y2 - u2 * y1
+            v1 = u2 * y0 - u0 * y2
+            v2 = u0 * y1 - u1 * y0
+            g0 += w * u0
+            g1 += w * u1
+            g2 += w * u2
+            g3 += w * v0
+            g4 += w * v1
+            g5 += w * v2
+            if hessian:
+                _information_terms(h, w00, w11, w22, w01, w02, w12, q0, q1, q2, w)
+                if sandwich and loss != 0:
+                    _information_terms(b, w00, w11, w22, w01, w02, w12, q0, q1, q2, w * w)
+                if newton and loss == 1:
+                    m_sum += mk
+                    if dd > f2 and mk > 0.0:
+                        n_lin += 1
+                        c = w / dd
+                        s = (-u0, -u1, -u2, v0, v1, v2)
+                        k = 0
+                        for i in range(6):
+                            for j in range(i, 6):
+                                cn[k] += (s[i] * c) * s[j]
+                                k += 1
+        cost[m] = 0.5 * csum if loss == 0 else 0.5 * f2 * csum
+        g[m, 0], g[m, 1], g[m, 2] = -g0, -g1, -g2
+        g[m, 3], g[m, 4], g[m, 5] = g3, g4, g5
+        pd[m] = ok
+        if hessian:
+            _unpack(h, H, m)
+            if sandwich:
+                _unpack(b if loss != 0 else h, B, m)
+            elif newton and loss == 1 and n_lin > 0 and n_lin * 3 <= m_sum:
+                k = 0
+                for i in range(6):
+                    for j in range(i, 6):
+                        H[m, i, j] -= cn[k]
+                        if j != i:
+                            H[m, j, i] -= cn[k]
+                        k += 1
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _information_terms(acc, w00, w11, w22, w01, w02, w12, q0, q1, q2, w):  # pragma: no cover
+    """Add a point's ``w K^T W K`` (``K = [-I, skew(q)]``) to ``acc`` (21): top-left xx yy zz xy xz yz,
+    top-right row by row, bottom-right xx yy zz xy xz yz, as the vectorised form built them: with
+    ``Cw = w W``, ``P = Cw skew(q)`` (row i: ``Cw_i x q``), top-right ``-P``, bottom-right ``-skew(q) P``."""
+    c00, c11, c22, c01, c02, c12 = w00 * w, w11 * w, w22 * w, w01 * w, w02 * w, w12 * w
+    # P = Cw skew(q): row i is (Cw_i1 q2 - Cw_i2 q1, Cw_i2 q0 - Cw_i0 q2, Cw_i0 q1 - Cw_i1 q0)
+    p00, p01, p02 = c01 * q2 - c02 * q1, c02 * q0 - c00 * q2, c00 * q1 - c01 * q0
+    p10, p11, p12 = c11 * q2 - c12 * q1, c12 * q0 - c01 * q2, c01 * q1 - c11 * q0
+    p20, p21, p22 = c12 * q2 - c22 * q1, c22 * q0 - c02 * q2, c02 * q1 - c12 * q0
+    # -skew(q) P, entry (i, j) = -(q_a P_bj - q_b P_aj), a = i + 1, b = i + 2 (mod 3)
+    terms = (c00, c11, c22, c01, c02, c12, p00, p01, p02, p10, p11, p12, p20, p21, p22,
+             q1 * p20 - q2 * p10, q2 * p01 - q0 * p21, q0 * p12 - q1 * p02,
+             q1 * p21 - q2 * p11, q1 * p22 - q2 * p12, q2 * p02 - q0 * p22)
+    for k in range(21):
+        acc[k] += terms[k]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _unpack(acc, H, m):  # pragma: no cover
+    """``H[m]`` (6, 6) from the sums of :func:`_information_terms`."""
+    H[m, 0, 0], H[m, 1, 1], H[m, 2, 2] = acc[0], acc[1], acc[2]
+    H[m, 0, 1] = H[m, 1, 0] = acc[3]
+    H[m, 0, 2] = H[m, 2, 0] = acc[4]
+    H[m, 1, 2] = H[m, 2, 1] = acc[5]
+    for i in range(3):
+        for j in range(3):
+            H[m, i, 3 + j] = H[m, 3 + j, i] = -acc[6 + 3 * i + j]
+    H[m, 3, 3], H[m, 4, 4], H[m, 5, 5] = -acc[15], -acc[16], -acc[17]
+    H[m, 3, 4] = H[m, 4, 3] = -acc[18]
+    H[m, 3, 5] = H[m, 5, 3] = -acc[19]
+    H[m, 4, 5] = H[m, 5, 4] = -acc[20]
+
+
+def ml_terms_compiled(pp, pa, cp, ca, R, t, mask, loss: str, f2: float, exact: bool, newton: bool,
+                      hessian: bool, sandwich: bool):
+    """:func:`pipeline.estimation.ml_solver.ml_terms` of M problems, one compiled pass over each one's points.
+
+    Parameters
+    ----------
+    pp, pa : (M, N, 3) float, mm
+    cp, ca : (M, N, 3, 3) float, mm^2
+        Symmetrised on the fly (``0.5 (C_ij + C_ji)`` off the diagonal).
+    R : (M, 3, 3), t : (M, 3)
+    mask : (N, M) float
+    loss, f2, exact, newton, hessian, sandwich
+        As in ``ml_terms``.
+
+    Returns
+    -------
+    As ``ml_terms``: ``cost (M,), g (M, 6), H (M, 6, 6) or None, d2 (N, M), pd (M,)``, and with
+    ``sandwich`` (and ``hessian``) ``B (M, 6, 6)``.
+    """
+    try:
+        code = LOSS_CODES[loss]
+    except KeyError:
+        raise ValueError(f"loss must be one of {tuple(LOSS_CODES)}, got {loss!r}") from None
+    # C-ordered float64 (copies of broadcast or strided inputs only): one compiled signature
+    pp, pa, cp, ca, R, t, mask = (np.ascontiguousarray(a, dtype=np.float64) for a in (pp, pa, cp, ca, R, t, mask))
+    M, N = pp.shape[:2]
+    cost, g, d2, pd = np.empty(M), np.empty((M, 6)), np.empty((N, M)), np.empty(M, dtype=np.bool_)
+    H = np.empty((M if hessian else 0, 6, 6))
+    B = np.empty((M if hessian and sandwich else 0, 6, 6))
+    _kernel(R, t, pp, pa, cp, ca, mask, code, float(f2), bool(exact), bool(hessian), bool(sandwich),
+            bool(newton), cost, g, H, B, d2, pd)
+    if not hessian:
+        return cost, g, None, d2, pd
+    if sandwich:
+        return cost, g, H, d2, pd, B
+    return cost, g, H, d2, pd
