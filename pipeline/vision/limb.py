@@ -301,16 +301,21 @@ class _LimbData:
 class _LimbGeometry:
     """What a limb model needs at (q, sigma) whatever its terms: the edge distances and
     their derivatives with respect to q, the pixels' trapezoid sums of the tabulated
-    bases, and the mean radius (one per fit step, shared by nested models)."""
+    bases, and the mean radius (one per fit step, shared by nested models). ``base``: a
+    geometry at the same (q, sigma) for fewer bases, whose distances are taken over."""
 
-    __slots__ = ("q", "sig", "d", "dd", "rm", "S", "SU", "nb")
+    __slots__ = ("q", "sig", "d", "dd", "rm", "u", "S", "SU", "nb")
 
-    def __init__(self, data: _LimbData, q, sig, nb):
+    def __init__(self, data: _LimbData, q, sig, nb, base: "_LimbGeometry | None" = None):
         self.q, self.sig, self.nb = q, sig, nb
-        d, dd = _conic_dist(data.X, data.Y, q, jac=True)
-        rm = (q[2] * q[4] - q[3] * q[3]) ** -0.25
-        dp = d - (sig * sig + _VAR_PIX) / (2.0 * rm)  # the 2-D blur of a curved edge moves it inwards
-        u = (dp[None, :] + data.e) * (1.0 / sig)  # (4, N)
+        if base is not None:
+            d, dd, rm, u = base.d, base.dd, base.rm, base.u
+        else:
+            d, dd = _conic_dist(data.X, data.Y, q, jac=True)
+            rm = (q[2] * q[4] - q[3] * q[3]) ** -0.25
+            dp = d - (sig * sig + _VAR_PIX) / (2.0 * rm)  # the 2-D blur of a curved edge moves it inwards
+            u = (dp[None, :] + data.e) * (1.0 / sig)  # (4, N)
+        self.u = u
         t = _limb_lookup(u, 6 if nb > 1 else 2)  # (6 or 2, 4, N)
         g1 = t.shape[0] // 2  # where the G1 rows start
         # the pixel's trapezoid (corner signs + - - +): second differences of G2 (the
@@ -325,10 +330,10 @@ def _limb_eval(data: _LimbData, q, sig, terms, geo: _LimbGeometry | None = None)
     """The limb model at (q, sigma): basis rows Bt (L, N), their derivatives with respect
     to the edge distance (Dd) and to sigma (Ds), the distance's derivatives with respect
     to q (5, N), the mean radius, and the geometry (``geo``: one already computed at
-    (q, sigma) for as many bases, reused)."""
+    (q, sigma), reused, or widened to more bases)."""
     nb = 1 + max(j for j, _ in terms)  # bases used: their columns of the tables
     if geo is None or geo.nb < nb:
-        geo = _LimbGeometry(data, q, sig, nb)
+        geo = _LimbGeometry(data, q, sig, nb, base=geo)
     d, rm, S, SU = geo.d, geo.rm, geo.S, geo.SU
     g1 = SU.shape[0]
     # every basis at once: c_j = sigma^(p_j + 1) / pixel area, value, d/d distance, d/d sigma
@@ -549,7 +554,7 @@ def _edge_silhouette(dw, valid, cx, cy, major, minor, ang, sigma0, noise, method
             f0 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_FLAT)
         if not shaded:
             return _flat_result(f0, ecx, ecy, ea, eb, rme)
-        f1 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_SHADED)
+        f1 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_SHADED, geo=f0["geo"])
         f01 = _fstat(f0, f1)
         # the asymmetric terms (where the shading matters at all): one Levenberg-Marquardt
         # step from the symmetric fit
