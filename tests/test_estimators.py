@@ -746,6 +746,29 @@ def test_sandwich_covariance_is_its_definition():
     np.testing.assert_allclose(inverse_information(big), np.linalg.inv(big), rtol=1e-9, atol=1e-12 * np.abs(H).max() ** -1)
 
 
+def test_sandwich_of_many_fits_in_the_compiled_pass_is_that_of_the_moments():
+    """A batch of at least SANDWICH_COMPILED_MIN fits (the compiled pass) gives the moments' sandwich of
+    each fit (to rounding), with and without weights, either covariance absent, and covariances given
+    once for every fit (broadcast)."""
+    from pipeline.estimation.normal_equations import SANDWICH_COMPILED_MIN, sandwich_covariance
+
+    probs = [_noisy_problem(80 + s) for s in range(3)]
+    pp, pa, Cp, Ca = (np.stack(a) for a in zip(*probs))
+    T = np.stack([estimate_closed_form(p, a).T_planned_actual for p, a, *_ in probs])
+    k = -(-SANDWICH_COMPILED_MIN // 3)  # copies of the three: a batch of at least the threshold
+    tile = lambda a: np.concatenate([a] * k)  # noqa: E731
+    w = np.random.default_rng(81).uniform(0.3, 1.0, pp.shape[:2])
+    for weights in (None, w):
+        for cp, ca in ((Cp, Ca), (None, Ca), (Cp, None), (Cp[0], Ca[1])):
+            few = sandwich_covariance(T[:, :3, :3], T[:, :3, 3], pp, pa, cp, ca, weights)
+            cp_many, ca_many = (None if C is None else (C if C.ndim == 3 else tile(C)) for C in (cp, ca))
+            many = sandwich_covariance(tile(T[:, :3, :3]), tile(T[:, :3, 3]), tile(pp), tile(pa), cp_many, ca_many,
+                                       None if weights is None else tile(weights))
+            assert len(many[0]) >= SANDWICH_COMPILED_MIN
+            for a, b in zip(many, few):
+                np.testing.assert_allclose(a, tile(b), rtol=1e-10, atol=1e-13 * np.abs(b).max())
+
+
 def test_paper_step_in_floats_is_the_normal_equations_step():
     """The single estimate's step of eq 6 (Python floats, through the normal equations' structure) equals
     beta * solve(J^T J, J^T f) of paper_normal_equations, far from and near the solution."""

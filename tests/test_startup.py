@@ -60,6 +60,12 @@ def test_a_single_estimate_of_many_points_never_loads_the_compiler():
             "C = np.tile(0.01 * np.eye(3), (n, 1, 1))\n"
             "res = estimate_weighted(pa + [1.0, 2.0, 3.0], pa, C, C)\n"
             "assert res.converged and np.allclose(res.T_planned_actual[:3, 3], [1, 2, 3], atol=1e-2)\n"
+            "print('numba' in sys.modules)\n"
+            "from pipeline.estimation.estimators import get_estimator\n"
+            "m = 50\n"
+            "batch = get_estimator('weighted').estimate_batch(np.stack([pa[:50] + 1.0] * m), np.stack([pa[:50]] * m),\n"
+            "                                                 np.stack([C[:50]] * m), np.stack([C[:50]] * m))\n"
+            "assert batch.ok.all()\n"
             "print('numba' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["False"], out.stdout + out.stderr
+    assert out.stdout.split() == ["False", "True"], out.stdout + out.stderr

@@ -9,7 +9,7 @@ Levenberg-Marquardt that every problem of a batch runs on them,
 :func:`solve_ml`; the covariance at the estimate, :func:`ml_covariance`.
 
 Evaluation: the terms of many problems come from one compiled pass over each
-trial's points (:mod:`pipeline.estimation.ml_kernel`). Few problems (at most
+trial's points (:mod:`pipeline.estimation.compiled`). Few problems (at most
 :data:`ML_SMALL_ELEMENTS` points x trials, e.g. the single estimates of
 ``basecal run``) run in a matrix form on (M, N, ...) arrays instead
 (:func:`_ml_terms_small`, plain numpy, which does not load the compiler; the
@@ -72,9 +72,14 @@ class MLProblem:
     def __init__(self, pp, pa, cp, ca, *, small: bool | None = None, symmetric: bool = False):
         M, N = np.shape(pp)[:2]
         self.small = (M * N <= ML_SMALL_ELEMENTS or M == 1) if small is None else bool(small)
-        self.pp, self.pa = np.asarray(pp, dtype=float), np.asarray(pa, dtype=float)
-        self.cp, self.ca = (_sym(np.asarray(C, dtype=float)) if self.small and not symmetric
-                            else np.asarray(C, dtype=float) for C in (cp, ca))
+        if self.small:
+            self.pp, self.pa = np.asarray(pp, dtype=float), np.asarray(pa, dtype=float)
+            self.cp, self.ca = (np.asarray(C, dtype=float) if symmetric else _sym(np.asarray(C, dtype=float))
+                                for C in (cp, ca))
+        else:  # as the compiled pass takes them, once here rather than at every evaluation
+            from pipeline.estimation.compiled import as_kernel_array
+
+            self.pp, self.pa, self.cp, self.ca = (as_kernel_array(a) for a in (pp, pa, cp, ca))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -142,7 +147,8 @@ def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
     B : (M, 6, 6) float
         With ``sandwich``: ``sum w^2 J^T S^-1 J`` (the covariance of the score), as a 6th value.
 
-    The same numbers (to rounding; tested) in either of :class:`MLProblem`'s layouts.
+    The same numbers (to rounding; tested) in either of :class:`MLProblem`'s evaluations (the compiled pass
+    of many problems, the matrix form of few).
     """
     if not prob.small:
         return _ml_terms_many(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
@@ -181,8 +187,8 @@ def _ml_terms_by_points(prob, R, t, mask, loss, f2, exact, newton, hessian, sand
 
 def _ml_terms_many(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich):
     """:func:`ml_terms` of many problems: the compiled pass over each trial's points
-    (:mod:`pipeline.estimation.ml_kernel`, imported here: it brings numba)."""
-    from pipeline.estimation.ml_kernel import ml_terms_compiled
+    (:mod:`pipeline.estimation.compiled`, imported here: it brings numba)."""
+    from pipeline.estimation.compiled import ml_terms_compiled
 
     return ml_terms_compiled(prob.pp, prob.pa, prob.cp, prob.ca, R, t, mask, loss, f2, exact, newton, hessian,
                              sandwich)

@@ -23,7 +23,7 @@ forms (``estimate_batch``) run on the same code:
   :mod:`pipeline.estimation.ml_solver`, which builds on this module.
 
 Frames, units and the ``xi`` convention are those of
-:mod:`pipeline.estimation.estimators`. Pure numpy; no file I/O.
+:mod:`pipeline.estimation.estimators`. Numpy (the sandwich of many fits in a compiled pass); no file I/O.
 """
 
 from __future__ import annotations
@@ -354,8 +354,9 @@ def residual_jacobian_xi(T_planned_actual, p_actual) -> np.ndarray:
         d r_i / d omega = -d(R_d q_i)/d omega = +skew(q_i)
 
     i.e. ``d r_i / d xi = -[I, -skew(T_hat p_actual_i)]``. The estimators' normal
-    equations (:func:`unit_weight_covariance`, :func:`information_sum`)
-    are sums of ``J_i^T W_i J_i`` with this ``J_i``, written out.
+    equations (:func:`unit_weight_covariance`, the weighted ML's
+    :func:`~pipeline.estimation.ml_solver.ml_terms`) are sums of ``J_i^T W_i J_i`` with
+    this ``J_i``, written out.
 
     Parameters
     ----------
@@ -598,6 +599,9 @@ def _information_from_sums(h: np.ndarray) -> np.ndarray:
 
 #: :func:`inverse_information` inverts batches of at least this many by blocks (fewer: LAPACK's is cheaper).
 SPD6_BLOCK_MIN = 64
+#: :func:`sandwich_covariance` takes the compiled pass for at least this many fits (fewer: the moments in
+#: numpy, and no compiler loaded for one estimate).
+SANDWICH_COMPILED_MIN = 64
 
 
 def inverse_information(H: np.ndarray) -> np.ndarray:
@@ -637,10 +641,14 @@ def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.nda
     unit-weight ``sigma^2 H^-1`` of :func:`unit_weight_covariance` assumes
     isotropic noise.
 
-    The meat and ``H`` are linear in the moments of ``S`` (and of 1) over ``z = (1, q)``,
-    ``q = R pa + t``: one batched product of the points' products with the covariances,
-    the ``ca`` part's moments turned by ``R kron R`` (no covariance is rotated point by
-    point), the blocks gathered (:func:`_information_from_moments`).
+    Few fits (fewer than :data:`SANDWICH_COMPILED_MIN`): the meat and ``H`` are linear in the
+    moments of ``S`` (and of 1) over ``z = (1, q)``, ``q = R pa + t``: one batched product of
+    the points' products with the covariances, the ``ca`` part's moments turned by
+    ``R kron R`` (no covariance is rotated point by point), the blocks gathered
+    (:func:`_information_from_moments`), and :func:`inverse_information`. Many: one compiled
+    pass over each fit's points, with the same inverse
+    (:func:`pipeline.estimation.compiled.sandwich_compiled`; the same numbers to rounding,
+    tested), ~2x faster than numpy's per-call cost and memory passes allow.
 
     Parameters
     ----------
@@ -664,18 +672,24 @@ def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.nda
     t = np.asarray(t, dtype=float).reshape(M, 3)
     pa = np.asarray(pa, dtype=float).reshape(M, N, 3)
     w = None if w is None else np.reshape(np.asarray(w, dtype=float), (M, N))
+
+    def flat(C):  # (M, N, 3, 3)
+        C = np.asarray(C, dtype=float)
+        return (C if C.shape == lead + (N, 3, 3) else np.broadcast_to(C, lead + (N, 3, 3))).reshape(M, N, 3, 3)
+
+    if M >= SANDWICH_COMPILED_MIN:  # many fits: one compiled pass over each one's points
+        from pipeline.estimation.compiled import sandwich_compiled
+
+        cov, H = sandwich_compiled(R, t, pa, None if cp is None else flat(cp), None if ca is None else flat(ca), w)
+        return cov.reshape(lead + (6, 6)), H.reshape(lead + (6, 6))
     Z = _quadratic_features(R @ np.swapaxes(pa, 1, 2) + t[:, :, None])  # z = (1, q), q = R pa + t
     H = _information_from_sums(Z.sum(-1) if w is None else (Z @ w[:, :, None])[..., 0])
     if w is not None:
         Z *= (w * w)[:, None, :]
-    def flat(C):  # (M, N, 9)
-        C = np.asarray(C, dtype=float)
-        return (C if C.shape == lead + (N, 3, 3) else np.broadcast_to(C, lead + (N, 3, 3))).reshape(M, N, 9)
-
-    mom = np.zeros((M, 10, 9)) if cp is None else Z @ flat(cp)
+    mom = np.zeros((M, 10, 9)) if cp is None else Z @ flat(cp).reshape(M, N, 9)
     if ca is not None:  # the moments of R ca R^T: (R kron R) on those of ca
         RR = (R[:, :, None, :, None] * R[:, None, :, None, :]).reshape(M, 9, 9)
-        mom += (Z @ flat(ca)) @ np.swapaxes(RR, 1, 2)
+        mom += (Z @ flat(ca).reshape(M, N, 9)) @ np.swapaxes(RR, 1, 2)
     Hi = inverse_information(H)
     cov = _sym(Hi @ _information_from_moments(mom) @ Hi)
     return cov.reshape(lead + (6, 6)), H.reshape(lead + (6, 6))

@@ -1,0 +1,454 @@
+"""The estimators' compiled passes over the points of many problems (numba).
+
+* :func:`ml_terms_compiled`: the weighted maximum likelihood's cost,
+  gradient, Gauss-Newton matrix and distances of many problems
+  (:func:`pipeline.estimation.ml_solver.ml_terms` of an
+  :class:`~pipeline.estimation.ml_solver.MLProblem` that is not ``small``);
+* :func:`sandwich_compiled`: the sandwich covariance of many unweighted
+  fits
+  (:func:`pipeline.estimation.normal_equations.sandwich_covariance`).
+
+Each trial's points are visited once, in order, and everything of a point
+(``R pa + t``, ``S = cp + R ca R^T`` and its inverse, ``u = S^-1 r``,
+``d^2``, the loss's weight, the gradient's and the matrices' terms) is
+computed in registers and summed into the trial's totals: the vectorised
+numpy form of the ML terms this replaced made ~300 passes over (N, M) planes
+of memory for the same arithmetic, in seven times the time.
+
+The ML terms are that form's operations in its order (the sums run over the
+points in order, as numpy sums an array's first axis): the cost, gradient,
+matrices and distances are its numbers to 1e-16, and those of the matrix
+form of few problems (``_ml_terms_small``) to rounding (tested). The robust
+losses are ``_rho``'s (:mod:`pipeline.estimation.normal_equations`), written
+per point. Covariances are symmetrised as they are read (``0.5 (C_ij +
+C_ji)``, as ``_sym``). The matrices' accumulations are written out term by
+term (a loop over a tuple of the terms compiles to indexed loads, twice the time).
+Compiled by numba on first use and cached beside this file (a few seconds
+once; a later process loads it in ~0.3-0.4 s, numba's import included 0.6 s).
+Inputs are made C-ordered, writable float64 (:func:`as_kernel_array`): one
+compiled signature a kernel. Shapes are checked before the call (the kernels
+index without bounds checks); numpy's error model (a division by zero gives
+inf or NaN, as the numpy forms do).
+
+No file I/O, no randomness; numba is imported here only (single estimates,
+and so ``basecal run``, use the numpy forms and never import it).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["ml_terms_compiled", "sandwich_compiled", "as_kernel_array", "LOSS_CODES"]
+
+def as_kernel_array(a) -> np.ndarray:
+    """``a`` as the kernels take it: C-ordered, writable float64 (a copy only where it is not), so that
+    every call has the one compiled signature (numba compiles one a layout and writability)."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
+def _strided(a) -> np.ndarray:
+    """``a`` as the sandwich kernel reads it, float64 in any layout (read in place), writable (a copy of a
+    broadcast or read-only array)."""
+    a = np.asarray(a, dtype=np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
+def _check_shapes(what: str, **shapes) -> None:
+    """Raise unless every array has its expected shape (the kernels index without bounds checks)."""
+    bad = [f"{name} {got} (expected {want})" for name, (got, want) in shapes.items() if tuple(got) != tuple(want)]
+    if bad:
+        raise ValueError(f"{what}: " + "; ".join(bad))
+
+
+#: The robust losses by the code the kernel takes (scipy's names, as ``_rho``).
+LOSS_CODES = {"linear": 0, "huber": 1, "cauchy": 2}
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _kernel(R, t, pp, pa, cp, ca, mask, loss, f2, exact, hessian, sandwich, newton,
+            cost, g, H, B, d2, pd):  # pragma: no cover  (compiled; its Python form is never run)
+    M = pp.shape[0]
+    N = pp.shape[1]
+    # a trial's sums of H: top-left (6 sym), top-right (9), bottom-right (6 sym); the sandwich's B the same;
+    # the Huber curvature's correction (21: the upper triangle of the 6 x 6)
+    h = np.empty(21)
+    b = np.empty(21)
+    cn = np.empty(21)
+    for m in range(M):
+        r00, r01, r02 = R[m, 0, 0], R[m, 0, 1], R[m, 0, 2]
+        r10, r11, r12 = R[m, 1, 0], R[m, 1, 1], R[m, 1, 2]
+        r20, r21, r22 = R[m, 2, 0], R[m, 2, 1], R[m, 2, 2]
+        t0, t1, t2 = t[m, 0], t[m, 1], t[m, 2]
+        ok = True
+        csum = 0.0
+        g0 = g1 = g2 = g3 = g4 = g5 = 0.0
+        h[:] = 0.0
+        b[:] = 0.0
+        cn[:] = 0.0
+        n_lin = 0
+        m_sum = 0.0
+        for n in range(N):
+            x0, x1, x2 = pa[m, n, 0], pa[m, n, 1], pa[m, n, 2]
+            # q = R pa + t
+            q0 = r00 * x0 + r01 * x1 + r02 * x2 + t0
+            q1 = r10 * x0 + r11 * x1 + r12 * x2 + t1
+            q2 = r20 * x0 + r21 * x1 + r22 * x2 + t2
+            e0 = pp[m, n, 0] - q0
+            e1 = pp[m, n, 1] - q1
+            e2 = pp[m, n, 2] - q2
+            # Ca = R ca R^T (xx, yy, zz, xy, xz, yz)
+            k00, k11, k22, k01, k02, k12 = _rotated(R, ca, m, n)
+            # S = cp + Ca; W = S^-1 by cofactors, S positive definite by Sylvester's criterion
+            sa = cp[m, n, 0, 0] + k00
+            se = cp[m, n, 1, 1] + k11
+            si = cp[m, n, 2, 2] + k22
+            sb = 0.5 * (cp[m, n, 0, 1] + cp[m, n, 1, 0]) + k01
+            sc = 0.5 * (cp[m, n, 0, 2] + cp[m, n, 2, 0]) + k02
+            sf = 0.5 * (cp[m, n, 1, 2] + cp[m, n, 2, 1]) + k12
+            wA = se * si - sf * sf
+            wB = sc * sf - sb * si
+            wC = sb * sf - sc * se
+            wE = sa * si - sc * sc
+            wF = sc * sb - sa * sf
+            wI = sa * se - sb * sb
+            det = sa * wA + sb * wB + sc * wC
+            if not (sa > 0.0 and wI > 0.0 and det > 0.0):
+                ok = False
+                det = np.nan
+            idet = 1.0 / det
+            w00, w11, w22 = wA * idet, wE * idet, wI * idet
+            w01, w02, w12 = wB * idet, wC * idet, wF * idet
+            # u = W r, d2 = u . r
+            u0 = w00 * e0 + w01 * e1 + w02 * e2
+            u1 = w01 * e0 + w11 * e1 + w12 * e2
+            u2 = w02 * e0 + w12 * e1 + w22 * e2
+            dd = u0 * e0 + u1 * e1 + u2 * e2
+            d2[n, m] = dd
+            if not math.isfinite(dd):
+                ok = False
+            # the loss: weight w = mask rho'(d2 / f2), cost terms mask rho  (_weights_and_cost)
+            mk = mask[n, m]
+            if loss == 0:
+                w = mk
+                csum += mk * dd
+            else:
+                z = dd / f2
+                if loss == 1:
+                    if z > 1.0:
+                        sz = math.sqrt(z)
+                        rho, drho = 2.0 * sz - 1.0, 1.0 / sz
+                    else:
+                        rho, drho = z, 1.0
+                else:
+                    rho, drho = math.log1p(z), 1.0 / (1.0 + z)
+                w = drho * mk
+                csum += mk * rho
+            # the gradient: -sum w u, sum w u x (q + Ca u)  (exact), or u x q
+            if exact:
+                y0 = q0 + (k00 * u0 + k01 * u1 + k02 * u2)
+                y1 = q1 + (k01 * u0 + k11 * u1 + k12 * u2)
+                y2 = q2 + (k02 * u0 + k12 * u1 + k22 * u2)
+            else:
+                y0, y1, y2 = q0, q1, q2
+            v0 = u1 * y2 - u2 * y1
+            v1 = u2 * y0 - u0 * y2
+            v2 = u0 * y1 - u1 * y0
+            g0 += w * u0
+            g1 += w * u1
+            g2 += w * u2
+            g3 += w * v0
+            g4 += w * v1
+            g5 += w * v2
+            if hessian:
+                _information_terms(h, w00, w11, w22, w01, w02, w12, q0, q1, q2, w)
+                if sandwich and loss != 0:
+                    _information_terms(b, w00, w11, w22, w01, w02, w12, q0, q1, q2, w * w)
+                if newton and loss == 1:
+                    m_sum += mk
+                    if dd > f2 and mk > 0.0:
+                        n_lin += 1
+                        c = w / dd
+                        s = (-u0, -u1, -u2, v0, v1, v2)
+                        k = 0
+                        for i in range(6):
+                            for j in range(i, 6):
+                                cn[k] += (s[i] * c) * s[j]
+                                k += 1
+        cost[m] = 0.5 * csum if loss == 0 else 0.5 * f2 * csum
+        g[m, 0], g[m, 1], g[m, 2] = -g0, -g1, -g2
+        g[m, 3], g[m, 4], g[m, 5] = g3, g4, g5
+        pd[m] = ok
+        if hessian:
+            _unpack(h, H, m)
+            if sandwich:
+                _unpack(b if loss != 0 else h, B, m)
+            elif newton and loss == 1 and n_lin > 0 and n_lin * 3 <= m_sum:
+                k = 0
+                for i in range(6):
+                    for j in range(i, 6):
+                        H[m, i, j] -= cn[k]
+                        if j != i:
+                            H[m, j, i] -= cn[k]
+                        k += 1
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _rotated(R, C, m, n):  # pragma: no cover
+    """``R[m] C[m, n] R[m]^T`` as (xx, yy, zz, xy, xz, yz), ``C`` symmetrised as it is read (``0.5 (C_ij +
+    C_ji)`` off the diagonal, as ``_sym``): ``A = R C``, then ``A R^T`` (the vectorised form's order)."""
+    r00, r01, r02 = R[m, 0, 0], R[m, 0, 1], R[m, 0, 2]
+    r10, r11, r12 = R[m, 1, 0], R[m, 1, 1], R[m, 1, 2]
+    r20, r21, r22 = R[m, 2, 0], R[m, 2, 1], R[m, 2, 2]
+    c00, c11, c22 = C[m, n, 0, 0], C[m, n, 1, 1], C[m, n, 2, 2]
+    c01 = 0.5 * (C[m, n, 0, 1] + C[m, n, 1, 0])
+    c02 = 0.5 * (C[m, n, 0, 2] + C[m, n, 2, 0])
+    c12 = 0.5 * (C[m, n, 1, 2] + C[m, n, 2, 1])
+    a00 = r00 * c00 + r01 * c01 + r02 * c02
+    a01 = r00 * c01 + r01 * c11 + r02 * c12
+    a02 = r00 * c02 + r01 * c12 + r02 * c22
+    a10 = r10 * c00 + r11 * c01 + r12 * c02
+    a11 = r10 * c01 + r11 * c11 + r12 * c12
+    a12 = r10 * c02 + r11 * c12 + r12 * c22
+    a20 = r20 * c00 + r21 * c01 + r22 * c02
+    a21 = r20 * c01 + r21 * c11 + r22 * c12
+    a22 = r20 * c02 + r21 * c12 + r22 * c22
+    return (a00 * r00 + a01 * r01 + a02 * r02, a10 * r10 + a11 * r11 + a12 * r12, a20 * r20 + a21 * r21 + a22 * r22,
+            a00 * r10 + a01 * r11 + a02 * r12, a00 * r20 + a01 * r21 + a02 * r22, a10 * r20 + a11 * r21 + a12 * r22)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _information_terms(acc, w00, w11, w22, w01, w02, w12, q0, q1, q2, w):  # pragma: no cover
+    """Add a point's ``w K^T W K`` (``K = [-I, skew(q)]``) to ``acc`` (21): top-left xx yy zz xy xz yz,
+    top-right row by row, bottom-right xx yy zz xy xz yz, as the vectorised form built them: with
+    ``Cw = w W``, ``P = Cw skew(q)`` (row i: ``Cw_i x q``), top-right ``-P``, bottom-right ``-skew(q) P``."""
+    c00, c11, c22, c01, c02, c12 = w00 * w, w11 * w, w22 * w, w01 * w, w02 * w, w12 * w
+    # P = Cw skew(q): row i is (Cw_i1 q2 - Cw_i2 q1, Cw_i2 q0 - Cw_i0 q2, Cw_i0 q1 - Cw_i1 q0)
+    p00, p01, p02 = c01 * q2 - c02 * q1, c02 * q0 - c00 * q2, c00 * q1 - c01 * q0
+    p10, p11, p12 = c11 * q2 - c12 * q1, c12 * q0 - c01 * q2, c01 * q1 - c11 * q0
+    p20, p21, p22 = c12 * q2 - c22 * q1, c22 * q0 - c02 * q2, c02 * q1 - c12 * q0
+    # -skew(q) P, entry (i, j) = -(q_a P_bj - q_b P_aj), a = i + 1, b = i + 2 (mod 3)
+    acc[0] += c00
+    acc[1] += c11
+    acc[2] += c22
+    acc[3] += c01
+    acc[4] += c02
+    acc[5] += c12
+    acc[6] += p00
+    acc[7] += p01
+    acc[8] += p02
+    acc[9] += p10
+    acc[10] += p11
+    acc[11] += p12
+    acc[12] += p20
+    acc[13] += p21
+    acc[14] += p22
+    acc[15] += q1 * p20 - q2 * p10
+    acc[16] += q2 * p01 - q0 * p21
+    acc[17] += q0 * p12 - q1 * p02
+    acc[18] += q1 * p21 - q2 * p11
+    acc[19] += q1 * p22 - q2 * p12
+    acc[20] += q2 * p02 - q0 * p22
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _unpack(acc, H, m):  # pragma: no cover
+    """``H[m]`` (6, 6) from the sums of :func:`_information_terms`."""
+    H[m, 0, 0], H[m, 1, 1], H[m, 2, 2] = acc[0], acc[1], acc[2]
+    H[m, 0, 1] = H[m, 1, 0] = acc[3]
+    H[m, 0, 2] = H[m, 2, 0] = acc[4]
+    H[m, 1, 2] = H[m, 2, 1] = acc[5]
+    for i in range(3):
+        for j in range(3):
+            H[m, i, 3 + j] = H[m, 3 + j, i] = -acc[6 + 3 * i + j]
+    H[m, 3, 3], H[m, 4, 4], H[m, 5, 5] = -acc[15], -acc[16], -acc[17]
+    H[m, 3, 4] = H[m, 4, 3] = -acc[18]
+    H[m, 3, 5] = H[m, 5, 3] = -acc[19]
+    H[m, 4, 5] = H[m, 5, 4] = -acc[20]
+
+
+def ml_terms_compiled(pp, pa, cp, ca, R, t, mask, loss: str, f2: float, exact: bool, newton: bool,
+                      hessian: bool, sandwich: bool):
+    """:func:`pipeline.estimation.ml_solver.ml_terms` of M problems, one compiled pass over each one's points.
+
+    Parameters
+    ----------
+    pp, pa : (M, N, 3) float, mm
+    cp, ca : (M, N, 3, 3) float, mm^2
+        Symmetrised on the fly (``0.5 (C_ij + C_ji)`` off the diagonal).
+    R : (M, 3, 3), t : (M, 3)
+    mask : (N, M) float
+    loss, f2, exact, newton, hessian, sandwich
+        As in ``ml_terms``.
+
+    Returns
+    -------
+    As ``ml_terms``: ``cost (M,), g (M, 6), H (M, 6, 6) or None, d2 (N, M), pd (M,)``, and with
+    ``sandwich`` (and ``hessian``) ``B (M, 6, 6)``.
+    """
+    try:
+        code = LOSS_CODES[loss]
+    except KeyError:
+        raise ValueError(f"loss must be one of {tuple(LOSS_CODES)}, got {loss!r}") from None
+    pp, pa, cp, ca, R, t, mask = (as_kernel_array(a) for a in (pp, pa, cp, ca, R, t, mask))
+    M, N = pp.shape[:2]
+    _check_shapes("ml_terms (compiled)", pp=(pp.shape, (M, N, 3)), pa=(pa.shape, (M, N, 3)),
+                  cp=(cp.shape, (M, N, 3, 3)), ca=(ca.shape, (M, N, 3, 3)), R=(R.shape, (M, 3, 3)),
+                  t=(t.shape, (M, 3)), mask=(mask.shape, (N, M)))
+    cost, g, d2, pd = np.empty(M), np.empty((M, 6)), np.empty((N, M)), np.empty(M, dtype=np.bool_)
+    H = np.empty((M if hessian else 0, 6, 6))
+    B = np.empty((M if hessian and sandwich else 0, 6, 6))
+    _kernel(R, t, pp, pa, cp, ca, mask, code, float(f2), bool(exact), bool(hessian), bool(sandwich),
+            bool(newton), cost, g, H, B, d2, pd)
+    if not hessian:
+        return cost, g, None, d2, pd
+    if sandwich:
+        return cost, g, H, d2, pd, B
+    return cost, g, H, d2, pd
+
+
+@numba.njit("void(f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1], i8, f8[:, ::1], f8[:, ::1], f8[:, ::1])",
+            cache=True, nogil=True, error_model="numpy", inline="always")
+def _sandwich_of(H, meat, cov, m, Hi, A, C):  # pragma: no cover
+    """``cov[m] = sym(H^-1 meat H^-1)``, ``H[m] = [[W I, B], [B^T, D]]`` inverted by the Schur complement
+    of its top-left block, as :func:`pipeline.estimation.normal_equations.inverse_information` does
+    (``P = D - B^T B / W``, ``X = -B P^-1 / W``, ``H^-1 = [[I / W - X B^T / W, X], [X^T, P^-1]]``)."""
+    iW = 1.0 / H[m, 0, 0]
+    for i in range(3):  # P = D - B^T B / W
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += H[m, k, 3 + i] * H[m, k, 3 + j]
+            A[i, j] = H[m, 3 + i, 3 + j] - acc * iW
+    a, b, c, e, f, i_ = A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2]
+    c00, c01, c02 = e * i_ - f * f, c * f - b * i_, b * f - c * e
+    idet = 1.0 / (a * c00 + b * c01 + c * c02)
+    Hi[3, 3], Hi[3, 4], Hi[3, 5] = c00 * idet, c01 * idet, c02 * idet
+    Hi[4, 4], Hi[4, 5], Hi[5, 5] = (a * i_ - c * c) * idet, (c * b - a * f) * idet, (a * e - b * b) * idet
+    Hi[4, 3], Hi[5, 3], Hi[5, 4] = Hi[3, 4], Hi[3, 5], Hi[4, 5]
+    for i in range(3):  # X = -B P^-1 / W
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += H[m, i, 3 + k] * Hi[3 + k, 3 + j]
+            Hi[i, 3 + j] = Hi[3 + j, i] = -acc * iW
+    for i in range(3):  # I / W - X B^T / W
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += Hi[i, 3 + k] * H[m, j, 3 + k]
+            Hi[i, j] = -acc * iW + (iW if i == j else 0.0)
+    for i in range(6):  # C = H^-1 meat, then C H^-1, symmetrised
+        for j in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += Hi[i, k] * meat[m, k, j]
+            C[i, j] = acc
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += C[i, k] * Hi[k, j]
+            cov[m, i, j] = acc
+    for i in range(6):
+        for j in range(i + 1, 6):
+            cov[m, i, j] = cov[m, j, i] = 0.5 * (cov[m, i, j] + cov[m, j, i])
+
+
+@numba.njit("void(f8[:, :, ::1], f8[:, ::1], f8[:, :, :], f8[:, :, :, :], f8[:, :, :, :], f8[:, :], b1, b1, b1, "
+            "f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1])", cache=True, nogil=True, error_model="numpy")
+def _sandwich_kernel(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov):  # pragma: no cover
+    M = pa.shape[0]
+    N = pa.shape[1]
+    b = np.empty(21)
+    Hi, A, C = np.empty((6, 6)), np.empty((3, 3)), np.empty((6, 6))
+    for m in range(M):
+        r00, r01, r02 = R[m, 0, 0], R[m, 0, 1], R[m, 0, 2]
+        r10, r11, r12 = R[m, 1, 0], R[m, 1, 1], R[m, 1, 2]
+        r20, r21, r22 = R[m, 2, 0], R[m, 2, 1], R[m, 2, 2]
+        b[:] = 0.0
+        # H = sum w K^T K from the moments sum w, sum w q, sum w q q^T
+        sw = sq0 = sq1 = sq2 = s00 = s11 = s22 = s01 = s02 = s12 = 0.0
+        for n in range(N):
+            x0, x1, x2 = pa[m, n, 0], pa[m, n, 1], pa[m, n, 2]
+            q0 = r00 * x0 + r01 * x1 + r02 * x2 + t[m, 0]
+            q1 = r10 * x0 + r11 * x1 + r12 * x2 + t[m, 1]
+            q2 = r20 * x0 + r21 * x1 + r22 * x2 + t[m, 2]
+            wn = w[m, n] if has_w else 1.0
+            sw += wn
+            wq0, wq1, wq2 = wn * q0, wn * q1, wn * q2
+            sq0 += wq0
+            sq1 += wq1
+            sq2 += wq2
+            s00 += wq0 * q0
+            s11 += wq1 * q1
+            s22 += wq2 * q2
+            s01 += wq0 * q1
+            s02 += wq0 * q2
+            s12 += wq1 * q2
+            k00 = k11 = k22 = k01 = k02 = k12 = 0.0
+            if has_ca:  # R ca R^T
+                k00, k11, k22, k01, k02, k12 = _rotated(R, ca, m, n)
+            if has_cp:
+                k00 += cp[m, n, 0, 0]
+                k11 += cp[m, n, 1, 1]
+                k22 += cp[m, n, 2, 2]
+                k01 += 0.5 * (cp[m, n, 0, 1] + cp[m, n, 1, 0])
+                k02 += 0.5 * (cp[m, n, 0, 2] + cp[m, n, 2, 0])
+                k12 += 0.5 * (cp[m, n, 1, 2] + cp[m, n, 2, 1])
+            _information_terms(b, k00, k11, k22, k01, k02, k12, q0, q1, q2, wn * wn)
+        _unpack(b, meat, m)
+        # K^T K = [[I, -skew(q)], [-skew(q)^T, |q|^2 I - q q^T]] (K = [-I, skew(q)]), summed with w
+        for i in range(6):
+            for j in range(6):
+                H[m, i, j] = 0.0
+        H[m, 0, 0] = H[m, 1, 1] = H[m, 2, 2] = sw
+        H[m, 0, 4] = H[m, 4, 0] = sq2  # top right: -skew(sum w q)
+        H[m, 0, 5] = H[m, 5, 0] = -sq1
+        H[m, 1, 3] = H[m, 3, 1] = -sq2
+        H[m, 1, 5] = H[m, 5, 1] = sq0
+        H[m, 2, 3] = H[m, 3, 2] = sq1
+        H[m, 2, 4] = H[m, 4, 2] = -sq0
+        tr = s00 + s11 + s22
+        H[m, 3, 3], H[m, 4, 4], H[m, 5, 5] = tr - s00, tr - s11, tr - s22
+        H[m, 3, 4] = H[m, 4, 3] = -s01
+        H[m, 3, 5] = H[m, 5, 3] = -s02
+        H[m, 4, 5] = H[m, 5, 4] = -s12
+        _sandwich_of(H, meat, cov, m, Hi, A, C)
+
+
+def sandwich_compiled(R, t, pa, cp, ca, w):
+    """The sandwich covariance ``H^-1 (sum w^2 J^T S J) H^-1`` and ``H = sum w J^T J`` (``S = cp + R ca R^T``,
+    ``J = [-I, skew(q)]``, ``q = R pa + t``) of M fits, one compiled pass over each one's points:
+    :func:`pipeline.estimation.normal_equations.sandwich_covariance` of many fits.
+
+    Parameters
+    ----------
+    R : (M, 3, 3), t : (M, 3)
+    pa : (M, N, 3) float, mm
+    cp, ca : (M, N, 3, 3) float, mm^2 (or broadcastable to it), or None (exact)
+    w : (M, N) float or None (1)
+
+    Returns
+    -------
+    cov, H : (M, 6, 6) float
+    """
+    pa = _strided(pa)
+    M, N = pa.shape[:2]
+    empty = np.zeros((1, 1, 3, 3))
+
+    def full(C, shape):
+        return empty if C is None else _strided(np.broadcast_to(np.asarray(C, dtype=np.float64), shape))
+
+    R, t = as_kernel_array(R), as_kernel_array(t)
+    _check_shapes("sandwich_covariance (compiled)", R=(R.shape, (M, 3, 3)), t=(t.shape, (M, 3)))
+
+    H, meat, cov = np.empty((M, 6, 6)), np.empty((M, 6, 6)), np.empty((M, 6, 6))
+    _sandwich_kernel(R, t, pa,
+                     full(cp, (M, N, 3, 3)), full(ca, (M, N, 3, 3)),
+                     np.zeros((1, 1)) if w is None else _strided(np.broadcast_to(w, (M, N))), cp is not None, ca is not None,
+                     w is not None, H, meat, cov)
+    return cov, H
