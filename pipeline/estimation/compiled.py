@@ -50,13 +50,6 @@ def as_kernel_array(a) -> np.ndarray:
     return a if a.flags.writeable else a.copy()
 
 
-def _strided(a) -> np.ndarray:
-    """``a`` as the sandwich kernel reads it, float64 in any layout (read in place), writable (a copy of a
-    broadcast or read-only array)."""
-    a = np.asarray(a, dtype=np.float64)
-    return a if a.flags.writeable else a.copy()
-
-
 def _check_shapes(what: str, **shapes) -> None:
     """Raise unless every array has its expected shape (the kernels index without bounds checks)."""
     bad = [f"{name} {got} (expected {want})" for name, (got, want) in shapes.items() if tuple(got) != tuple(want)]
@@ -310,8 +303,7 @@ def ml_terms_compiled(pp, pa, cp, ca, R, t, mask, loss: str, f2: float, exact: b
     return cost, g, H, d2, pd
 
 
-@numba.njit("void(f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1], i8, f8[:, ::1], f8[:, ::1], f8[:, ::1])",
-            cache=True, nogil=True, error_model="numpy", inline="always")
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _sandwich_of(H, meat, cov, m, Hi, A, C):  # pragma: no cover
     """``cov[m] = sym(H^-1 meat H^-1)``, ``H[m] = [[W I, B], [B^T, D]]`` inverted by the Schur complement
     of its top-left block, as :func:`pipeline.estimation.normal_equations.inverse_information` does
@@ -358,25 +350,33 @@ def _sandwich_of(H, meat, cov, m, Hi, A, C):  # pragma: no cover
             cov[m, i, j] = cov[m, j, i] = 0.5 * (cov[m, i, j] + cov[m, j, i])
 
 
-@numba.njit("void(f8[:, :, ::1], f8[:, ::1], f8[:, :, :], f8[:, :, :, :], f8[:, :, :, :], f8[:, :], b1, b1, b1, "
-            "f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1])", cache=True, nogil=True, error_model="numpy")
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _sandwich_kernel(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov):  # pragma: no cover
     M = pa.shape[0]
     N = pa.shape[1]
     b = np.empty(21)
+    b2 = np.empty(21)
     Hi, A, C = np.empty((6, 6)), np.empty((3, 3)), np.empty((6, 6))
+    Ta = np.empty((1, 6, 6))
     for m in range(M):
         r00, r01, r02 = R[m, 0, 0], R[m, 0, 1], R[m, 0, 2]
         r10, r11, r12 = R[m, 1, 0], R[m, 1, 1], R[m, 1, 2]
         r20, r21, r22 = R[m, 2, 0], R[m, 2, 1], R[m, 2, 2]
+        t0, t1, t2 = t[m, 0], t[m, 1], t[m, 2]
+        # the ca part in the actual frame: K^T R ca R^T K = Rb (K'^T ca K') Rb^T, Rb = diag(R, R),
+        # K' = [-I, skew(p')], p' = R^T q = pa + R^T t (no covariance rotated point by point)
+        u0 = r00 * t0 + r10 * t1 + r20 * t2
+        u1 = r01 * t0 + r11 * t1 + r21 * t2
+        u2 = r02 * t0 + r12 * t1 + r22 * t2
         b[:] = 0.0
+        b2[:] = 0.0
         # H = sum w K^T K from the moments sum w, sum w q, sum w q q^T
         sw = sq0 = sq1 = sq2 = s00 = s11 = s22 = s01 = s02 = s12 = 0.0
         for n in range(N):
             x0, x1, x2 = pa[m, n, 0], pa[m, n, 1], pa[m, n, 2]
-            q0 = r00 * x0 + r01 * x1 + r02 * x2 + t[m, 0]
-            q1 = r10 * x0 + r11 * x1 + r12 * x2 + t[m, 1]
-            q2 = r20 * x0 + r21 * x1 + r22 * x2 + t[m, 2]
+            q0 = r00 * x0 + r01 * x1 + r02 * x2 + t0
+            q1 = r10 * x0 + r11 * x1 + r12 * x2 + t1
+            q2 = r20 * x0 + r21 * x1 + r22 * x2 + t2
             wn = w[m, n] if has_w else 1.0
             sw += wn
             wq0, wq1, wq2 = wn * q0, wn * q1, wn * q2
@@ -389,18 +389,27 @@ def _sandwich_kernel(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov): 
             s01 += wq0 * q1
             s02 += wq0 * q2
             s12 += wq1 * q2
-            k00 = k11 = k22 = k01 = k02 = k12 = 0.0
-            if has_ca:  # R ca R^T
-                k00, k11, k22, k01, k02, k12 = _rotated(R, ca, m, n)
-            if has_cp:
-                k00 += cp[m, n, 0, 0]
-                k11 += cp[m, n, 1, 1]
-                k22 += cp[m, n, 2, 2]
-                k01 += 0.5 * (cp[m, n, 0, 1] + cp[m, n, 1, 0])
-                k02 += 0.5 * (cp[m, n, 0, 2] + cp[m, n, 2, 0])
-                k12 += 0.5 * (cp[m, n, 1, 2] + cp[m, n, 2, 1])
-            _information_terms(b, k00, k11, k22, k01, k02, k12, q0, q1, q2, wn * wn)
+            w2 = wn * wn
+            if has_cp:  # (covariances symmetrised as they are read)
+                _information_terms(b, cp[m, n, 0, 0], cp[m, n, 1, 1], cp[m, n, 2, 2],
+                                   0.5 * (cp[m, n, 0, 1] + cp[m, n, 1, 0]), 0.5 * (cp[m, n, 0, 2] + cp[m, n, 2, 0]),
+                                   0.5 * (cp[m, n, 1, 2] + cp[m, n, 2, 1]), q0, q1, q2, w2)
+            if has_ca:
+                _information_terms(b2, ca[m, n, 0, 0], ca[m, n, 1, 1], ca[m, n, 2, 2],
+                                   0.5 * (ca[m, n, 0, 1] + ca[m, n, 1, 0]), 0.5 * (ca[m, n, 0, 2] + ca[m, n, 2, 0]),
+                                   0.5 * (ca[m, n, 1, 2] + ca[m, n, 2, 1]), x0 + u0, x1 + u1, x2 + u2, w2)
         _unpack(b, meat, m)
+        if has_ca:  # meat += Rb T Rb^T, block by block (R T_ij R^T)
+            _unpack(b2, Ta, 0)
+            for bi in range(2):
+                for bj in range(2):
+                    for i in range(3):
+                        for j in range(3):
+                            acc = 0.0
+                            for k in range(3):
+                                for l in range(3):
+                                    acc += R[m, i, k] * Ta[0, 3 * bi + k, 3 * bj + l] * R[m, j, l]
+                            meat[m, 3 * bi + i, 3 * bj + j] += acc
         # K^T K = [[I, -skew(q)], [-skew(q)^T, |q|^2 I - q q^T]] (K = [-I, skew(q)]), summed with w
         for i in range(6):
             for j in range(6):
@@ -436,12 +445,12 @@ def sandwich_compiled(R, t, pa, cp, ca, w):
     -------
     cov, H : (M, 6, 6) float
     """
-    pa = _strided(pa)
+    pa = as_kernel_array(pa)
     M, N = pa.shape[:2]
     empty = np.zeros((1, 1, 3, 3))
 
     def full(C, shape):
-        return empty if C is None else _strided(np.broadcast_to(np.asarray(C, dtype=np.float64), shape))
+        return empty if C is None else as_kernel_array(np.broadcast_to(np.asarray(C, dtype=np.float64), shape))
 
     R, t = as_kernel_array(R), as_kernel_array(t)
     _check_shapes("sandwich_covariance (compiled)", R=(R.shape, (M, 3, 3)), t=(t.shape, (M, 3)))
@@ -449,6 +458,6 @@ def sandwich_compiled(R, t, pa, cp, ca, w):
     H, meat, cov = np.empty((M, 6, 6)), np.empty((M, 6, 6)), np.empty((M, 6, 6))
     _sandwich_kernel(R, t, pa,
                      full(cp, (M, N, 3, 3)), full(ca, (M, N, 3, 3)),
-                     np.zeros((1, 1)) if w is None else _strided(np.broadcast_to(w, (M, N))), cp is not None, ca is not None,
+                     np.zeros((1, 1)) if w is None else full(w, (M, N)), cp is not None, ca is not None,
                      w is not None, H, meat, cov)
     return cov, H
