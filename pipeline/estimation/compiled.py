@@ -25,8 +25,9 @@ C_ji)``, as ``_sym``). The matrices' accumulations are written out term by
 term (a loop over a tuple of the terms compiles to indexed loads, twice the time).
 Compiled by numba on first use and cached beside this file (a few seconds
 once; a later process loads it in ~0.3-0.4 s, numba's import included 0.6 s).
-Inputs are made C-ordered, writable float64 (:func:`as_kernel_array`): one
-compiled signature a kernel. Shapes are checked before the call (the kernels
+One compiled signature a kernel: the ML terms take C-ordered writable float64
+(:func:`as_kernel_array`, once a solve in ``MLProblem``), the sandwich reads
+its points and covariances in any layout (views of a larger array in place). Shapes are checked before the call (the kernels
 index without bounds checks); numpy's error model (a division by zero gives
 inf or NaN, as the numpy forms do).
 
@@ -350,8 +351,8 @@ def _sandwich_of(H, meat, cov, m, Hi, A, C):  # pragma: no cover
             cov[m, i, j] = cov[m, j, i] = 0.5 * (cov[m, i, j] + cov[m, j, i])
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _sandwich_kernel(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov):  # pragma: no cover
+def _sandwich_pass(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov):  # pragma: no cover
+    """The sandwich of many fits (compiled by :func:`_sandwich_kernel`)."""
     M = pa.shape[0]
     N = pa.shape[1]
     b = np.empty(21)
@@ -429,6 +430,28 @@ def _sandwich_kernel(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov): 
         _sandwich_of(H, meat, cov, m, Hi, A, C)
 
 
+#: The sandwich pass's one signature: the points and covariances in any layout (views of a larger array are
+#: read in place, not copied), R, t and the outputs C-ordered.
+_SANDWICH_SIGNATURE = ("void(f8[:, :, ::1], f8[:, ::1], f8[:, :, :], f8[:, :, :, :], f8[:, :, :, :], f8[:, :], "
+                       "b1, b1, b1, f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1])")
+_SANDWICH_KERNEL = None
+
+
+def _sandwich_kernel():
+    """:func:`_sandwich_pass` compiled for :data:`_SANDWICH_SIGNATURE` at its first use (cached on disk)."""
+    global _SANDWICH_KERNEL
+    if _SANDWICH_KERNEL is None:
+        _SANDWICH_KERNEL = numba.njit(_SANDWICH_SIGNATURE, cache=True, nogil=True, error_model="numpy")(_sandwich_pass)
+    return _SANDWICH_KERNEL
+
+
+def _readable(a) -> np.ndarray:
+    """``a`` as the sandwich pass reads it: float64 in any layout, writable (a copy only of a read-only or
+    broadcast array)."""
+    a = np.asarray(a, dtype=np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
 def sandwich_compiled(R, t, pa, cp, ca, w):
     """The sandwich covariance ``H^-1 (sum w^2 J^T S J) H^-1`` and ``H = sum w J^T J`` (``S = cp + R ca R^T``,
     ``J = [-I, skew(q)]``, ``q = R pa + t``) of M fits, one compiled pass over each one's points:
@@ -445,18 +468,18 @@ def sandwich_compiled(R, t, pa, cp, ca, w):
     -------
     cov, H : (M, 6, 6) float
     """
-    pa = as_kernel_array(pa)
+    pa = _readable(pa)
     M, N = pa.shape[:2]
     empty = np.zeros((1, 1, 3, 3))
 
     def full(C, shape):
-        return empty if C is None else as_kernel_array(np.broadcast_to(np.asarray(C, dtype=np.float64), shape))
+        return empty if C is None else _readable(np.broadcast_to(np.asarray(C, dtype=np.float64), shape))
 
     R, t = as_kernel_array(R), as_kernel_array(t)
     _check_shapes("sandwich_covariance (compiled)", R=(R.shape, (M, 3, 3)), t=(t.shape, (M, 3)))
 
     H, meat, cov = np.empty((M, 6, 6)), np.empty((M, 6, 6)), np.empty((M, 6, 6))
-    _sandwich_kernel(R, t, pa,
+    _sandwich_kernel()(R, t, pa,
                      full(cp, (M, N, 3, 3)), full(ca, (M, N, 3, 3)),
                      np.zeros((1, 1)) if w is None else full(w, (M, N)), cp is not None, ca is not None,
                      w is not None, H, meat, cov)
