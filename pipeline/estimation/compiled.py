@@ -44,6 +44,7 @@ import numpy as np
 
 __all__ = ["ml_terms_compiled", "sandwich_compiled", "as_kernel_array", "LOSS_CODES"]
 
+
 def as_kernel_array(a) -> np.ndarray:
     """``a`` as the kernels take it: C-ordered, writable float64 (a copy only where it is not), so that
     every call has the one compiled signature (numba compiles one a layout and writability)."""

@@ -10,10 +10,10 @@ Levenberg-Marquardt that every problem of a batch runs on them,
 
 Evaluation: the terms of many problems come from one compiled pass over each
 trial's points (:mod:`pipeline.estimation.compiled`). Few problems (at most
-:data:`ML_SMALL_ELEMENTS` points x trials, e.g. the single estimates of
-``basecal run``) run in a matrix form on (M, N, ...) arrays instead
-(:func:`_ml_terms_small`, plain numpy, which does not load the compiler; the
-same numbers to rounding, tested).
+:data:`ML_SMALL_ELEMENTS` points x trials) and any single problem (the
+estimates of ``basecal run``) run in a matrix form on (M, N, ...) arrays
+instead (:func:`_ml_terms_small`, plain numpy, which does not load the
+compiler; the same numbers to rounding, tested).
 
 Part of :mod:`pipeline.estimation.normal_equations` until it was split by idea;
 it takes the residual algebra it shares (``_sym``, the robust losses ``_rho``,
