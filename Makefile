@@ -19,14 +19,21 @@ $(STAMP): $(PY) pyproject.toml
 	$(PIP) install -q -e .
 	touch $@
 
-$(TSTAMP): $(STAMP)
+# the limb fit's kernel compiled ahead of time (pipeline/vision/_limb_aot*.so, ~10 s): without it,
+# or when it is stale, the fit compiles the same kernel at its first use (numba's JIT, +0.5 s import)
+AOT := $(VENV)/.limb-aot
+$(AOT): $(STAMP) pipeline/vision/limb_kernel.py pipeline/vision/limb_basis.py
+	$(PY) -m pipeline.vision.limb_kernel || { test -z "$$CI" && echo "warning: no C compiler? the limb fit will compile at its first use"; }
+	touch $@
+
+$(TSTAMP): $(AOT)
 	$(PIP) install -q -e '.[test]'
 	touch $@
 
-install: $(STAMP)
+install: $(AOT)
 install-test: $(TSTAMP)
 
-demo: $(STAMP)
+demo: $(AOT)
 	$(VENV)/bin/basecal demo
 
 # the report's screenshot test needs Debian's headless Chromium: installed here
@@ -37,7 +44,7 @@ test: $(TSTAMP)
 
 # every benchmark, and the one table of their figures and targets: benchmarks/results.json
 # (BENCH_ARGS="--quick" for a smoke run, "--only run,extract" for some)
-bench: $(STAMP)
+bench: $(AOT)
 	$(PY) benchmarks/run_all.py $(BENCH_ARGS)
 
 clean:

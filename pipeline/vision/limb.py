@@ -4,7 +4,8 @@ What :func:`pipeline.vision.blobs.extract_blob` measures a target's area and
 centre with (its module notes give the method and why): rays from the first
 ellipse find the edge (:func:`_ray_edges`), an ellipse through those edge
 points starts a Levenberg-Marquardt fit of the blurred, pixel-averaged limb
-model to the pixels near the edge (:func:`_limb_fit`), nested models (flat,
+model to the pixels near the edge (:func:`_limb_fit`; its loop compiled, in
+:mod:`pipeline.vision.limb_kernel`), nested models (flat,
 shaded, asymmetric shading) chosen by F and t tests (:func:`_edge_silhouette`).
 The model's unit-blurred bases are tabulated once (:func:`build_tables`, before
 a pool of workers forks, so that they share them).
@@ -17,28 +18,17 @@ import math
 import cv2
 import numpy as np
 
+from pipeline.vision.limb_basis import (  # noqa: F401  (build_tables, _limb_table: this module's API too)
+    _SIG_MIN,
+    _VAR_PIX,
+    _limb_table,
+    build_tables,
+    kernel_source_id,
+)
+
 _MAD_TO_SIGMA = 1.4826
-
-#
-# The limb model (see the module notes) describes each pixel near the edge as
-#     background + sum_j c_j(theta) * sigma^p_j F_j((d' + t) / sigma), averaged over the pixel,
-# d' the inside-positive distance to the ellipse (less the curvature shift of a blurred
-# curved edge), t the offset within the pixel along the normal, and
-#     F_j(u) = E[(u + Z)_+^p_j], Z ~ N(0, 1), p = 0 (a step), 1/2 (a square-root ramp), 1 (a ramp):
-# the unit-blurred basis.  A pixel's box seen along the normal is a trapezoid, box(w) * box(n),
-# so its average of F_j is a second difference of the second antiderivative
-#     G2_j(u) = E[(u + Z)_+^(p+2)] / ((p + 1)(p + 2)),   G1_j = G2_j' = E[(u + Z)_+^(p+1)] / (p + 1),
-# which are tabulated (fine nodes on [-9, 40], coarse ones on [40, 400], series beyond).
-
-_TAB_U0, _TAB_DU, _TAB_UM = -9.0, 0.004, 40.0  # fine nodes on [-9, 40]
-_TAB_DU2, _TAB_U1 = 0.05, 400.0  # coarse nodes on [40, 400] (the functions are smooth there)
-_TAB_NM = int(round((_TAB_UM - _TAB_U0) / _TAB_DU))  # index of the node at u = 40
-_TAB = None
-_P_EXP = (0.0, 0.5, 1.0)
-_P_EXP_ARR = np.array(_P_EXP) + 2.0  # p_j + 2
-_VAR_PIX = 1.0 / 12.0  # variance of a pixel's box along any direction
+# the limb model's unit-blurred bases, their constants and table: pipeline.vision.limb_basis
 _VAR_BILINEAR = 1.0 / 6.0  # mean variance bilinear interpolation adds (the 'gradient' rays)
-_SIG_MIN = 0.02  # least PSF sigma of the model, px
 _MAX_ORDER = 2  # highest angular harmonic of the shading
 
 # Nested limb models, as (basis j, angular harmonic order) terms; the background (a constant
@@ -54,77 +44,6 @@ _SHADING_F_SURE = (10.0, 20.0)  # ... unless F is so large that the flat model i
 _SHADING_F_ASYM = (3.0, 6.0)  # F of the asymmetric terms
 _D_IN = (4.0, 3.0, 5.0, 0.7)  # the fit reaches min(max(4 s + 3, 5), 0.7 R) px inside the edge
 _MIN_LIMB_PX = 60  # fewer pixels near the edge: no limb fit
-
-
-def _limb_asymptotic(u: np.ndarray) -> np.ndarray:
-    """G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 for u >= 10 (series, 1e-9 relative): shape u.shape + (6,)."""
-    u2 = u * u
-    r = np.sqrt(u)
-    iu2 = 1.0 / u2
-    g1_half = (2.0 / 3.0) * u * r * (1.0 + 3.0 / 8.0 * iu2 + 9.0 / 128.0 * iu2 * iu2)
-    g2_half = (4.0 / 15.0) * u2 * r * (1.0 + 15.0 / 8.0 * iu2 - 15.0 / 128.0 * iu2 * iu2)
-    half = 0.5 * (u2 + 1.0)
-    return np.stack([half, g2_half, (u2 * u + 3.0 * u) / 6.0, u, g1_half, half], axis=-1)
-
-
-def _limb_table() -> dict:
-    """Tables (6, n) float64 of G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 on the u nodes and
-    (6, n) of their steps to the next node, and the same (2, n) of (G2_0, G1_0) alone,
-    keyed by their width (built once, a few ms, 2.5 MB).  Stored a function a row, so
-    that a lookup gathers and interpolates along contiguous rows."""
-    global _TAB
-    if _TAB is None:
-        from scipy.special import gamma, ndtr, pbdv
-
-        u = np.concatenate([_TAB_U0 + _TAB_DU * np.arange(_TAB_NM),
-                            _TAB_UM + _TAB_DU2 * np.arange(int(round((_TAB_U1 - _TAB_UM) / _TAB_DU2)) + 1)])
-        phi = np.exp(-0.5 * u * u) / math.sqrt(2.0 * math.pi)
-        Phi = ndtr(u)
-        tab = _limb_asymptotic(np.maximum(u, 10.0))
-        # p = 0 and 1: closed forms in Phi and phi
-        tab[:, 0] = 0.5 * ((u * u + 1.0) * Phi + u * phi)
-        tab[:, 3] = u * Phi + phi
-        tab[:, 2] = ((u**3 + 3.0 * u) * Phi + (u * u + 2.0) * phi) / 6.0
-        tab[:, 5] = tab[:, 0]
-        # p = 1/2: E[(u + Z)_+^nu] = Gamma(nu + 1) exp(-u^2 / 4) D_{-nu-1}(-u) / sqrt(2 pi)
-        near = u <= 10.0
-        un = u[near]
-        for col, nu, norm in ((1, 2.5, 3.75), (4, 1.5, 1.5)):
-            tab[near, col] = (gamma(nu + 1.0) * np.exp(-un * un / 4.0) * pbdv(-nu - 1.0, -un)[0]
-                              / (math.sqrt(2.0 * math.pi) * norm))
-        step = np.vstack([tab[1:] - tab[:-1], np.zeros((1, 6))])
-        _TAB = {6: (np.ascontiguousarray(tab.T), np.ascontiguousarray(step.T)),
-                # the step alone (G2_0, G1_0), for the flat model
-                2: (np.ascontiguousarray(tab[:, [0, 3]].T), np.ascontiguousarray(step[:, [0, 3]].T))}
-    return _TAB
-
-
-def build_tables() -> None:
-    """Build the edge fit's tables now rather than at the first image (once a process,
-    a few ms): a caller that forks workers calls it first, so that they share them."""
-    _limb_table()
-
-
-def _limb_lookup(u: np.ndarray, width: int = 6) -> np.ndarray:
-    """G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 (width 6) or G2_0, G1_0 (width 2) at ``u``
-    (any shape): shape (width,) + u.shape."""
-    tab, step = _limb_table()[width]
-    umax = float(u.max())
-    x = (u - _TAB_U0) * (1.0 / _TAB_DU)
-    if umax > _TAB_UM - 1.0:  # the coarse nodes (x > _TAB_NM only beyond u = 40)
-        hi = x > _TAB_NM
-        if hi.any():
-            x = np.where(hi, _TAB_NM + (u - _TAB_UM) * (1.0 / _TAB_DU2), x)
-    np.clip(x, 0.0, tab.shape[1] - 2.0, out=x)
-    i = x.astype(np.intp)
-    x -= i
-    out = tab.take(i, axis=1)  # (much faster than fancy indexing)
-    out += x * step.take(i, axis=1)
-    lim = _TAB_U1 - 2.0 * _TAB_DU2
-    if umax > lim:
-        far = np.moveaxis(_limb_asymptotic(np.maximum(u, lim)), -1, 0)
-        out = np.where(u > lim, far if width == 6 else far[[0, 3]], out)
-    return out
 
 
 def _harmonics(theta: np.ndarray, order: int) -> np.ndarray:
@@ -157,10 +76,10 @@ def _conic_area(q) -> float:
     return math.pi / math.sqrt(max(q[2] * q[4] - q[3] * q[3], 1e-300))
 
 
-def _conic_dist(X, Y, q, jac: bool = False):
-    """Inside-positive distance to the ellipse q, to first order (exact for a circle),
-    and with ``jac`` its derivatives with respect to q, shape (5, N)."""
-    q0, q1, q2, q3, q4 = (float(v) for v in q)  # Python floats: cheaper scalars, the same arithmetic
+def _conic_dist(X, Y, q):
+    """Inside-positive distance to the ellipse q, to first order (exact for a circle): the
+    pixels a limb fit takes (the kernel computes it, and its derivatives, at every step)."""
+    q0, q1, q2, q3, q4 = (float(v) for v in q)
     x = X - q0
     y = Y - q1
     gx = q2 * x + q3 * y
@@ -176,35 +95,7 @@ def _conic_dist(X, Y, q, jac: bool = False):
     d = 1.0 - rho
     d *= rho
     d /= gn
-    if not jac:
-        return d
-    # from d rho^2 / dq and d |g|^2 / dq (written in place: the same operations, in the same order,
-    # as f1 = (1 - 2 rho) / (2 rho |g|), f2 = d / |g|^2, dd[0] = -2 f1 gx + f2 (gx q2 + gy q3), ...)
-    r2 = 2.0 * rho
-    f1 = 1.0 - r2
-    r2 *= gn
-    f1 /= r2
-    gn *= gn
-    f2 = d / gn
-    a2 = 2.0 * f1
-    dd = np.empty((5, x.size))
-    for k, (g, c0, c1) in enumerate(((gx, q2, q3), (gy, q3, q4))):  # f2 (gx c0 + gy c1) - 2 f1 g
-        o = dd[k]
-        np.multiply(gx, c0, out=o)
-        o += gy * c1
-        o *= f2
-        o -= a2 * g
-    for k, (v, g) in ((2, (x, gx)), (4, (y, gy))):  # v (f1 v - f2 g)
-        o = dd[k]
-        np.multiply(f1, v, out=o)
-        o -= f2 * g
-        o *= v
-    o = dd[3]  # 2 f1 x y - f2 (gx y + gy x)
-    np.multiply(gx, y, out=o)
-    o += gy * x
-    o *= f2
-    np.subtract((a2 * x) * y, o, out=o)
-    return d, dd
+    return d
 
 
 def _ray_edges(dw, cx, cy, a, b, ang, sigma0, noise):
@@ -271,7 +162,8 @@ def _ray_edges(dw, cx, cy, a, b, ang, sigma0, noise):
 
 
 class _LimbData:
-    """The pixels a limb fit uses, and what does not change during the fit."""
+    """The pixels a limb fit uses, and what does not change during the fit (as the kernel takes them:
+    C-ordered float64)."""
 
     def __init__(self, X, Y, z, q0):
         self.X, self.Y, self.z = X, Y, z
@@ -285,171 +177,62 @@ class _LimbData:
         w = np.sqrt(1.0 - n * n)
         self.e = np.stack([0.5 * (w + n), 0.5 * (w - n), -0.5 * (w - n), -0.5 * (w + n)])  # (4, N)
         self.inv_area = 1.0 / (w * n)
-        self._rows: dict = {}
-
-    def rows(self, terms):
-        """For a limb model: its rows' basis indices (L,) and their harmonics (L, N)
-        (the background's three rows excluded), built once a model."""
-        r = self._rows.get(terms)
-        if r is None:
-            jrow = np.array([j for j, order in terms for _ in range(2 * order + 1)], dtype=np.intp)
-            hrow = np.array([k for _, order in terms for k in range(2 * order + 1)], dtype=np.intp)
-            r = self._rows[terms] = (jrow, self.H[hrow])
-        return r
 
 
-class _LimbGeometry:
-    """What a limb model needs at (q, sigma) whatever its terms: the edge distances and
-    their derivatives with respect to q, the pixels' trapezoid sums of the tabulated
-    bases, and the mean radius (one per fit step, shared by nested models). ``base``: a
-    geometry at the same (q, sigma) for fewer bases, whose distances are taken over."""
-
-    __slots__ = ("q", "sig", "d", "dd", "rm", "u", "S", "SU", "nb")
-
-    def __init__(self, data: _LimbData, q, sig, nb, base: "_LimbGeometry | None" = None):
-        self.q, self.sig, self.nb = q, sig, nb
-        if base is not None:
-            d, dd, rm, u = base.d, base.dd, base.rm, base.u
-        else:
-            d, dd = _conic_dist(data.X, data.Y, q, jac=True)
-            rm = (q[2] * q[4] - q[3] * q[3]) ** -0.25
-            dp = d - (sig * sig + _VAR_PIX) / (2.0 * rm)  # the 2-D blur of a curved edge moves it inwards
-            u = (dp[None, :] + data.e) * (1.0 / sig)  # (4, N)
-        self.u = u
-        t = _limb_lookup(u, 6 if nb > 1 else 2)  # (6 or 2, 4, N)
-        g1 = t.shape[0] // 2  # where the G1 rows start
-        # the pixel's trapezoid (corner signs + - - +): second differences of G2 (the
-        # value) and G1 (its u-derivative)
-        self.S = t[:, 0] - t[:, 1] - t[:, 2] + t[:, 3]  # (2 g1, N)
-        su = t[g1:] * u
-        self.SU = su[:, 0] - su[:, 1] - su[:, 2] + su[:, 3]  # (g1, N)
-        self.d, self.dd, self.rm = d, dd, rm
-
-
-def _limb_eval(data: _LimbData, q, sig, terms, geo: _LimbGeometry | None = None):
-    """The limb model at (q, sigma): basis rows Bt (L, N), their derivatives with respect
-    to the edge distance (Dd) and to sigma (Ds), the distance's derivatives with respect
-    to q (5, N), the mean radius, and the geometry (``geo``: one already computed at
-    (q, sigma), reused, or widened to more bases)."""
-    nb = 1 + max(j for j, _ in terms)  # bases used: their columns of the tables
-    if geo is None or geo.nb < nb:
-        geo = _LimbGeometry(data, q, sig, nb, base=geo)
-    d, rm, S, SU = geo.d, geo.rm, geo.S, geo.SU
-    g1 = SU.shape[0]
-    # every basis at once: c_j = sigma^(p_j + 1) / pixel area, value, d/d distance, d/d sigma
-    C = np.array([sig ** (_P_EXP[j] + 1.0) for j in range(nb)])[:, None] * data.inv_area
-    V = (C * sig) * S[:nb]
-    VD = C * S[g1 : g1 + nb]
-    VS = C * (_P_EXP_ARR[:nb, None] * S[:nb] - SU[:nb])
-    if nb > 1:  # sqrt(d) (1 - d / 2R)^(1/2): exactly a sphere's cos(theta) near and away from the rim
-        fac = np.sqrt(np.clip(1.0 - np.maximum(d, 0.0) / (2.0 * rm), 1e-6, 1.0))
-        VD[1] = VD[1] * fac - np.where(d > 0, 0.25 / (rm * fac), 0.0) * V[1]
-        V[1] *= fac
-        VS[1] *= fac
-    jrow, hr = data.rows(terms)
-    nt = jrow.size
-    Bt = np.empty((nt + 3, d.size))
-    Dd = np.zeros((nt + 3, d.size))
-    Ds = np.zeros((nt + 3, d.size))
-    np.multiply(hr, V[jrow], out=Bt[:nt])
-    np.multiply(hr, VD[jrow], out=Dd[:nt])
-    np.multiply(hr, VS[jrow], out=Ds[:nt])
-    Bt[nt:] = data.H[:3]  # the background: a constant and a gradient
-    return Bt, Dd, Ds, geo.dd, rm, geo
-
-
-def _solve_spd(A, b):
-    try:
-        return np.linalg.solve(A, b)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(A, b, rcond=None)[0]
-
-
-_FIT_INDEX: dict = {}
-
-
-def _fit_index(npar: int) -> tuple[np.ndarray, np.ndarray]:
-    """The parameters other than sigma (held on its bound), and the diagonal's indices, of a fit of
-    ``npar`` parameters (built once a size)."""
-    r = _FIT_INDEX.get(npar)
+def _term_rows(terms) -> tuple[int, np.ndarray, np.ndarray]:
+    """A limb model's bases used, and its shading rows' basis and harmonic indices (L,) (the
+    background's three rows excluded)."""
+    r = _TERM_ROWS.get(terms)
     if r is None:
-        r = _FIT_INDEX[npar] = (np.r_[0:5, 6:npar], np.arange(npar))
+        jrow = np.array([j for j, order in terms for _ in range(2 * order + 1)], dtype=np.int64)
+        hrow = np.array([k for _, order in terms for k in range(2 * order + 1)], dtype=np.int64)
+        r = _TERM_ROWS[terms] = (1 + max(j for j, _ in terms), jrow, hrow)
     return r
 
 
-def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15, geo: _LimbGeometry | None = None) -> dict:
+_TERM_ROWS: dict = {}
+_KERNEL = None
+def _kernel():
+    """The compiled limb fit: the ahead-of-time module ``_limb_aot`` where it was built from this
+    source (``make install``), else numba's JIT of the same source (compiled once, cached)."""
+    global _KERNEL
+    if _KERNEL is None:
+        fit = None
+        try:
+            from pipeline.vision import _limb_aot  # type: ignore[attr-defined]
+
+            if _limb_aot.source_id() == kernel_source_id():
+                fit = _limb_aot.limb_fit
+        except ImportError:
+            pass
+        if fit is None:
+            from pipeline.vision.limb_kernel import limb_fit as fit
+        _KERNEL = fit
+    return _KERNEL
+
+
+def kernel_kind() -> str:
+    """'ahead-of-time' or 'jit': how this process's limb fit is compiled."""
+    return "jit" if getattr(_kernel(), "__module__", "") == "pipeline.vision.limb_kernel" else "ahead-of-time"
+
+
+def _limb_fit(data: _LimbData, q0, sig0, terms, n_iter=15) -> dict:
     """Levenberg-Marquardt fit of the limb model: the conic q, the PSF sigma (as its
     variance, nearly linear in the model, so that a sharp edge reaches the bound at
-    once) and the linear shading and background coefficients (solved at every step).
-
-    ``geo``: the geometry at (q0, sig0) where already computed (a nested fit's start).
+    once) and the linear shading and background coefficients (solved at every step);
+    compiled (:mod:`pipeline.vision.limb_kernel`).
 
     Returns a dict: q, sigma, cost (sum of squared residuals), dof, var_area (formal
-    variance of the ellipse's area), coef, geo (the geometry at the result).
+    variance of the ellipse's area), coef, steps; raises FloatingPointError where the
+    fit is not finite.
     """
-    z = data.z
-    q = np.asarray(q0, dtype=np.float64).copy()
-    sig = max(_SIG_MIN, float(sig0))
-    if geo is not None and not (geo.sig == sig and np.array_equal(geo.q, q)):
-        geo = None
-    Bt, Dd, Ds, dd, rm, geo = _limb_eval(data, q, sig, terms, geo)
-    coef = _solve_spd(Bt @ Bt.T, Bt @ z)
-    res = z - coef @ Bt
-    cost = float(res @ res)
-    lam = 1e-3
-    Jt = None
-    npar = 6 + Bt.shape[0]
-    keep, diag = _fit_index(npar)
-    for _ in range(n_iter):
-        dm = coef @ Dd  # d model / d distance
-        Jt = np.empty((npar, z.size))
-        np.multiply(dd, dm, out=Jt[:5])
-        Jt[5] = (coef @ Ds - dm * (sig / rm)) * (0.5 / sig)
-        Jt[6:] = Bt
-        A = Jt @ Jt.T
-        gvec = Jt @ res
-        dg = A.diagonal() + 1e-12 * (A.trace() + 1.0)
-        moved = None
-        for _try in range(6):
-            Al = A.copy()
-            Al[diag, diag] += lam * dg
-            stp = _solve_spd(Al, gvec)
-            v = sig * sig
-            if v + stp[5] < _SIG_MIN**2:  # on the bound: a step with sigma held there
-                stp = np.zeros_like(stp)
-                stp[keep] = _solve_spd(Al[np.ix_(keep, keep)], gvec[keep])
-                stp[5] = _SIG_MIN**2 - v
-            qn = q + stp[:5]
-            sn = math.sqrt(min(36.0, max(_SIG_MIN**2, v + float(stp[5]))))
-            if not (qn[2] > 0 and qn[4] > 0 and qn[2] * qn[4] > qn[3] ** 2):
-                lam *= 10.0
-                continue
-            Btn, Ddn, Dsn, ddn, rmn, geon = _limb_eval(data, qn, sn, terms)
-            cn = _solve_spd(Btn @ Btn.T, Btn @ z)
-            rn = z - cn @ Btn
-            costn = float(rn @ rn)
-            if costn <= cost:
-                # the largest move of the edge (px): of the centre, or of a radius
-                moved = max(abs(stp[0]), abs(stp[1]), 0.5 * max(abs(stp[2]), abs(stp[3]), abs(stp[4])) * rm**3)
-                q, sig, coef, cost, res = qn, sn, cn, costn, rn
-                Bt, Dd, Ds, dd, rm, geo = Btn, Ddn, Dsn, ddn, rmn, geon
-                lam = max(lam * 0.1, 1e-7)
-                break
-            lam *= 10.0
-        if moved is None or moved < 5e-4:
-            break
-    dof = max(1, z.size - (Jt.shape[0] if Jt is not None else 6))
-    var_area = math.inf
-    if Jt is not None:
-        try:
-            cov = np.linalg.inv(Jt @ Jt.T) * (cost / dof)
-            area = _conic_area(q)
-            det = q[2] * q[4] - q[3] ** 2
-            gq = -0.5 * area / det * np.array([q[4], -2.0 * q[3], q[2]])
-            var_area = float(gq @ cov[2:5, 2:5] @ gq)
-        except np.linalg.LinAlgError:
-            pass
-    return {"q": q, "sigma": sig, "cost": cost, "dof": dof, "var_area": var_area, "coef": coef, "geo": geo}
+    nb, jrow, hrow = _term_rows(terms)
+    out = _kernel()(data.X, data.Y, data.z, data.H, data.e, data.inv_area, _limb_table(),
+                    np.array(q0, dtype=np.float64), float(sig0), nb, jrow, hrow, int(n_iter))
+    if not np.isfinite(out[:8]).all():
+        raise FloatingPointError("the limb fit is not finite")
+    return {"q": out[:5].copy(), "sigma": float(out[5]), "cost": float(out[6]), "dof": int(out[7]),
+            "var_area": float(out[8]), "steps": int(out[10]), "coef": out[11:].copy()}
 
 
 def _ramp(x: float, lohi: tuple[float, float]) -> float:
@@ -554,11 +337,11 @@ def _edge_silhouette(dw, valid, cx, cy, major, minor, ang, sigma0, noise, method
             f0 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_FLAT)
         if not shaded:
             return _flat_result(f0, ecx, ecy, ea, eb, rme)
-        f1 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_SHADED, geo=f0["geo"])
+        f1 = _limb_fit(data, f0["q"], f0["sigma"], _TERMS_SHADED)
         f01 = _fstat(f0, f1)
         # the asymmetric terms (where the shading matters at all): one Levenberg-Marquardt
         # step from the symmetric fit
-        f2 = (_limb_fit(data, f1["q"], f1["sigma"], _TERMS_ASYM, n_iter=1, geo=f1["geo"])
+        f2 = (_limb_fit(data, f1["q"], f1["sigma"], _TERMS_ASYM, n_iter=1)
               if f01 > _SHADING_F[0] else None)
     except (np.linalg.LinAlgError, FloatingPointError, ValueError):
         return None

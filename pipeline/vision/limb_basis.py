@@ -1,0 +1,101 @@
+"""The limb model's unit-blurred bases: their constants, their series, their table (see
+:mod:`pipeline.vision.limb`), and the id of the compiled kernel's source.
+
+Shared by :mod:`pipeline.vision.limb` (the fit's set-up and model choice) and
+:mod:`pipeline.vision.limb_kernel` (the compiled fit), which import it and not
+each other at their tops. Pure numpy (scipy's special functions where the
+table is built); no file I/O but the kernel source's bytes read for its id.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#
+# The limb model (see the module notes) describes each pixel near the edge as
+#     background + sum_j c_j(theta) * sigma^p_j F_j((d' + t) / sigma), averaged over the pixel,
+# d' the inside-positive distance to the ellipse (less the curvature shift of a blurred
+# curved edge), t the offset within the pixel along the normal, and
+#     F_j(u) = E[(u + Z)_+^p_j], Z ~ N(0, 1), p = 0 (a step), 1/2 (a square-root ramp), 1 (a ramp):
+# the unit-blurred basis.  A pixel's box seen along the normal is a trapezoid, box(w) * box(n),
+# so its average of F_j is a second difference of the second antiderivative
+#     G2_j(u) = E[(u + Z)_+^(p+2)] / ((p + 1)(p + 2)),   G1_j = G2_j' = E[(u + Z)_+^(p+1)] / (p + 1),
+# which are tabulated (fine nodes on [-9, 40], coarse ones on [40, 400], series beyond).
+
+_TAB_U0, _TAB_DU, _TAB_UM = -9.0, 0.004, 40.0  # fine nodes on [-9, 40]
+_TAB_DU2, _TAB_U1 = 0.05, 400.0  # coarse nodes on [40, 400] (the functions are smooth there)
+_TAB_NM = int(round((_TAB_UM - _TAB_U0) / _TAB_DU))  # index of the node at u = 40
+_TAB = None
+_P_EXP = (0.0, 0.5, 1.0)
+_VAR_PIX = 1.0 / 12.0  # variance of a pixel's box along any direction
+_SIG_MIN = 0.02  # least PSF sigma of the model, px
+
+
+def _asymptotic_terms(u):
+    """G2_0, G2_1, G2_2, G1_0, G1_1, G1_2 for u >= 10 (series, 1e-9 relative), as a tuple; ``u`` a
+    float or an array (the compiled kernel's lookup compiles this same function)."""
+    u2 = u * u
+    r = np.sqrt(u)
+    iu2 = 1.0 / u2
+    g1_half = (2.0 / 3.0) * u * r * (1.0 + 3.0 / 8.0 * iu2 + 9.0 / 128.0 * iu2 * iu2)
+    g2_half = (4.0 / 15.0) * u2 * r * (1.0 + 15.0 / 8.0 * iu2 - 15.0 / 128.0 * iu2 * iu2)
+    half = 0.5 * (u2 + 1.0)
+    return (half, g2_half, (u2 * u + 3.0 * u) / 6.0, u, g1_half, half)
+
+
+def _limb_asymptotic(u: np.ndarray) -> np.ndarray:
+    """:func:`_asymptotic_terms` of an array: shape u.shape + (6,)."""
+    return np.stack(_asymptotic_terms(u), axis=-1)
+
+
+def _limb_table() -> np.ndarray:
+    """Table (n, 12) float64: on each u node G2_0, G2_1, G2_2, G1_0, G1_1, G1_2, then their
+    steps to the next node (built once, a few ms, 1.9 MB). A node's twelve numbers are
+    contiguous (96 bytes), so that a lookup reads one or two cache lines."""
+    global _TAB
+    if _TAB is None:
+        from scipy.special import gamma, ndtr, pbdv
+
+        u = np.concatenate([_TAB_U0 + _TAB_DU * np.arange(_TAB_NM),
+                            _TAB_UM + _TAB_DU2 * np.arange(int(round((_TAB_U1 - _TAB_UM) / _TAB_DU2)) + 1)])
+        phi = np.exp(-0.5 * u * u) / math.sqrt(2.0 * math.pi)
+        Phi = ndtr(u)
+        tab = _limb_asymptotic(np.maximum(u, 10.0))
+        # p = 0 and 1: closed forms in Phi and phi
+        tab[:, 0] = 0.5 * ((u * u + 1.0) * Phi + u * phi)
+        tab[:, 3] = u * Phi + phi
+        tab[:, 2] = ((u**3 + 3.0 * u) * Phi + (u * u + 2.0) * phi) / 6.0
+        tab[:, 5] = tab[:, 0]
+        # p = 1/2: E[(u + Z)_+^nu] = Gamma(nu + 1) exp(-u^2 / 4) D_{-nu-1}(-u) / sqrt(2 pi)
+        near = u <= 10.0
+        un = u[near]
+        for col, nu, norm in ((1, 2.5, 3.75), (4, 1.5, 1.5)):
+            tab[near, col] = (gamma(nu + 1.0) * np.exp(-un * un / 4.0) * pbdv(-nu - 1.0, -un)[0]
+                              / (math.sqrt(2.0 * math.pi) * norm))
+        step = np.vstack([tab[1:] - tab[:-1], np.zeros((1, 6))])
+        _TAB = np.ascontiguousarray(np.hstack([tab, step]))
+    return _TAB
+
+
+def build_tables() -> None:
+    """Build the edge fit's tables now rather than at the first image (once a process,
+    a few ms): a caller that forks workers calls it first, so that they share them."""
+    _limb_table()
+
+
+#: What the compiled kernel bakes in from here (its build records them in its source id).
+_KERNEL_CONSTANTS = (_TAB_U0, _TAB_DU, _TAB_UM, _TAB_DU2, _TAB_U1, _TAB_NM, _P_EXP, _VAR_PIX, _SIG_MIN)
+
+
+def kernel_source_id() -> int:
+    """The id of the limb kernel's source (``limb_kernel.py``), of the constants it takes from here
+    and of the series it compiles: an ahead-of-time build of another id is not used."""
+    import hashlib
+    from pathlib import Path
+
+    h = hashlib.sha256(Path(__file__).with_name("limb_kernel.py").read_bytes())
+    code = _asymptotic_terms.__code__
+    h.update(repr((_KERNEL_CONSTANTS, code.co_code, code.co_consts)).encode())
+    return int.from_bytes(h.digest()[:7], "little")
