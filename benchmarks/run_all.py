@@ -90,11 +90,15 @@ def _generate(d: dict) -> list[dict]:
 #: for them unchanged or better, so each is its own target.
 BLOB_ACCURACY_BASELINE = {"flat": 0.09888463022694749, "spheres": 0.10473628375733622,
                           "renders": 0.3204861667832182, "renders_centroid": 0.024036017804656976}
+#: "unchanged" is to rounding: the limb fit's compiled kernel (2234ef2) sums in another order than numpy
+#: did, which moves these figures by ~1e-14 relative (the centroid's: 0.024036017804656976 ->
+#: 0.02403601780465735); a worsening beyond 1e-9 relative is not rounding, and fails the target.
+BLOB_ACCURACY_RTOL = 1e-9
 
 
 def _blob_accuracy(d: dict) -> list[dict]:
     rows = d["rows"]
-    base = BLOB_ACCURACY_BASELINE
+    base = {k: v * (1.0 + BLOB_ACCURACY_RTOL) for k, v in BLOB_ACCURACY_BASELINE.items()}
 
     def worst(sel, key):
         v = [abs(r[key]) for r in rows if sel(r) and r.get(key) is not None and math.isfinite(r[key])]
@@ -106,21 +110,21 @@ def _blob_accuracy(d: dict) -> list[dict]:
     out = [
         figure("blob accuracy: flat discs, worst |area bias| (edge fit, contrast 100)", worst(flat, "edge_bias_pct"), "%",
                peer="the level area (the coverage moment)", peer_value=worst(flat, "level_bias_pct"),
-               target=("value", "<=", base["flat"]), note="target: not worse than at f4b149d"),
+               target=("value", "<=", base["flat"]), note="target: not worse than at f4b149d (to rounding, 1e-9 relative)"),
         figure("blob accuracy: Lambertian spheres R >= 12 px, worst |area bias| (edge fit)", worst(sph, "edge_bias_pct"),
                "%", peer="the level area", peer_value=worst(sph, "level_bias_pct"),
-               target=("value", "<=", base["spheres"]), note="target: not worse than at f4b149d"),
+               target=("value", "<=", base["spheres"]), note="target: not worse than at f4b149d (to rounding, 1e-9 relative)"),
     ]
     for r in d.get("renders") or []:
         if r["method"] == "edge":
             lvl = next((x for x in d["renders"] if x["method"] == "level"), None)
             out.append(figure("blob accuracy: basecal renders, |area bias| (edge fit)", abs(r["area_bias_pct"]), "%",
                               peer="the level area", peer_value=abs(lvl["area_bias_pct"]) if lvl else None,
-                              target=("value", "<=", base["renders"]), note="target: not worse than at f4b149d"))
+                              target=("value", "<=", base["renders"]), note="target: not worse than at f4b149d (to rounding, 1e-9 relative)"))
             out.append(figure("blob accuracy: basecal renders, centroid rms error (edge fit)", r["cen_rms_px"], "px",
                               peer="the half-level contour centroid",
                               peer_value=lvl["cen_rms_px"] if lvl else None,
-                              target=("value", "<=", base["renders_centroid"]), note="target: not worse than at f4b149d"))
+                              target=("value", "<=", base["renders_centroid"]), note="target: not worse than at f4b149d (to rounding, 1e-9 relative)"))
     return out
 
 
