@@ -50,38 +50,94 @@ def _limb_asymptotic(u: np.ndarray) -> np.ndarray:
     return np.stack(_asymptotic_terms(u), axis=-1)
 
 
+_TAB_ROWS = _TAB_NM + int(round((_TAB_U1 - _TAB_UM) / _TAB_DU2)) + 1
+
+
+def _compute_table() -> np.ndarray:
+    """The table of :func:`_limb_table`, computed (scipy's special functions: ~0.25 s to import, ~0.05 s)."""
+    from scipy.special import gamma, ndtr, pbdv
+
+    u = np.concatenate([_TAB_U0 + _TAB_DU * np.arange(_TAB_NM), _TAB_UM + _TAB_DU2 * np.arange(_TAB_ROWS - _TAB_NM)])
+    phi = np.exp(-0.5 * u * u) / math.sqrt(2.0 * math.pi)
+    Phi = ndtr(u)
+    tab = _limb_asymptotic(np.maximum(u, 10.0))
+    # p = 0 and 1: closed forms in Phi and phi
+    tab[:, 0] = 0.5 * ((u * u + 1.0) * Phi + u * phi)
+    tab[:, 3] = u * Phi + phi
+    tab[:, 2] = ((u**3 + 3.0 * u) * Phi + (u * u + 2.0) * phi) / 6.0
+    tab[:, 5] = tab[:, 0]
+    # p = 1/2: E[(u + Z)_+^nu] = Gamma(nu + 1) exp(-u^2 / 4) D_{-nu-1}(-u) / sqrt(2 pi)
+    near = u <= 10.0
+    un = u[near]
+    for col, nu, norm in ((1, 2.5, 3.75), (4, 1.5, 1.5)):
+        tab[near, col] = (gamma(nu + 1.0) * np.exp(-un * un / 4.0) * pbdv(-nu - 1.0, -un)[0]
+                          / (math.sqrt(2.0 * math.pi) * norm))
+    step = np.vstack([tab[1:] - tab[:-1], np.zeros((1, 6))])
+    return np.ascontiguousarray(np.hstack([tab, step]))
+
+
+def _code_key(*functions) -> tuple:
+    """What identifies functions' arithmetic: their bytecode and constants (nested code objects left out:
+    their repr holds an address)."""
+    return tuple((f.__code__.co_code, tuple(c for c in f.__code__.co_consts if not hasattr(c, "co_code")))
+                 for f in functions)
+
+
+def table_path(directory=None):
+    """Where an install keeps the computed table (:func:`write_table`): a file named by the id of the
+    constants and code that compute it, beside this module or in ``directory``."""
+    import hashlib
+    from pathlib import Path
+
+    key = repr((_TAB_U0, _TAB_DU, _TAB_UM, _TAB_DU2, _TAB_U1, _TAB_NM, _TAB_ROWS,
+                _code_key(_compute_table, _asymptotic_terms, _limb_asymptotic))).encode()
+    name = f"_limb_table-{hashlib.sha256(key).hexdigest()[:16]}.npy"
+    return (Path(directory) if directory is not None else Path(__file__).parent) / name
+
+
+def write_table(directory=None):
+    """Compute the table and write it where :func:`_limb_table` looks (``make install`` does, with the
+    compiled kernel), replacing any other version's; returns the path. Written whole or not at all."""
+    import os
+
+    path = table_path(directory)
+    tab = _compute_table()
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        np.save(fh, tab, allow_pickle=False)
+    os.replace(tmp, path)
+    for old in path.parent.glob("_limb_table-*.npy"):
+        if old != path:
+            old.unlink(missing_ok=True)
+    return path
+
+
+def _load_table(path) -> np.ndarray | None:
+    """An install's table, or None where it is missing or not the table (wrong shape, type, layout)."""
+    try:
+        tab = np.load(path, allow_pickle=False)
+    except (OSError, ValueError):
+        return None
+    ok = tab.shape == (_TAB_ROWS, 12) and tab.dtype == np.float64 and tab.flags.c_contiguous
+    return tab if ok and np.isfinite(tab).all() else None
+
+
 def _limb_table() -> np.ndarray:
     """Table (n, 12) float64: on each u node G2_0, G2_1, G2_2, G1_0, G1_1, G1_2, then their
-    steps to the next node (built once, a few ms, 1.9 MB). A node's twelve numbers are
-    contiguous (96 bytes), so that a lookup reads one or two cache lines."""
+    steps to the next node (1.9 MB, once a process). A node's twelve numbers are contiguous
+    (96 bytes), so that a lookup reads one or two cache lines. Read from the install's copy
+    (:func:`write_table`; 2 ms) where it was written from this source, else computed (0.3 s,
+    scipy's special functions imported)."""
     global _TAB
     if _TAB is None:
-        from scipy.special import gamma, ndtr, pbdv
-
-        u = np.concatenate([_TAB_U0 + _TAB_DU * np.arange(_TAB_NM),
-                            _TAB_UM + _TAB_DU2 * np.arange(int(round((_TAB_U1 - _TAB_UM) / _TAB_DU2)) + 1)])
-        phi = np.exp(-0.5 * u * u) / math.sqrt(2.0 * math.pi)
-        Phi = ndtr(u)
-        tab = _limb_asymptotic(np.maximum(u, 10.0))
-        # p = 0 and 1: closed forms in Phi and phi
-        tab[:, 0] = 0.5 * ((u * u + 1.0) * Phi + u * phi)
-        tab[:, 3] = u * Phi + phi
-        tab[:, 2] = ((u**3 + 3.0 * u) * Phi + (u * u + 2.0) * phi) / 6.0
-        tab[:, 5] = tab[:, 0]
-        # p = 1/2: E[(u + Z)_+^nu] = Gamma(nu + 1) exp(-u^2 / 4) D_{-nu-1}(-u) / sqrt(2 pi)
-        near = u <= 10.0
-        un = u[near]
-        for col, nu, norm in ((1, 2.5, 3.75), (4, 1.5, 1.5)):
-            tab[near, col] = (gamma(nu + 1.0) * np.exp(-un * un / 4.0) * pbdv(-nu - 1.0, -un)[0]
-                              / (math.sqrt(2.0 * math.pi) * norm))
-        step = np.vstack([tab[1:] - tab[:-1], np.zeros((1, 6))])
-        _TAB = np.ascontiguousarray(np.hstack([tab, step]))
+        tab = _load_table(table_path())
+        _TAB = tab if tab is not None else _compute_table()
     return _TAB
 
 
 def build_tables() -> None:
-    """Build the edge fit's tables now rather than at the first image (once a process,
-    a few ms): a caller that forks workers calls it first, so that they share them."""
+    """Build (or read) the edge fit's tables now rather than at the first image (once a
+    process): a caller that forks workers calls it first, so that they share them."""
     _limb_table()
 
 

@@ -490,7 +490,8 @@ def limb_fit(X, Y, z, H, E, inv_area, tab, q0, sig0, nb, jrow, hrow, n_iter):  #
 
 def build(output_dir=None, verbose: bool = False) -> str:
     """Compile :func:`limb_fit` ahead of time into the extension module ``_limb_aot`` (beside this file,
-    or in ``output_dir``) with its :func:`source_id`; returns the module's path. Needs a C compiler."""
+    or in ``output_dir``) with its :func:`source_id`, and write the bases' table there
+    (:func:`pipeline.vision.limb_basis.write_table`); returns the folder. Needs a C compiler."""
     import os
     import warnings
 
@@ -507,6 +508,9 @@ def build(output_dir=None, verbose: bool = False) -> str:
     exec(f"def source_id():\n    return {sid}\n", exec_ns)
     cc.export("source_id", "i8()")(exec_ns["source_id"])
     cc.compile()
+    from pipeline.vision.limb_basis import write_table
+
+    write_table(output_dir)  # the bases' table too: read at start-up rather than computed (scipy-free)
     return cc.output_dir
 
 
