@@ -227,6 +227,8 @@ def R_to_euler_zyx(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=float)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # gimbal lock: scipy warns and picks psi = 0
+        if R.shape == (3, 3) and _is_rotation(Rl := R.tolist()):  # one: scipy's arithmetic in floats
+            return np.array(_euler_zyx_one(Rl))
         return _unflatten(_scipy(R).as_euler("ZYX"), R.shape[:-2], (3,))
 
 
@@ -246,6 +248,9 @@ def quat_to_R(q_wxyz: np.ndarray) -> np.ndarray:
 def R_to_quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternions ``[w, x, y, z]`` with ``w >= 0`` of rotation matrices, (..., 3, 3) -> (..., 4)."""
     R = np.asarray(R, dtype=float)
+    if R.shape == (3, 3) and _is_rotation(Rl := R.tolist()):  # one: scipy's arithmetic in floats
+        x, y, z, w = _quat_one(Rl)
+        return _canon(np.array([w, x, y, z]))
     q = _unflatten(_scipy(R).as_quat(), R.shape[:-2], (4,))
     return _canon(q[..., [3, 0, 1, 2]])
 
@@ -357,7 +362,75 @@ def log_so3(R: np.ndarray) -> np.ndarray:
     vector's sign is arbitrary: both ``w`` and ``-w`` give the same rotation).
     """
     R = np.asarray(R, dtype=float)
+    if R.ndim == 2 and R.shape == (3, 3):  # one rotation: scipy's arithmetic in floats (no 0.3 s import)
+        Rl = R.tolist()
+        if _is_rotation(Rl):  # else scipy's handling: a projection onto SO(3), or its refusal
+            return np.array(_log_so3_one(Rl))
     return _unflatten(_scipy(R).as_rotvec(), R.shape[:-2], (3,))
+
+
+def _is_rotation(R: list) -> bool:
+    """Whether a 3x3 matrix (nested lists) is a rotation as scipy's ``from_matrix`` tests it: its Gram
+    matrix within 1e-12 of the identity (atol + rtol * |I|: rtol 1e-5, numpy's isclose) and det > 0."""
+    (a, b, c), (d, e, f), (g, h, i) = R
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    rows = (R[0], R[1], R[2])
+    for m in range(3):
+        for n in range(m, 3):
+            dot = rows[m][0] * rows[n][0] + rows[m][1] * rows[n][1] + rows[m][2] * rows[n][2]
+            want = 1.0 if m == n else 0.0
+            if not abs(dot - want) <= 1e-12 + 1e-5 * want:
+                return False
+    return det > 0.0
+
+
+def _quat_one(R: list) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w) of one rotation matrix (nested lists) as scipy's ``from_matrix``
+    computes it: Shepperd's method (the largest of the diagonal and the trace picks the stable formula;
+    numpy's argmax: the first of equal ones, the diagonal before the trace), normalised."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    tr = r00 + r11 + r22
+    diag = (r00, r11, r22)
+    i = max(range(3), key=diag.__getitem__)
+    if tr > diag[i]:
+        q = [r21 - r12, r02 - r20, r10 - r01, 1.0 + tr]
+    else:
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q = [0.0, 0.0, 0.0, R[k][j] - R[j][k]]
+        q[i] = 1.0 - tr + 2.0 * diag[i]
+        q[j] = R[j][i] + R[i][j]
+        q[k] = R[k][i] + R[i][k]
+    n = math.sqrt(sum(c * c for c in q))
+    return q[0] / n, q[1] / n, q[2] / n, q[3] / n
+
+
+def _log_so3_one(R: list) -> tuple[float, float, float]:
+    """The rotation vector of one rotation matrix (nested lists) as scipy's ``as_rotvec`` computes it:
+    the quaternion with w >= 0, then 2 atan2(|v|, w) with a series below 1e-3 rad."""
+    x, y, z, w = _quat_one(R)
+    if w < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    angle = 2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), w)
+    a2 = angle * angle
+    scale = 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0 if angle <= 1e-3 else angle / math.sin(angle / 2.0)
+    return scale * x, scale * y, scale * z
+
+
+def _euler_zyx_one(R: list) -> tuple[float, float, float]:
+    """ZYX Euler angles of one rotation matrix (nested lists) as scipy's ``as_euler("ZYX")`` computes
+    them (Bernardes and Viollet's quaternion method; at gimbal lock the third angle, psi, is 0)."""
+    q0, q1, q2, q3 = _quat_one(R)
+    a, b, c, d = q3 - q1, q0 + q2, q1 + q3, q2 - q0  # the intrinsic ZYX permutation (sign +1)
+    half_sum, half_diff = math.atan2(b, a), math.atan2(d, c)
+    theta = 2.0 * math.atan2(math.hypot(c, d), math.hypot(a, b))
+    if abs(theta) <= 1e-7:
+        phi, psi = 0.0, 2.0 * half_sum
+    elif abs(theta - math.pi) <= 1e-7:
+        phi, psi = 0.0, 2.0 * half_diff
+    else:
+        phi, psi = half_sum - half_diff, half_sum + half_diff
+    return tuple(x + 2.0 * math.pi if x < -math.pi else x - 2.0 * math.pi if x > math.pi else x
+                 for x in (psi, theta - math.pi / 2.0, phi))  # into [-pi, pi], as scipy's numpy backend
 
 
 def left_jacobian_so3(w: np.ndarray) -> np.ndarray:

@@ -89,3 +89,16 @@ class TerminalStream(io.StringIO):
 
     def isatty(self) -> bool:
         return True
+
+
+def packages_loaded_by(code: str, packages) -> list[str]:
+    """Which of ``packages`` (top-level names, or dotted ones) a fresh Python has imported after
+    running ``code``: what a command's path costs in imports, measured in its own process."""
+    import json
+    import subprocess
+    import sys
+
+    probe = (code + "\nimport json as _j, sys as _s\n"
+             f"print(_j.dumps(sorted(p for p in {list(packages)!r} if p in _s.modules)))\n")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=REPO)
+    return json.loads(out.stdout.strip().splitlines()[-1])

@@ -69,3 +69,14 @@ def test_a_single_estimate_of_many_points_never_loads_the_compiler():
             "print('numba' in sys.modules)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "True"], out.stdout + out.stderr
+
+
+def test_basecal_run_imports_no_scipy_and_no_compiler(tmp_path):
+    """``basecal run`` on the demo as a whole: scipy (0.5 s of imports: special, spatial) and numba stay out
+    (the limb fit's kernel ahead of time and its table read, as ``make install`` leaves them; one
+    rotation's conversions and the chi-square values in floats)."""
+    from cli_helpers import DEMO, packages_loaded_by
+
+    code = ("from synth.app.cli import main\n"
+            f"assert main(['run', {str(DEMO)!r}, '--out', {str(tmp_path)!r}, '--quiet']) in (0, None)")
+    assert packages_loaded_by(code, ["scipy", "numba"]) == []

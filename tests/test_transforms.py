@@ -409,3 +409,63 @@ def test_kabsch_batch_polar_path_equals_the_svd():
     assert good.tolist() == [True, False]
     np.testing.assert_allclose(Rp[0], np.eye(3), rtol=0, atol=R_TOL)
     np.testing.assert_allclose(Sp[0], [3.0, 2.0, 1.0], rtol=1e-13)
+
+
+def _rotation_cases():
+    """Random rotations and the edges: angles near 0, 1e-3 (the series' switch), pi/2 and pi, exact
+    half turns about the axes, and the Euler angles' gimbal lock (theta = +-pi/2) and wrap (+-pi)."""
+    from scipy.spatial.transform import Rotation
+
+    cases = list(Rotation.random(400, random_state=46).as_matrix())
+    for ang in [0.0, 1e-12, 1e-8, 1e-4, 9.99e-4, 1e-3, 1.001e-3, 0.5, np.pi / 2, np.pi - 1e-9, np.pi - 1e-6, np.pi]:
+        for ax in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [0.3, -0.5, 0.8], [-1, 2, 0.1]):
+            cases.append(Rotation.from_rotvec(ang * np.asarray(ax) / np.linalg.norm(ax)).as_matrix())
+    for e in ([0.3, np.pi / 2, 0.2], [0.3, -np.pi / 2, 0.2], [1.0, np.pi / 2 - 1e-8, -2.0], [3.1, 0, -3.1],
+              [np.pi, 0, 0], [-np.pi, 1e-9, np.pi]):
+        cases.append(Rotation.from_euler("ZYX", e).as_matrix())
+    return cases + [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0]), np.eye(3)]
+
+
+def test_one_rotation_log_and_euler_are_scipys_without_importing_it():
+    """One matrix takes a float form of scipy's arithmetic (basecal run converts a handful: scipy.spatial
+    is 0.1-0.3 s to import): the same values as scipy's ``from_matrix(R).as_rotvec()``,
+    ``as_euler("ZYX")`` and ``as_quat()`` (w >= 0), and as the batched form (scipy's), to rounding."""
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    cases = _rotation_cases()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # scipy's gimbal-lock warning
+        for R in cases:
+            r = Rotation.from_matrix(R)
+            np.testing.assert_allclose(log_so3(R), r.as_rotvec(), rtol=0, atol=BATCH_TOL)
+            np.testing.assert_allclose(R_to_euler_zyx(R), r.as_euler("ZYX"), rtol=0, atol=BATCH_TOL)
+            q = r.as_quat()[[3, 0, 1, 2]]
+            np.testing.assert_allclose(R_to_quat(R), -q if q[0] < 0 else q, rtol=0, atol=BATCH_TOL)
+    B = np.stack(cases)
+    np.testing.assert_allclose(np.stack([R_to_quat(R) for R in cases]), R_to_quat(B), rtol=0, atol=BATCH_TOL)
+    np.testing.assert_allclose(np.stack([log_so3(R) for R in cases]), log_so3(B), rtol=0, atol=BATCH_TOL)
+    np.testing.assert_allclose(np.stack([R_to_euler_zyx(R) for R in cases]), R_to_euler_zyx(B), rtol=0, atol=BATCH_TOL)
+    from cli_helpers import packages_loaded_by
+
+    code = ("from cameras.transforms import R_to_euler_zyx, R_to_quat, log_so3, exp_so3\n"
+            "R = exp_so3([0.1, -0.2, 0.3]); log_so3(R); R_to_euler_zyx(R); R_to_quat(R)")
+    assert packages_loaded_by(code, ["scipy.spatial"]) == []
+
+
+def test_one_matrix_that_is_not_a_rotation_is_scipys_to_handle():
+    """Off SO(3) by more than scipy's 1e-12: scipy's projection (the same result as the batch);
+    a reflection or a singular matrix: scipy's refusal."""
+    from scipy.spatial.transform import Rotation
+
+    R = exp_so3([0.4, 0.1, -0.7]) * (1.0 + 1e-6)
+    np.testing.assert_allclose(log_so3(R), Rotation.from_matrix(R).as_rotvec(), rtol=0, atol=BATCH_TOL)
+    np.testing.assert_allclose(R_to_euler_zyx(R), R_to_euler_zyx(R[None])[0], rtol=0, atol=BATCH_TOL)
+    for bad in (np.diag([1.0, 1.0, -1.0]), np.zeros((3, 3))):
+        with pytest.raises(ValueError, match="determinant"):
+            log_so3(bad)
+        with pytest.raises(ValueError, match="determinant"):
+            R_to_euler_zyx(bad)
+        with pytest.raises(ValueError, match="determinant"):
+            R_to_quat(bad)
