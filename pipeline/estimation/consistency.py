@@ -18,6 +18,7 @@ decides from it what the fused estimate is (``docs/conventions.md``,
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +42,9 @@ def _chi2_sf(x: float, dof: int) -> float:
     return float(chi2_sf(x, dof))
 
 
+@functools.lru_cache(maxsize=256)
 def _chi2_ppf(p: float, dof: int) -> float:
+    """A quantile (cached: a handful of levels and dofs, asked for at every check)."""
     return float(chi2_ppf(p, dof))
 
 

@@ -10,6 +10,7 @@ geometry cannot fix a rotation given their noise.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +28,7 @@ __all__ = ["PointPairs", "pair_points", "combine_pairs", "check_observable", "CO
 COLLINEAR_NOISE_P = 1.0e-3
 
 
+@functools.lru_cache(maxsize=1024)
 def _chi2_quantile(dof: int) -> float:
     """The chi-square quantile at 1 - :data:`COLLINEAR_NOISE_P` for ``dof`` degrees of freedom."""
     return float(chi2_ppf(1.0 - COLLINEAR_NOISE_P, dof))
