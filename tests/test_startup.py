@@ -80,3 +80,26 @@ def test_basecal_run_imports_no_scipy_and_no_compiler(tmp_path):
     code = ("from synth.app.cli import main\n"
             f"assert main(['run', {str(DEMO)!r}, '--out', {str(tmp_path)!r}, '--quiet']) in (0, None)")
     assert packages_loaded_by(code, ["scipy", "numba"]) == []
+
+
+def test_forked_workers_import_nothing_at_their_first_frame():
+    """``extract_targets`` prepares, before it forks, all a frame's extraction imports or builds on first
+    use (~25 ms of CPU a worker otherwise): after it, reading and measuring a frame imports no module."""
+    code = ("import sys\n"
+            "from cli_helpers import DEMO\n"
+            "from pipeline.io.dataset import load_dataset\n"
+            "import pipeline.vision.targets as T\n"
+            "ds = load_dataset(DEMO)\n"
+            "frames = [f for f in ds.frames if f.image is not None]\n"
+            "T._before_fork()\n"
+            "before = set(sys.modules)\n"
+            "T._measure(ds, frames[0], T.DEFAULT_BLOB_PARAMS, None)\n"
+            "print(sorted(set(sys.modules) - before))\n")
+    import os
+    from pathlib import Path
+
+    tests = Path(__file__).resolve().parent
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tests), os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env,
+                         cwd=tests.parent)
+    assert out.stdout.split() == ["[]"], out.stdout + out.stderr

@@ -549,7 +549,7 @@ def extract_targets(
         return Blobs(FrameTargets(_reported((_measure(ds, f, params, images) for f in frames), len(frames), progress)),
                      params)
     n = min(n, 8, len(frames))
-    build_tables()  # once, here: the forked workers share them
+    _before_fork()
     _WORK = (ds, frames, params)
     try:
         with mp.get_context("fork").Pool(n) as pool:
@@ -558,6 +558,22 @@ def extract_targets(
     finally:
         _WORK = None
     return Blobs(out, params)
+
+
+def _before_fork() -> None:
+    """What every worker would otherwise build or import at its first frame (~25 ms of CPU each), done
+    once here so that the forked workers share it: the edge fit's tables and compiled kernel, and the
+    modules imported on first use (numpy.ma, by np.median's NaN check; skimage's contour tracer;
+    tempfile, by the decoder's capture of libpng's messages)."""
+    import tempfile  # noqa: F401
+
+    import numpy.ma  # noqa: F401
+    from skimage.measure import find_contours  # noqa: F401
+
+    from pipeline.vision.limb import _kernel
+
+    build_tables()
+    _kernel()
 
 
 def _reported(results: Iterable[FrameTarget], total: int, progress) -> Iterable[FrameTarget]:
