@@ -89,7 +89,7 @@ def test_forked_workers_import_nothing_at_their_first_frame():
             "from cli_helpers import DEMO\n"
             "from pipeline.io.dataset import load_dataset\n"
             "import pipeline.vision.targets as T\n"
-            "ds = load_dataset(DEMO)\n"
+            "ds = load_dataset(DEMO, check_images=False)\n"  # as basecal run loads a folder
             "frames = [f for f in ds.frames if f.image is not None]\n"
             "T._before_fork()\n"
             "before = set(sys.modules)\n"

@@ -564,11 +564,15 @@ def _before_fork() -> None:
     """What every worker would otherwise build or import at its first frame (~25 ms of CPU each), done
     once here so that the forked workers share it: the edge fit's tables and compiled kernel, and the
     modules imported on first use (numpy.ma, by np.median's NaN check; skimage's contour tracer;
-    tempfile, by the decoder's capture of libpng's messages)."""
+    tempfile, by the decoder's capture of libpng's messages; PIL's format plugins, by the first
+    header it reads)."""
     import tempfile  # noqa: F401
 
     import numpy.ma  # noqa: F401
+    from PIL import Image
     from skimage.measure import find_contours  # noqa: F401
+
+    Image.preinit()
 
     from pipeline.vision.limb import _kernel
 
