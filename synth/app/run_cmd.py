@@ -10,8 +10,6 @@ import numpy as np
 
 from pipeline.io.dataset import DatasetError, DatasetWarning
 from pipeline.run import RunError, run_pipeline, write_result
-from synth.effects import EffectError
-from synth.model_from_effects import load_model
 from synth.app.common import (CLIError, ProgressCallback, add_max_frames_flag, add_output_flags, dataset_root, emit_json,
                               frame_cap_of, input_path, output_path, progress_enabled, refuse_inside)
 
@@ -69,16 +67,21 @@ def cmd_run(args) -> int:
     out = output_path(args.out, "--out", Path("out") / (root.name or "run"))
     refuse_inside(out, root)
     model = None
-    if args.model is not None:
+    refused: tuple = (DatasetError, RunError)
+    if args.model is not None:  # (synth.effects, ~25 ms of import, only with a model file)
+        from synth.effects import EffectError
+        from synth.model_from_effects import load_model
+
         model_file = input_path(args.model, "--model")
         model = lambda ds: load_model(model_file, ds)  # noqa: E731 - built from the loaded dataset
+        refused += (EffectError,)
     try:
         show = progress_enabled(args.quiet or args.json)
         with warnings.catch_warnings(), frame_cap_of(args), ProgressCallback("measuring targets", show, "image") as bar:
             warnings.simplefilter("ignore", DatasetWarning)  # dropped frames: in the summary, not as warnings
             result = run_pipeline(root, sensors=sensors, depth=args.depth, self_calibrate=args.self_calibrate,
                                   model=model, progress=bar if show else None)
-    except (DatasetError, RunError, EffectError) as exc:
+    except refused as exc:
         raise CLIError(str(exc)) from None
     except np.linalg.LinAlgError as exc:  # numerically unusable input that the plausibility bounds let through
         raise CLIError(f"{root / 'dataset.json'}: the estimation did not converge (numpy: {exc}); check "
