@@ -48,4 +48,4 @@ bench: $(AOT)
 	$(PY) benchmarks/run_all.py $(BENCH_ARGS)
 
 clean:
-	rm -rf $(VENV) *.egg-info
+	rm -rf $(VENV) *.egg-info pipeline/vision/_limb_aot*.so pipeline/vision/_limb_table-*

@@ -129,10 +129,49 @@ def test_a_stale_build_falls_back_to_the_jit(fit_calls, monkeypatch):
     assert got["steps"] == want["steps"] and got["dof"] == want["dof"]
 
 
-def test_kernel_source_id_follows_the_source():
-    sid = L.kernel_source_id()
-    assert isinstance(sid, int) and 0 < sid < 2**56
-    assert sid == L.kernel_source_id()
+def test_ids_follow_the_sources(tmp_path):
+    """The kernel's id (which an ahead-of-time build must match) and the table's file name follow the
+    bytes of the sources they are computed from: any edit of limb_kernel.py or limb_basis.py is a new
+    kernel id, of limb_basis.py a new table."""
+    import shutil
+
+    from pipeline.vision import limb_basis
+
+    src = Path(limb_basis.__file__).parent
+    for name in ("limb_basis.py", "limb_kernel.py"):
+        shutil.copy(src / name, tmp_path / name)
+
+    def ids():
+        spec = importlib.util.spec_from_file_location("limb_basis_copy", tmp_path / "limb_basis.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod.kernel_source_id(), mod.table_path().name
+
+    k0, t0 = ids()
+    assert (k0, t0) == (L.kernel_source_id(), limb_basis.table_path().name)
+    assert isinstance(k0, int) and 0 < k0 < 2**56
+    with open(tmp_path / "limb_kernel.py", "a") as fh:
+        fh.write("\n# an edit\n")
+    k1, t1 = ids()
+    assert k1 != k0 and t1 == t0
+    with open(tmp_path / "limb_basis.py", "a") as fh:
+        fh.write("\n# an edit\n")
+    k2, t2 = ids()
+    assert k2 not in (k0, k1) and t2 != t0
+
+
+def test_a_damaged_table_file_is_recomputed(tmp_path):
+    from pipeline.vision import limb_basis
+
+    good = limb_basis.write_table(tmp_path)
+    assert np.array_equal(limb_basis._load_table(good), limb_basis._limb_table())
+    assert [p.name for p in tmp_path.iterdir()] == [good.name]  # no temporary file left
+    for data in (b"", b"PK\x03\x04garbage", good.read_bytes()[:1000], b"\x93NUMPY" + b"\x00" * 50):
+        bad = tmp_path / "bad.npy"
+        bad.write_bytes(data)
+        assert limb_basis._load_table(bad) is None
+    np.save(tmp_path / "shape.npy", np.zeros((3, 12)))
+    assert limb_basis._load_table(tmp_path / "shape.npy") is None
 
 
 @pytest.mark.parametrize("bad", ["nan_start", "nan_pixels", "zero_sigma"])

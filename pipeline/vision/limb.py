@@ -206,7 +206,9 @@ def _kernel():
         except ImportError:
             pass
         if fit is None:
-            from pipeline.vision.limb_kernel import limb_fit as fit
+            from pipeline.vision.limb_kernel import jit_limb_fit
+
+            fit = jit_limb_fit()
         _KERNEL = fit
     return _KERNEL
 

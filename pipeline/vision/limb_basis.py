@@ -76,36 +76,43 @@ def _compute_table() -> np.ndarray:
     return np.ascontiguousarray(np.hstack([tab, step]))
 
 
-def _code_key(*functions) -> tuple:
-    """What identifies functions' arithmetic: their bytecode and constants (nested code objects left out:
-    their repr holds an address)."""
-    return tuple((f.__code__.co_code, tuple(c for c in f.__code__.co_consts if not hasattr(c, "co_code")))
-                 for f in functions)
-
-
-def table_path(directory=None):
-    """Where an install keeps the computed table (:func:`write_table`): a file named by the id of the
-    constants and code that compute it, beside this module or in ``directory``."""
+def _source_digest(*names: str) -> bytes:
+    """sha256 of source files beside this one (their bytes: any edit, comments included, makes a new id)."""
     import hashlib
     from pathlib import Path
 
-    key = repr((_TAB_U0, _TAB_DU, _TAB_UM, _TAB_DU2, _TAB_U1, _TAB_NM, _TAB_ROWS,
-                _code_key(_compute_table, _asymptotic_terms, _limb_asymptotic))).encode()
-    name = f"_limb_table-{hashlib.sha256(key).hexdigest()[:16]}.npy"
+    h = hashlib.sha256()
+    for name in names:
+        h.update(Path(__file__).with_name(name).read_bytes())
+    return h.digest()
+
+
+def table_path(directory=None):
+    """Where an install keeps the computed table (:func:`write_table`): a file named by the id of this
+    module's source (which computes it), beside this module or in ``directory``."""
+    from pathlib import Path
+
+    name = f"_limb_table-{_source_digest('limb_basis.py')[:8].hex()}.npy"
     return (Path(directory) if directory is not None else Path(__file__).parent) / name
 
 
 def write_table(directory=None):
     """Compute the table and write it where :func:`_limb_table` looks (``make install`` does, with the
-    compiled kernel), replacing any other version's; returns the path. Written whole or not at all."""
+    compiled kernel), replacing any other version's; returns the path. Written whole (flushed to disk,
+    then renamed into place) or not at all."""
     import os
 
     path = table_path(directory)
     tab = _compute_table()
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        np.save(fh, tab, allow_pickle=False)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            np.save(fh, tab, allow_pickle=False)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     for old in path.parent.glob("_limb_table-*.npy"):
         if old != path:
             old.unlink(missing_ok=True)
@@ -113,10 +120,13 @@ def write_table(directory=None):
 
 
 def _load_table(path) -> np.ndarray | None:
-    """An install's table, or None where it is missing or not the table (wrong shape, type, layout)."""
+    """An install's table, or None where it is missing or not the table (unreadable, empty, of another
+    shape, type or layout, not finite): then the caller computes it."""
     try:
         tab = np.load(path, allow_pickle=False)
-    except (OSError, ValueError):
+    except Exception:  # OSError, ValueError, EOFError (empty), zipfile.BadZipFile, ...
+        return None
+    if not isinstance(tab, np.ndarray):
         return None
     ok = tab.shape == (_TAB_ROWS, 12) and tab.dtype == np.float64 and tab.flags.c_contiguous
     return tab if ok and np.isfinite(tab).all() else None
@@ -141,17 +151,7 @@ def build_tables() -> None:
     _limb_table()
 
 
-#: What the compiled kernel bakes in from here (its build records them in its source id).
-_KERNEL_CONSTANTS = (_TAB_U0, _TAB_DU, _TAB_UM, _TAB_DU2, _TAB_U1, _TAB_NM, _P_EXP, _VAR_PIX, _SIG_MIN)
-
-
 def kernel_source_id() -> int:
-    """The id of the limb kernel's source (``limb_kernel.py``), of the constants it takes from here
-    and of the series it compiles: an ahead-of-time build of another id is not used."""
-    import hashlib
-    from pathlib import Path
-
-    h = hashlib.sha256(Path(__file__).with_name("limb_kernel.py").read_bytes())
-    code = _asymptotic_terms.__code__
-    h.update(repr((_KERNEL_CONSTANTS, code.co_code, code.co_consts)).encode())
-    return int.from_bytes(h.digest()[:7], "little")
+    """The id of the limb kernel's sources: ``limb_kernel.py`` and this module, whose constants and
+    series it compiles in (their bytes); an ahead-of-time build of another id is not used."""
+    return int.from_bytes(_source_digest("limb_kernel.py", "limb_basis.py")[:7], "little")

@@ -24,11 +24,11 @@ Compiled two ways from this one source:
   install``): an extension module ``_limb_aot`` beside this file that imports
   in under a millisecond and without numba, which is what keeps ``basecal
   run``'s start-up free of numba's ~0.5 s import;
-* at the first use, by numba's JIT (cached on disk), where that module is
-  missing or was built from another version of this file
+* at the first use, by numba's JIT (cached on disk; :func:`jit_limb_fit`),
+  where that module is missing or was built from other sources
   (:func:`pipeline.vision.limb._kernel` checks :func:`source_id`).
 
-No file I/O, no randomness.
+No randomness; file I/O only in :func:`build` and in :func:`jit_limb_fit`'s cache stamp.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ from pipeline.vision.limb_basis import (
     kernel_source_id,
 )
 
-__all__ = ["limb_fit", "source_id", "build", "SIGNATURE", "OUT_HEAD"]
+__all__ = ["limb_fit", "jit_limb_fit", "source_id", "build", "SIGNATURE", "OUT_HEAD"]
 
 #: The exported signature: (X, Y, z, H, E, inv_area, tab, q0, sig0, nb, jrow, hrow, n_iter) -> out.
 SIGNATURE = ("f8[::1](f8[::1], f8[::1], f8[::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[:, ::1], "
@@ -488,6 +488,35 @@ def limb_fit(X, Y, z, H, E, inv_area, tab, q0, sig0, nb, jrow, hrow, n_iter):  #
     return _fit(X, Y, z, H, E, inv_area, tab, q0, sig0, nb, jrow, hrow, n_iter)
 
 
+def jit_limb_fit():
+    """:func:`limb_fit` with its kernel compiled by numba's JIT now (loaded from numba's disk cache, or
+    compiled: ~10 s), before any worker forks. numba keys that cache on this file alone, not on what it
+    compiles in from :mod:`pipeline.vision.limb_basis`: the cache is flushed where it was written for
+    another :func:`source_id` (a stamp beside it)."""
+    import os
+
+    sid = str(source_id())
+    stamp = os.path.join(_fit._cache.cache_path, "limb_kernel.source-id")
+    try:
+        with open(stamp) as fh:
+            fresh = fh.read() == sid
+    except OSError:
+        fresh = False
+    if not fresh:
+        for f in (_asym, _lookup, _evaluate, _dot, _gram, _cholesky_solve, _pinv_solve, _solve, _linear, _fit):
+            f._cache.flush()
+    _fit.compile(SIGNATURE)
+    if not fresh:
+        try:
+            tmp = f"{stamp}.tmp{os.getpid()}"
+            with open(tmp, "w") as fh:
+                fh.write(sid)
+            os.replace(tmp, stamp)
+        except OSError:  # a read-only cache: flushed and recompiled at every process's first fit
+            pass
+    return limb_fit
+
+
 def build(output_dir=None, verbose: bool = False) -> str:
     """Compile :func:`limb_fit` ahead of time into the extension module ``_limb_aot`` (beside this file,
     or in ``output_dir``) with its :func:`source_id`, and write the bases' table there
@@ -499,6 +528,9 @@ def build(output_dir=None, verbose: bool = False) -> str:
         warnings.simplefilter("ignore")  # numba.pycc's pending deprecation
         from numba.pycc import CC
 
+    from pipeline.vision.limb_basis import write_table
+
+    write_table(output_dir)  # the bases' table first (read at start-up, scipy-free), compiler or not
     cc = CC("_limb_aot")
     cc.output_dir = str(output_dir) if output_dir is not None else os.path.dirname(os.path.abspath(__file__))
     cc.verbose = verbose
@@ -508,9 +540,6 @@ def build(output_dir=None, verbose: bool = False) -> str:
     exec(f"def source_id():\n    return {sid}\n", exec_ns)
     cc.export("source_id", "i8()")(exec_ns["source_id"])
     cc.compile()
-    from pipeline.vision.limb_basis import write_table
-
-    write_table(output_dir)  # the bases' table too: read at start-up rather than computed (scipy-free)
     return cc.output_dir
 
 
