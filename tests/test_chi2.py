@@ -38,7 +38,9 @@ def test_quantile_matches_scipy_and_inverts_the_tail(k):
 
 
 def test_edges_and_broadcasting():
-    np.testing.assert_array_equal(chi2_sf([np.nan, -1.0, 0.0, np.inf], 3), [np.nan, 1.0, 1.0, 0.0])
+    np.testing.assert_array_equal(chi2_sf([np.nan, -1.0, 0.0, 5e-324, np.inf], 3), [np.nan, 1.0, 1.0, 1.0, 0.0])
+    assert type(chi2_sf(3.0, 3)) is type(chdtrc(3.0, 3.0)) is np.float64  # a scalar, as scipy's
+    assert type(chi2_ppf(0.9, 3)) is np.float64
     assert float(chi2_ppf(1.0, 6)) == math.inf
     out = chi2_sf(np.array([[1.0], [2.0]]), np.array([3, 6]))
     assert out.shape == (2, 2)

@@ -64,7 +64,7 @@ def _log_sf_int(x: float, k: int) -> float:
 def _sf_int(x: float, k: int) -> float:
     if math.isnan(x):
         return math.nan
-    if x <= 0.0:
+    if 0.5 * x <= 0.0:  # (x <= 0, or so small that x / 2 underflows)
         return 1.0
     if math.isinf(x):
         return 0.0
@@ -109,7 +109,7 @@ def chi2_sf(x, dof):
     x, dof = np.broadcast_arrays(np.asarray(x, float), np.asarray(dof, float))
     if _fast(dof, x.size):
         return np.array([_sf_int(a, int(k)) for a, k in zip(x.ravel().tolist(), dof.ravel().tolist())]
-                        ).reshape(x.shape)
+                        ).reshape(x.shape)[()]  # (a numpy scalar for scalars, as scipy's)
     from scipy.special import chdtrc
 
     return chdtrc(dof, x)
@@ -122,7 +122,7 @@ def chi2_ppf(p, dof):
     p, dof = np.broadcast_arrays(np.asarray(p, float), np.asarray(dof, float))
     if _fast(dof, p.size) and bool(np.all((p >= 0.5) & (p <= 1.0))):
         return np.array([_ppf_int(a, int(k)) for a, k in zip(p.ravel().tolist(), dof.ravel().tolist())]
-                        ).reshape(p.shape)
+                        ).reshape(p.shape)[()]
     from scipy.special import gammaincinv
 
     return 2.0 * gammaincinv(0.5 * dof, p)
