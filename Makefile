@@ -21,10 +21,19 @@ $(STAMP): $(PY) pyproject.toml
 
 # the limb fit's kernel compiled ahead of time (pipeline/vision/_limb_aot*.so, ~10 s): without it,
 # or when it is stale, the fit compiles the same kernel at its first use (numba's JIT, +0.5 s import)
-AOT := $(VENV)/.limb-aot
-$(AOT): $(STAMP) pipeline/vision/limb_kernel.py pipeline/vision/limb_basis.py
+LIMB_AOT := $(VENV)/.limb-aot
+$(LIMB_AOT): $(STAMP) pipeline/vision/limb_kernel.py pipeline/vision/limb_basis.py
 	$(PY) -m pipeline.vision.limb_kernel || { test -z "$$CI" && echo "warning: no C compiler? the limb fit will compile at its first use"; }
 	touch $@
+
+# the weighted ML's terms compiled ahead of time (pipeline/estimation/_ml_aot*.so, ~7 s): without it,
+# or when it is stale, single estimates use numpy's matrix form (the same numbers, 2-3x the time)
+ML_AOT := $(VENV)/.ml-aot
+$(ML_AOT): $(STAMP) pipeline/estimation/compiled.py pipeline/estimation/ml_aot.py
+	$(PY) -m pipeline.estimation.compiled || { test -z "$$CI" && echo "warning: no C compiler? single ML estimates will use numpy's form"; }
+	touch $@
+
+AOT := $(LIMB_AOT) $(ML_AOT)
 
 $(TSTAMP): $(AOT)
 	$(PIP) install -q -e '.[test]'
@@ -48,4 +57,4 @@ bench: $(AOT)
 	$(PY) benchmarks/run_all.py $(BENCH_ARGS)
 
 clean:
-	rm -rf $(VENV) *.egg-info pipeline/vision/_limb_aot*.so pipeline/vision/_limb_table-*
+	rm -rf $(VENV) *.egg-info pipeline/vision/_limb_aot*.so pipeline/vision/_limb_table-* pipeline/estimation/_ml_aot*.so

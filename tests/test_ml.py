@@ -48,6 +48,10 @@ FROZEN_BIAS_MIN = 0.15
 FROZEN_STEPS = 8
 #: A trial alone against the same trial in a batch (mm and rotation entries): rounding.
 ROUNDING = 1e-11
+#: MLProblem's three evaluations of the terms: numpy's matrix form, the compiled pass as many problems take
+#: it (numba's JIT) and as few do (the ahead-of-time build of ``make install``: required here).
+FORMS = {"matrix": {"small": True, "aot": False}, "ahead-of-time": {"small": True, "aot": True},
+         "jit": {"small": False}}
 #: Central-difference steps (mm, rad) and the relative agreement of the gradients.
 FD_STEP = (1e-4, 1e-7)
 FD_RTOL = 1e-6
@@ -248,14 +252,14 @@ def test_a_problem_whose_residual_covariance_is_not_positive_definite_is_flagged
     pp, pa, Cp, Ca = (np.stack(a) for a in zip(*[p[1:] for p in probs]))
     T = np.stack([p[0] for p in probs])
     mask = np.ones((18, 3))
-    good = [ml_terms(MLProblem(pp[:1], pa[:1], Cp[:1], Ca[:1], small=True), T[:1, :3, :3], T[:1, :3, 3],
+    good = [ml_terms(MLProblem(pp[:1], pa[:1], Cp[:1], Ca[:1], **FORMS["matrix"]), T[:1, :3, :3], T[:1, :3, 3],
                      mask[:, :1], "linear")]
     Cp, Ca = Cp.copy(), Ca.copy()
     Cp[1, 4], Ca[1, 4] = -np.eye(3), np.zeros((3, 3))  # S = -I: not positive definite
     Cp[2, 7, 0, 0] = np.nan
-    for small in (True, False):
+    for form in FORMS.values():
         with np.errstate(invalid="ignore"):  # the NaN's own problem
-            cost, g, H, d2, pd = ml_terms(MLProblem(pp, pa, Cp, Ca, small=small), T[:, :3, :3], T[:, :3, 3], mask,
+            cost, g, H, d2, pd = ml_terms(MLProblem(pp, pa, Cp, Ca, **form), T[:, :3, :3], T[:, :3, 3], mask,
                                           "linear")
         assert pd.tolist() == [True, False, False]
         np.testing.assert_allclose(cost[0], good[0][0][0], rtol=ROUNDING)
@@ -276,10 +280,11 @@ def test_a_singular_residual_covariance_is_named_as_such():
         estimate_weighted(pp, pa, Cp, Ca, loss="linear", outlier_threshold=None)
 
 
-def test_a_problem_of_many_points_has_the_same_terms_in_both_layouts():
-    """One problem of 5,000 points: the compiled pass (many problems) and the matrix form give the
-    same cost, gradient, matrices and distances (to rounding), with and without the matrices, with the
-    Huber loss's Newton curvature and with the sandwich."""
+@pytest.mark.parametrize("compiled", ["jit", "ahead-of-time"])
+def test_a_problem_of_many_points_has_the_same_terms_in_both_layouts(compiled):
+    """One problem of 5,000 points: the compiled pass (numba's JIT, as many problems take it, or the
+    ahead-of-time build) and the matrix form give the same cost, gradient, matrices and distances (to
+    rounding), with and without the matrices, with the Huber loss's Newton curvature and with the sandwich."""
     rng = np.random.default_rng(13)
     n = 5000
     T, pp, pa, Cp, Ca = anisotropic_problem(rng, n)
@@ -288,8 +293,8 @@ def test_a_problem_of_many_points_has_the_same_terms_in_both_layouts():
     pose = (T[None, :3, :3], T[None, :3, 3])
     for kw in ({"sandwich": True}, {"hessian": False, "sandwich": True}, {}, {"newton": True}):
         f2 = DEFAULT_F_SCALE**2 if "newton" not in kw else 0.2  # (Newton's curvature: pairs beyond the corner)
-        planes, matrix = (ml_terms(MLProblem(pp[None], pa[None], Cp[None], Ca[None], small=small), *pose, mask,
-                                   "huber", f2, **kw) for small in (False, True))
+        planes, matrix = (ml_terms(MLProblem(pp[None], pa[None], Cp[None], Ca[None], **FORMS[form]), *pose, mask,
+                                   "huber", f2, **kw) for form in (compiled, "matrix"))
         assert len(planes) == len(matrix)
         for a, b in zip(planes, matrix):
             if b is None:
@@ -300,8 +305,10 @@ def test_a_problem_of_many_points_has_the_same_terms_in_both_layouts():
                 np.testing.assert_allclose(a, b, rtol=ROUNDING, atol=ROUNDING * np.abs(b).max())
 
 
-def test_the_two_layouts_give_the_same_numbers():
-    """MLProblem's matrix form (few problems) and compiled pass (many): one cost, gradient, matrix."""
+@pytest.mark.parametrize("compiled", ["jit", "ahead-of-time"])
+def test_the_two_layouts_give_the_same_numbers(compiled):
+    """MLProblem's matrix form and compiled pass (numba's JIT, as many problems take it, or the
+    ahead-of-time build few problems take): one cost, gradient, matrix."""
     rng = np.random.default_rng(10)
     probs = [anisotropic_problem(rng, 18) for _ in range(4)]
     pp, pa, Cp, Ca = (np.stack(a) for a in zip(*[p[1:] for p in probs]))
@@ -309,10 +316,10 @@ def test_the_two_layouts_give_the_same_numbers():
     mask = np.ones((18, 4))
     mask[3, 1] = 0.0
     for loss in ("linear", "huber"):
-        out = [ml_terms(MLProblem(pp, pa, Cp, Ca, small=small), T[:, :3, :3], T[:, :3, 3], mask, loss,
-                        DEFAULT_F_SCALE**2, newton=True, sandwich=False) for small in (True, False)]
+        out = [ml_terms(MLProblem(pp, pa, Cp, Ca, **FORMS[form]), T[:, :3, :3], T[:, :3, 3], mask, loss,
+                        DEFAULT_F_SCALE**2, newton=True, sandwich=False) for form in ("matrix", compiled)]
         for a, b in zip(*out):
             np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-11 * np.abs(b).max())
-        cov = [ml_covariance(MLProblem(pp, pa, Cp, Ca, small=small), T[:, :3, :3], T[:, :3, 3], mask, loss,
-                             DEFAULT_F_SCALE**2) for small in (True, False)]
+        cov = [ml_covariance(MLProblem(pp, pa, Cp, Ca, **FORMS[form]), T[:, :3, :3], T[:, :3, 3], mask, loss,
+                             DEFAULT_F_SCALE**2) for form in ("matrix", compiled)]
         np.testing.assert_allclose(cov[0], cov[1], rtol=1e-9, atol=1e-12 * np.abs(cov[1]).max())

@@ -23,16 +23,19 @@ losses are ``_rho``'s (:mod:`pipeline.estimation.normal_equations`), written
 per point. Covariances are symmetrised as they are read (``0.5 (C_ij +
 C_ji)``, as ``_sym``). The matrices' accumulations are written out term by
 term (a loop over a tuple of the terms compiles to indexed loads, twice the time).
-Compiled by numba on first use and cached beside this file (a few seconds
-once; a later process loads it in ~0.3-0.4 s, numba's import included 0.6 s).
+Compiled two ways from this one source (:mod:`pipeline.estimation.ml_aot`): the ML terms ahead of time
+by ``make install`` (``python -m pipeline.estimation.compiled``: the extension module ``_ml_aot``, which
+single problems and small batches use without importing numba), and both kernels by numba's JIT on first
+use for many problems (cached beside this file: a few seconds once; a later process loads it in
+~0.3-0.4 s, numba's import included 0.6 s).
 One compiled signature a kernel: the ML terms take C-ordered writable float64
 (:func:`as_kernel_array`, once a solve in ``MLProblem``), the sandwich reads
-its points and covariances in any layout (views of a larger array in place). Shapes are checked before the call (the kernels
-index without bounds checks); numpy's error model (a division by zero gives
+its points and covariances in any layout (views of a larger array in place). Shapes are checked before
+the call (the kernels index without bounds checks); numpy's error model (a division by zero gives
 inf or NaN, as the numpy forms do).
 
-No file I/O, no randomness; numba is imported here only (single estimates,
-and so ``basecal run``, use the numpy forms and never import it).
+No randomness; file I/O only in :func:`build`. numba is imported here only (``basecal run``'s estimates
+use the ahead-of-time module or the numpy forms and never import it).
 """
 
 from __future__ import annotations
@@ -42,25 +45,10 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["ml_terms_compiled", "sandwich_compiled", "as_kernel_array", "LOSS_CODES"]
+from pipeline.estimation.ml_aot import LOSS_CODES, TERMS_SIGNATURE, as_kernel_array, check_shapes, run_terms
+from pipeline.estimation.ml_aot import source_id as _source_id
 
-
-def as_kernel_array(a) -> np.ndarray:
-    """``a`` as the kernels take it: C-ordered, writable float64 (a copy only where it is not), so that
-    every call has the one compiled signature (numba compiles one a layout and writability)."""
-    a = np.ascontiguousarray(a, dtype=np.float64)
-    return a if a.flags.writeable else a.copy()
-
-
-def _check_shapes(what: str, **shapes) -> None:
-    """Raise unless every array has its expected shape (the kernels index without bounds checks)."""
-    bad = [f"{name} {got} (expected {want})" for name, (got, want) in shapes.items() if tuple(got) != tuple(want)]
-    if bad:
-        raise ValueError(f"{what}: " + "; ".join(bad))
-
-
-#: The robust losses by the code the kernel takes (scipy's names, as ``_rho``).
-LOSS_CODES = {"linear": 0, "huber": 1, "cauchy": 2}
+__all__ = ["ml_terms_compiled", "ml_terms", "sandwich_compiled", "as_kernel_array", "LOSS_CODES", "build"]
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -265,44 +253,17 @@ def _unpack(acc, H, m):  # pragma: no cover
     H[m, 4, 5] = H[m, 5, 4] = -acc[20]
 
 
+def ml_terms(R, t, pp, pa, cp, ca, mask, loss, f2, exact, hessian, sandwich, newton, cost, g, H, B, d2,
+             pd):  # pragma: no cover  (compiled ahead of time; its Python form is never run)
+    """The kernel as exported ahead of time (:data:`pipeline.estimation.ml_aot.TERMS_SIGNATURE`)."""
+    _kernel(R, t, pp, pa, cp, ca, mask, loss, f2, exact, hessian, sandwich, newton, cost, g, H, B, d2, pd)
+
+
 def ml_terms_compiled(pp, pa, cp, ca, R, t, mask, loss: str, f2: float, exact: bool, newton: bool,
                       hessian: bool, sandwich: bool):
-    """:func:`pipeline.estimation.ml_solver.ml_terms` of M problems, one compiled pass over each one's points.
-
-    Parameters
-    ----------
-    pp, pa : (M, N, 3) float, mm
-    cp, ca : (M, N, 3, 3) float, mm^2
-        Symmetrised on the fly (``0.5 (C_ij + C_ji)`` off the diagonal).
-    R : (M, 3, 3), t : (M, 3)
-    mask : (N, M) float
-    loss, f2, exact, newton, hessian, sandwich
-        As in ``ml_terms``.
-
-    Returns
-    -------
-    As ``ml_terms``: ``cost (M,), g (M, 6), H (M, 6, 6) or None, d2 (N, M), pd (M,)``, and with
-    ``sandwich`` (and ``hessian``) ``B (M, 6, 6)``.
-    """
-    try:
-        code = LOSS_CODES[loss]
-    except KeyError:
-        raise ValueError(f"loss must be one of {tuple(LOSS_CODES)}, got {loss!r}") from None
-    pp, pa, cp, ca, R, t, mask = (as_kernel_array(a) for a in (pp, pa, cp, ca, R, t, mask))
-    M, N = pp.shape[:2]
-    _check_shapes("ml_terms (compiled)", pp=(pp.shape, (M, N, 3)), pa=(pa.shape, (M, N, 3)),
-                  cp=(cp.shape, (M, N, 3, 3)), ca=(ca.shape, (M, N, 3, 3)), R=(R.shape, (M, 3, 3)),
-                  t=(t.shape, (M, 3)), mask=(mask.shape, (N, M)))
-    cost, g, d2, pd = np.empty(M), np.empty((M, 6)), np.empty((N, M)), np.empty(M, dtype=np.bool_)
-    H = np.empty((M if hessian else 0, 6, 6))
-    B = np.empty((M if hessian and sandwich else 0, 6, 6))
-    _kernel(R, t, pp, pa, cp, ca, mask, code, float(f2), bool(exact), bool(hessian), bool(sandwich),
-            bool(newton), cost, g, H, B, d2, pd)
-    if not hessian:
-        return cost, g, None, d2, pd
-    if sandwich:
-        return cost, g, H, d2, pd, B
-    return cost, g, H, d2, pd
+    """:func:`pipeline.estimation.ml_solver.ml_terms` of M problems, one compiled pass (numba's JIT) over
+    each one's points (:func:`pipeline.estimation.ml_aot.run_terms`)."""
+    return run_terms(_kernel, pp, pa, cp, ca, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -477,7 +438,7 @@ def sandwich_compiled(R, t, pa, cp, ca, w):
         return empty if C is None else _readable(np.broadcast_to(np.asarray(C, dtype=np.float64), shape))
 
     R, t = as_kernel_array(R), as_kernel_array(t)
-    _check_shapes("sandwich_covariance (compiled)", R=(R.shape, (M, 3, 3)), t=(t.shape, (M, 3)))
+    check_shapes("sandwich_covariance (compiled)", R=(R.shape, (M, 3, 3)), t=(t.shape, (M, 3)))
 
     H, meat, cov = np.empty((M, 6, 6)), np.empty((M, 6, 6)), np.empty((M, 6, 6))
     _sandwich_kernel()(R, t, pa,
@@ -485,3 +446,21 @@ def sandwich_compiled(R, t, pa, cp, ca, w):
                      np.zeros((1, 1)) if w is None else full(w, (M, N)), cp is not None, ca is not None,
                      w is not None, H, meat, cov)
     return cov, H
+
+
+def build(output_dir=None) -> str:
+    """Compile :func:`ml_terms` ahead of time into the extension module ``_ml_aot`` (beside this file, or in
+    ``output_dir``) with the sources' id (:func:`pipeline.estimation.ml_aot.source_id`,
+    :func:`pipeline.aot.build`); returns the folder. Needs a C compiler."""
+    import os
+
+    from pipeline.aot import build as build_module
+
+    return build_module("_ml_aot", {"ml_terms": (TERMS_SIGNATURE, ml_terms)}, _source_id(),
+                        output_dir if output_dir is not None else os.path.dirname(os.path.abspath(__file__)))
+
+
+if __name__ == "__main__":
+    import sys
+
+    print(build(sys.argv[1] if len(sys.argv) > 1 else None))

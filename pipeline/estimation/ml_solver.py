@@ -9,11 +9,13 @@ Levenberg-Marquardt that every problem of a batch runs on them,
 :func:`solve_ml`; the covariance at the estimate, :func:`ml_covariance`.
 
 Evaluation: the terms of many problems come from one compiled pass over each
-trial's points (:mod:`pipeline.estimation.compiled`). Few problems (at most
-:data:`ML_SMALL_ELEMENTS` points x trials) and any single problem (the
-estimates of ``basecal run``) run in a matrix form on (M, N, ...) arrays
-instead (:func:`_ml_terms_small`, plain numpy, which does not load the
-compiler; the same numbers to rounding, tested).
+trial's points (:mod:`pipeline.estimation.compiled`, numba's JIT). Few
+problems (at most :data:`ML_SMALL_ELEMENTS` points x trials) and any single
+problem (the estimates of ``basecal run``) use the same pass compiled ahead
+of time (:mod:`pipeline.estimation.ml_aot`, built by ``make install``; it
+does not load the compiler), or where that is not built a matrix form on
+(M, N, ...) arrays (:func:`_ml_terms_small`, plain numpy). The three give the
+same numbers to rounding (tested).
 
 Part of :mod:`pipeline.estimation.normal_equations` until it was split by idea;
 it takes the residual algebra it shares (``_sym``, the robust losses ``_rho``,
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.estimation.ml_aot import aot_kernel, as_kernel_array, run_terms
 from pipeline.estimation.normal_equations import _apply_step, _rho, _sym
 
 __all__ = [
@@ -52,33 +55,43 @@ ML_BLOCK_ELEMENTS = 16_000
 
 class MLProblem:
     """M problems of paired points, built once per solve, as (M, N, ...) arrays, and how their terms are
-    evaluated: the compiled pass for many, the matrix form for few (at most :data:`ML_SMALL_ELEMENTS`
+    evaluated: the compiled pass (numba's JIT) for many; for few (at most :data:`ML_SMALL_ELEMENTS`
     points x trials) and for one problem of any size (``basecal run``'s, which then never loads the
-    compiler: numba's import and code take ~0.6 s and ~60 MiB).
+    compiler: numba's import and code take ~0.6 s and ~60 MiB), the same pass compiled ahead of time
+    where ``make install`` built it (:func:`pipeline.estimation.ml_aot.aot_kernel`), else the matrix
+    form in numpy.
 
     Parameters
     ----------
     pp, pa : (M, N, 3) float, mm
     cp, ca : (M, N, 3, 3) float, mm^2
     small : bool, optional
-        The matrix form; default by size.
+        Few problems (not the JIT's pass); default by size.
     symmetric : bool, optional
         ``cp`` and ``ca`` are symmetric already (validated ones): the matrix form takes them as given
-        (otherwise it symmetrises a copy; the compiled pass symmetrises as it reads).
+        (otherwise it symmetrises a copy; the compiled passes symmetrise as they read).
+    aot : bool, optional
+        Few problems: evaluated by the ahead-of-time kernel (True: it must be built; False: the matrix
+        form; default: the kernel where it is built).
     """
 
-    __slots__ = ("pp", "pa", "cp", "ca", "small")
+    __slots__ = ("pp", "pa", "cp", "ca", "small", "kernel")
 
-    def __init__(self, pp, pa, cp, ca, *, small: bool | None = None, symmetric: bool = False):
+    def __init__(self, pp, pa, cp, ca, *, small: bool | None = None, symmetric: bool = False,
+                 aot: bool | None = None):
         M, N = np.shape(pp)[:2]
         self.small = (M * N <= ML_SMALL_ELEMENTS or M == 1) if small is None else bool(small)
-        if self.small:
+        self.kernel = None
+        if self.small and aot is not False:
+            self.kernel = aot_kernel()
+            if self.kernel is None and aot:
+                raise RuntimeError("the ML terms' ahead-of-time kernel is not built from this source: run "
+                                   "'make install' (python -m pipeline.estimation.compiled)")
+        if self.small and self.kernel is None:
             self.pp, self.pa = np.asarray(pp, dtype=float), np.asarray(pa, dtype=float)
             self.cp, self.ca = (np.asarray(C, dtype=float) if symmetric else _sym(np.asarray(C, dtype=float))
                                 for C in (cp, ca))
-        else:  # as the compiled pass takes them, once here rather than at every evaluation
-            from pipeline.estimation.compiled import as_kernel_array
-
+        else:  # as the compiled passes take them, once here rather than at every evaluation
             self.pp, self.pa, self.cp, self.ca = (as_kernel_array(a) for a in (pp, pa, cp, ca))
 
     @property
@@ -87,16 +100,16 @@ class MLProblem:
         return self.pp.shape[:2]
 
     def points(self, sl: slice) -> "MLProblem":
-        """Every problem's points ``sl`` alone (views)."""
+        """Every problem's points ``sl`` alone (views; the matrix form's)."""
         out = object.__new__(MLProblem)
-        out.small = self.small
+        out.small, out.kernel = self.small, self.kernel
         out.pp, out.pa, out.cp, out.ca = (a[:, sl] for a in (self.pp, self.pa, self.cp, self.ca))
         return out
 
     def take(self, idx) -> "MLProblem":
         """The problems ``idx`` (an index array) alone."""
         out = object.__new__(MLProblem)
-        out.small = self.small
+        out.small, out.kernel = self.small, self.kernel
         out.pp, out.pa, out.cp, out.ca = (a[idx] for a in (self.pp, self.pa, self.cp, self.ca))
         return out
 
@@ -152,6 +165,9 @@ def ml_terms(prob: MLProblem, R: np.ndarray, t: np.ndarray, mask: np.ndarray, lo
     """
     if not prob.small:
         return _ml_terms_many(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
+    if prob.kernel is not None:
+        return run_terms(prob.kernel, prob.pp, prob.pa, prob.cp, prob.ca, R, t, mask, loss, f2, exact, newton,
+                         hessian, sandwich)
     if prob.shape[1] > ML_POINT_BLOCK and not (newton and loss == "huber"):
         return _ml_terms_by_points(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)
     return _ml_terms_small(prob, R, t, mask, loss, f2, exact, newton, hessian, sandwich)

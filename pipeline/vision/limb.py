@@ -197,14 +197,10 @@ def _kernel():
     source (``make install``), else numba's JIT of the same source (compiled once, cached)."""
     global _KERNEL
     if _KERNEL is None:
-        fit = None
-        try:
-            from pipeline.vision import _limb_aot  # type: ignore[attr-defined]
+        from pipeline.aot import load
 
-            if _limb_aot.source_id() == kernel_source_id():
-                fit = _limb_aot.limb_fit
-        except ImportError:
-            pass
+        mod = load("pipeline.vision._limb_aot", kernel_source_id())
+        fit = None if mod is None else mod.limb_fit
         if fit is None:
             from pipeline.vision.limb_kernel import jit_limb_fit
 

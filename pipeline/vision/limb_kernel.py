@@ -517,30 +517,18 @@ def jit_limb_fit():
     return limb_fit
 
 
-def build(output_dir=None, verbose: bool = False) -> str:
+def build(output_dir=None) -> str:
     """Compile :func:`limb_fit` ahead of time into the extension module ``_limb_aot`` (beside this file,
-    or in ``output_dir``) with its :func:`source_id`, and write the bases' table there
-    (:func:`pipeline.vision.limb_basis.write_table`); returns the folder. Needs a C compiler."""
+    or in ``output_dir``) with its :func:`source_id` (:func:`pipeline.aot.build`), and write the bases'
+    table there (:func:`pipeline.vision.limb_basis.write_table`); returns the folder. Needs a C compiler."""
     import os
-    import warnings
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # numba.pycc's pending deprecation
-        from numba.pycc import CC
-
+    from pipeline.aot import build as build_module
     from pipeline.vision.limb_basis import write_table
 
     write_table(output_dir)  # the bases' table first (read at start-up, scipy-free), compiler or not
-    cc = CC("_limb_aot")
-    cc.output_dir = str(output_dir) if output_dir is not None else os.path.dirname(os.path.abspath(__file__))
-    cc.verbose = verbose
-    sid = int(source_id())
-    cc.export("limb_fit", SIGNATURE)(limb_fit)
-    exec_ns: dict = {}
-    exec(f"def source_id():\n    return {sid}\n", exec_ns)
-    cc.export("source_id", "i8()")(exec_ns["source_id"])
-    cc.compile()
-    return cc.output_dir
+    return build_module("_limb_aot", {"limb_fit": (SIGNATURE, limb_fit)}, source_id(),
+                        output_dir if output_dir is not None else os.path.dirname(os.path.abspath(__file__)))
 
 
 if __name__ == "__main__":
