@@ -716,10 +716,24 @@ def test_normal_equations_are_those_of_the_analytic_jacobians():
     np.testing.assert_allclose(g_frozen[0], np.einsum("nij,ni->j", A, e), rtol=1e-10, atol=1e-10)
 
 
-def test_sandwich_covariance_is_its_definition():
-    """The sandwich from the moments (one batched product, no covariance rotated point by point) equals
-    H^-1 (sum w^2 J^T S J) H^-1 written out with the Jacobians of residual_jacobian_xi, one problem and a batch,
-    with and without weights and with either covariance absent."""
+@pytest.fixture(params=["moments", "ahead-of-time"])
+def few_fits_form(request, monkeypatch):
+    """How few fits' sandwich is computed: numpy's moments (as where the build is missing) or the compiled
+    pass built ahead of time by make install (required here)."""
+    from pipeline.estimation import ml_aot
+
+    if request.param == "moments":
+        monkeypatch.setattr(ml_aot, "_AOT", [None])
+    else:
+        assert ml_aot.aot_sandwich() is not None, "build it: python -m pipeline.estimation.compiled (make install)"
+    return request.param
+
+
+def test_sandwich_covariance_is_its_definition(few_fits_form):
+    """The sandwich of few fits (from the moments: one batched product, no covariance rotated point by
+    point; or the compiled pass built ahead of time) equals H^-1 (sum w^2 J^T S J) H^-1 written out with the
+    Jacobians of residual_jacobian_xi, one problem and a batch, with and without weights and with either
+    covariance absent."""
     from pipeline.estimation.normal_equations import inverse_information, sandwich_covariance
 
     probs = [_noisy_problem(60 + s) for s in range(3)]
@@ -746,10 +760,10 @@ def test_sandwich_covariance_is_its_definition():
     np.testing.assert_allclose(inverse_information(big), np.linalg.inv(big), rtol=1e-9, atol=1e-12 * np.abs(H).max() ** -1)
 
 
-def test_sandwich_of_many_fits_in_the_compiled_pass_is_that_of_the_moments():
-    """A batch of at least SANDWICH_COMPILED_MIN fits (the compiled pass) gives the moments' sandwich of
-    each fit (to rounding), with and without weights, either covariance absent, and covariances given
-    once for every fit (broadcast)."""
+def test_sandwich_of_many_fits_in_the_compiled_pass_is_that_of_the_moments(few_fits_form):
+    """A batch of at least SANDWICH_COMPILED_MIN fits (the JIT's compiled pass) gives the sandwich of each
+    fit as few fits have it (the moments, or the build ahead of time; to rounding), with and without
+    weights, either covariance absent, and covariances given once for every fit (broadcast)."""
     from pipeline.estimation.normal_equations import SANDWICH_COMPILED_MIN, sandwich_covariance
 
     probs = [_noisy_problem(80 + s) for s in range(3)]

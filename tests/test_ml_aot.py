@@ -48,8 +48,8 @@ def test_the_build_is_used_for_single_problems_and_small_batches():
 
 
 def test_ahead_of_time_build_matches_the_jit(tmp_path):
-    """``build`` (what ``make install`` runs) compiles a module with the source's id whose terms are the
-    JIT's of the same source, to the bit."""
+    """``build`` (what ``make install`` runs) compiles a module with the source's id whose terms and
+    sandwich are the JIT's of the same source, to the bit."""
     from pipeline.estimation import compiled
 
     compiled.build(tmp_path)
@@ -72,6 +72,11 @@ def test_ahead_of_time_build_matches_the_jit(tmp_path):
             assert (a is None) == (b is None)
             if b is not None:
                 np.testing.assert_array_equal(a, b)
+    w = rng.uniform(0.5, 1.0, (1, 30))
+    for cp, ca, wt in ((Cp[None], Ca[None], None), (None, Ca[None], w), (Cp[None], None, w)):
+        args = (T[None, :3, :3], T[None, :3, 3], pa[None], cp, ca, wt)
+        for a, b in zip(ml_aot.run_sandwich(aot.sandwich, *args), compiled.sandwich_compiled(*args)):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_the_id_follows_the_sources(tmp_path):
@@ -143,20 +148,25 @@ def test_single_estimates_do_not_load_numba():
         out.stdout + out.stderr + "\n(build it: python -m pipeline.estimation.compiled, as make install does)")
 
 
-def test_estimate_weighted_is_the_built_path():
-    """The estimators module's entry point reaches the kernel (not only MLProblem built by hand)."""
+def test_estimate_weighted_is_the_built_path(monkeypatch):
+    """The estimators module's entry point reaches the built kernels (not only MLProblem built by hand)."""
+    import types
+
     rng = np.random.default_rng(7)
     T, pp, pa, Cp, Ca = anisotropic_problem(rng, 18)
-    calls = []
-    kernel = ml_aot.aot_kernel()
+    calls = {"ml_terms": 0, "sandwich": 0}
+    kernel, sandwich = ml_aot.aot_kernel(), ml_aot.aot_sandwich()
+    assert kernel is not None and sandwich is not None
 
-    def counting(*a):
-        calls.append(1)
-        return kernel(*a)
+    def counting(name, fn):
+        def call(*a):
+            calls[name] += 1
+            return fn(*a)
+        return call
 
-    ml_aot._AOT[0] = counting
-    try:
-        res = estimate_weighted(pp, pa, Cp, Ca)
-    finally:
-        ml_aot._AOT[0] = kernel
-    assert res.converged and len(calls) >= 2
+    monkeypatch.setattr(ml_aot, "_AOT", [types.SimpleNamespace(ml_terms=counting("ml_terms", kernel),
+                                                               sandwich=counting("sandwich", sandwich))])
+    assert estimate_weighted(pp, pa, Cp, Ca).converged and calls["ml_terms"] >= 2
+    get_estimator("closed-form").estimate(pp, pa, Cp, Ca)
+    get_estimator("paper").estimate(pp, pa, Cp, Ca)
+    assert calls["sandwich"] == 2

@@ -45,7 +45,14 @@ import math
 import numba
 import numpy as np
 
-from pipeline.estimation.ml_aot import LOSS_CODES, TERMS_SIGNATURE, as_kernel_array, check_shapes, run_terms
+from pipeline.estimation.ml_aot import (
+    LOSS_CODES,
+    SANDWICH_SIGNATURE,
+    TERMS_SIGNATURE,
+    as_kernel_array,
+    run_sandwich,
+    run_terms,
+)
 from pipeline.estimation.ml_aot import source_id as _source_id
 
 __all__ = ["ml_terms_compiled", "ml_terms", "sandwich_compiled", "as_kernel_array", "LOSS_CODES", "build"]
@@ -314,7 +321,7 @@ def _sandwich_of(H, meat, cov, m, Hi, A, C):  # pragma: no cover
 
 
 def _sandwich_pass(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov):  # pragma: no cover
-    """The sandwich of many fits (compiled by :func:`_sandwich_kernel`)."""
+    """The sandwich of M fits (compiled by :func:`_sandwich_kernel`, and ahead of time by :func:`build`)."""
     M = pa.shape[0]
     N = pa.shape[1]
     b = np.empty(21)
@@ -392,71 +399,34 @@ def _sandwich_pass(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov):  #
         _sandwich_of(H, meat, cov, m, Hi, A, C)
 
 
-#: The sandwich pass's one signature: the points and covariances in any layout (views of a larger array are
-#: read in place, not copied), R, t and the outputs C-ordered.
-_SANDWICH_SIGNATURE = ("void(f8[:, :, ::1], f8[:, ::1], f8[:, :, :], f8[:, :, :, :], f8[:, :, :, :], f8[:, :], "
-                       "b1, b1, b1, f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1])")
 _SANDWICH_KERNEL = None
 
 
 def _sandwich_kernel():
-    """:func:`_sandwich_pass` compiled for :data:`_SANDWICH_SIGNATURE` at its first use (cached on disk)."""
+    """:func:`_sandwich_pass` compiled for :data:`~pipeline.estimation.ml_aot.SANDWICH_SIGNATURE` at its first
+    use (cached on disk)."""
     global _SANDWICH_KERNEL
     if _SANDWICH_KERNEL is None:
-        _SANDWICH_KERNEL = numba.njit(_SANDWICH_SIGNATURE, cache=True, nogil=True, error_model="numpy")(_sandwich_pass)
+        _SANDWICH_KERNEL = numba.njit(SANDWICH_SIGNATURE, cache=True, nogil=True, error_model="numpy")(_sandwich_pass)
     return _SANDWICH_KERNEL
 
 
-def _readable(a) -> np.ndarray:
-    """``a`` as the sandwich pass reads it: float64 in any layout, writable (a copy only of a read-only or
-    broadcast array)."""
-    a = np.asarray(a, dtype=np.float64)
-    return a if a.flags.writeable else a.copy()
-
-
 def sandwich_compiled(R, t, pa, cp, ca, w):
-    """The sandwich covariance ``H^-1 (sum w^2 J^T S J) H^-1`` and ``H = sum w J^T J`` (``S = cp + R ca R^T``,
-    ``J = [-I, skew(q)]``, ``q = R pa + t``) of M fits, one compiled pass over each one's points:
-    :func:`pipeline.estimation.normal_equations.sandwich_covariance` of many fits.
-
-    Parameters
-    ----------
-    R : (M, 3, 3), t : (M, 3)
-    pa : (M, N, 3) float, mm
-    cp, ca : (M, N, 3, 3) float, mm^2 (or broadcastable to it), or None (exact)
-    w : (M, N) float or None (1)
-
-    Returns
-    -------
-    cov, H : (M, 6, 6) float
-    """
-    pa = _readable(pa)
-    M, N = pa.shape[:2]
-    empty = np.zeros((1, 1, 3, 3))
-
-    def full(C, shape):
-        return empty if C is None else _readable(np.broadcast_to(np.asarray(C, dtype=np.float64), shape))
-
-    R, t = as_kernel_array(R), as_kernel_array(t)
-    check_shapes("sandwich_covariance (compiled)", R=(R.shape, (M, 3, 3)), t=(t.shape, (M, 3)))
-
-    H, meat, cov = np.empty((M, 6, 6)), np.empty((M, 6, 6)), np.empty((M, 6, 6))
-    _sandwich_kernel()(R, t, pa,
-                     full(cp, (M, N, 3, 3)), full(ca, (M, N, 3, 3)),
-                     np.zeros((1, 1)) if w is None else full(w, (M, N)), cp is not None, ca is not None,
-                     w is not None, H, meat, cov)
-    return cov, H
+    """:func:`pipeline.estimation.normal_equations.sandwich_covariance` of many fits: one compiled pass
+    (numba's JIT) over each one's points (:func:`pipeline.estimation.ml_aot.run_sandwich`)."""
+    return run_sandwich(_sandwich_kernel(), R, t, pa, cp, ca, w)
 
 
 def build(output_dir=None) -> str:
-    """Compile :func:`ml_terms` ahead of time into the extension module ``_ml_aot`` (beside this file, or in
+    """Compile :func:`ml_terms` and the sandwich pass ahead of time into the extension module ``_ml_aot`` (beside this file, or in
     ``output_dir``) with the sources' id (:func:`pipeline.estimation.ml_aot.source_id`,
     :func:`pipeline.aot.build`); returns the folder. Needs a C compiler."""
     import os
 
     from pipeline.aot import build as build_module
 
-    return build_module("_ml_aot", {"ml_terms": (TERMS_SIGNATURE, ml_terms)}, _source_id(),
+    return build_module("_ml_aot", {"ml_terms": (TERMS_SIGNATURE, ml_terms),
+                                    "sandwich": (SANDWICH_SIGNATURE, _sandwich_pass)}, _source_id(),
                         output_dir if output_dir is not None else os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["as_kernel_array", "check_shapes", "run_terms", "aot_kernel", "source_id", "LOSS_CODES",
-           "TERMS_SIGNATURE"]
+__all__ = ["as_kernel_array", "check_shapes", "run_terms", "run_sandwich", "aot_kernel", "aot_sandwich",
+           "source_id", "LOSS_CODES", "TERMS_SIGNATURE", "SANDWICH_SIGNATURE"]
 
 #: The robust losses by the code the kernel takes (scipy's names, as ``normal_equations._rho``).
 LOSS_CODES = {"linear": 0, "huber": 1, "cauchy": 2}
@@ -36,7 +36,13 @@ TERMS_SIGNATURE = ("void(f8[:, :, ::1], f8[:, ::1], f8[:, :, ::1], f8[:, :, ::1]
                    "f8[:, :, :, ::1], f8[:, ::1], i8, f8, b1, b1, b1, b1, f8[::1], f8[:, ::1], f8[:, :, ::1], "
                    "f8[:, :, ::1], f8[:, ::1], b1[::1])")
 
-_AOT: list = []  # [kernel or None], once a process
+#: The sandwich pass's one signature: ``(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov)``; the
+#: points and covariances in any layout (views of a larger array are read in place, not copied), R, t and
+#: the outputs C-ordered.
+SANDWICH_SIGNATURE = ("void(f8[:, :, ::1], f8[:, ::1], f8[:, :, :], f8[:, :, :, :], f8[:, :, :, :], f8[:, :], "
+                      "b1, b1, b1, f8[:, :, ::1], f8[:, :, ::1], f8[:, :, ::1])")
+
+_AOT: list = []  # [the built module or None], once a process
 
 
 def as_kernel_array(a) -> np.ndarray:
@@ -66,15 +72,26 @@ def source_id() -> int:
     return int.from_bytes(h.digest()[:7], "little")
 
 
-def aot_kernel():
-    """The ahead-of-time kernel (``_ml_aot.ml_terms``) where it was built from the present source, else
-    None (then the callers use numpy's matrix form, or numba's JIT for many problems)."""
+def _built():
     if not _AOT:
         from pipeline.aot import load
 
-        mod = load("pipeline.estimation._ml_aot", source_id())
-        _AOT.append(None if mod is None else mod.ml_terms)
+        _AOT.append(load("pipeline.estimation._ml_aot", source_id()))
     return _AOT[0]
+
+
+def aot_kernel():
+    """The ahead-of-time ML terms (``_ml_aot.ml_terms``) where the module was built from the present
+    sources, else None (then the callers use numpy's matrix form, or numba's JIT for many problems)."""
+    mod = _built()
+    return None if mod is None else mod.ml_terms
+
+
+def aot_sandwich():
+    """The ahead-of-time sandwich pass (``_ml_aot.sandwich``) where the module was built from the present
+    sources, else None (then few fits take numpy's moments form)."""
+    mod = _built()
+    return None if mod is None else mod.sandwich
 
 
 def run_terms(kernel, pp, pa, cp, ca, R, t, mask, loss: str, f2: float, exact: bool, newton: bool, hessian: bool,
@@ -118,3 +135,46 @@ def run_terms(kernel, pp, pa, cp, ca, R, t, mask, loss: str, f2: float, exact: b
     if sandwich:
         return cost, g, H, d2, pd, B
     return cost, g, H, d2, pd
+
+
+def _readable(a) -> np.ndarray:
+    """``a`` as the sandwich pass reads it: float64 in any layout, writable (a copy only of a read-only or
+    broadcast array)."""
+    a = np.asarray(a, dtype=np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
+def run_sandwich(kernel, R, t, pa, cp, ca, w):
+    """The sandwich covariance ``H^-1 (sum w^2 J^T S J) H^-1`` and ``H = sum w J^T J`` (``S = cp + R ca R^T``,
+    ``J = [-I, skew(q)]``, ``q = R pa + t``) of M fits by ``kernel`` (the JIT's or the ahead-of-time build's),
+    one pass over each one's points: :func:`pipeline.estimation.normal_equations.sandwich_covariance`.
+
+    Parameters
+    ----------
+    kernel : callable
+        Of :data:`SANDWICH_SIGNATURE`.
+    R : (M, 3, 3), t : (M, 3)
+    pa : (M, N, 3) float, mm
+    cp, ca : (M, N, 3, 3) float, mm^2 (or broadcastable to it), or None (exact)
+    w : (M, N) float or None (1)
+
+    Returns
+    -------
+    cov, H : (M, 6, 6) float
+    """
+    pa = _readable(pa)
+    M, N = pa.shape[:2]
+    empty = np.zeros((1, 1, 3, 3))
+
+    def full(C, shape):  # (a broadcast view is read-only: copied; an array of the full shape is read in place)
+        if C is None:
+            return empty
+        C = np.asarray(C, dtype=np.float64)
+        return _readable(C if C.shape == shape else np.broadcast_to(C, shape))
+
+    R, t = as_kernel_array(R), as_kernel_array(t)
+    check_shapes("sandwich_covariance (compiled)", R=(R.shape, (M, 3, 3)), t=(t.shape, (M, 3)))
+    H, meat, cov = np.empty((M, 6, 6)), np.empty((M, 6, 6)), np.empty((M, 6, 6))
+    kernel(R, t, pa, full(cp, (M, N, 3, 3)), full(ca, (M, N, 3, 3)), np.zeros((1, 1)) if w is None else full(w, (M, N)),
+           cp is not None, ca is not None, w is not None, H, meat, cov)
+    return cov, H

@@ -33,6 +33,7 @@ import math
 import numpy as np
 
 from cameras.transforms import apply_T, exp_so3, skew
+from pipeline.estimation.ml_aot import aot_sandwich, run_sandwich
 
 __all__ = [
     "inverse_sym3",
@@ -599,8 +600,9 @@ def _information_from_sums(h: np.ndarray) -> np.ndarray:
 
 #: :func:`inverse_information` inverts batches of at least this many by blocks (fewer: LAPACK's is cheaper).
 SPD6_BLOCK_MIN = 64
-#: :func:`sandwich_covariance` takes the compiled pass for at least this many fits (fewer: the moments in
-#: numpy, and no compiler loaded for one estimate).
+#: :func:`sandwich_covariance` takes the JIT's compiled pass for at least this many fits (fewer: the same
+#: pass built ahead of time, or where it is not built the moments in numpy; no compiler loaded for one
+#: estimate).
 SANDWICH_COMPILED_MIN = 64
 
 
@@ -641,7 +643,9 @@ def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.nda
     unit-weight ``sigma^2 H^-1`` of :func:`unit_weight_covariance` assumes
     isotropic noise.
 
-    Few fits (fewer than :data:`SANDWICH_COMPILED_MIN`): the meat and ``H`` are linear in the
+    Few fits (fewer than :data:`SANDWICH_COMPILED_MIN`): the compiled pass below as ``make
+    install`` built it ahead of time (:func:`pipeline.estimation.ml_aot.aot_sandwich`); where
+    it is not built, the meat and ``H`` are linear in the
     moments of ``S`` (and of 1) over ``z = (1, q)``, ``q = R pa + t``: one batched product of
     the points' products with the covariances, the ``ca`` part's moments turned by
     ``R kron R`` (no covariance is rotated point by point), the blocks gathered
@@ -681,6 +685,10 @@ def sandwich_covariance(R: np.ndarray, t: np.ndarray, pp: np.ndarray, pa: np.nda
         from pipeline.estimation.compiled import sandwich_compiled
 
         cov, H = sandwich_compiled(R, t, pa, None if cp is None else flat(cp), None if ca is None else flat(ca), w)
+        return cov.reshape(lead + (6, 6)), H.reshape(lead + (6, 6))
+    kernel = aot_sandwich()
+    if kernel is not None:  # few: the same pass, built ahead of time
+        cov, H = run_sandwich(kernel, R, t, pa, None if cp is None else flat(cp), None if ca is None else flat(ca), w)
         return cov.reshape(lead + (6, 6)), H.reshape(lead + (6, 6))
     Z = _quadratic_features(R @ np.swapaxes(pa, 1, 2) + t[:, :, None])  # z = (1, q), q = R pa + t
     H = _information_from_sums(Z.sum(-1) if w is None else (Z @ w[:, :, None])[..., 0])

@@ -15,6 +15,7 @@ import numpy as np
 
 from cameras.transforms import make_T
 from pipeline.estimation.base import (
+    JACOBIAN_RCOND,
     PRACTICAL_TOL_MM,
     PRACTICAL_TOL_RAD,
     BatchEstimate,
@@ -80,7 +81,9 @@ class PaperGaussNewton(Estimator):
         converged = False
         k = 0
         for k in range(1, max_iter + 1):
-            _check_euler_rank(xs, f"the paper's Jacobian J_f at iteration {k}", hint)
+            # _check_euler_rank's test on the cos and sin of theta at hand (it raises, with its words, where it fails)
+            if not (abs(trig[2]) / (1.0 + abs(trig[3])) >= JACOBIAN_RCOND and math.isfinite(xs[0] + xs[1] + xs[2])):
+                _check_euler_rank(xs, f"the paper's Jacobian J_f at iteration {k}", hint)
             step = paper_step(xs, R, trig, constants, beta)  # = beta * pinv(J) @ f, eq 6
             xs = [a - b for a, b in zip(xs, step)]
             R, trig = euler_zyx_R_floats(*xs[3:])
