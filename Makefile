@@ -22,16 +22,15 @@ $(STAMP): $(PY) pyproject.toml
 # the limb fit's kernel compiled ahead of time (pipeline/vision/_limb_aot*.so, ~10 s): without it,
 # or when it is stale, the fit compiles the same kernel at its first use (numba's JIT, +0.5 s import)
 LIMB_AOT := $(VENV)/.limb-aot
-$(LIMB_AOT): $(STAMP) pipeline/vision/limb_kernel.py pipeline/vision/limb_basis.py
-	$(PY) -m pipeline.vision.limb_kernel || { test -z "$$CI" && echo "warning: no C compiler? the limb fit will compile at its first use"; }
-	touch $@
+$(LIMB_AOT): $(STAMP) pipeline/vision/limb_kernel.py pipeline/vision/limb_basis.py pipeline/aot.py
+	$(PY) -m pipeline.vision.limb_kernel && touch $@ || { test -z "$$CI" && echo "warning: no C compiler? the limb fit will compile at its first use"; }
 
 # the weighted ML's terms compiled ahead of time (pipeline/estimation/_ml_aot*.so, ~7 s): without it,
-# or when it is stale, single estimates use numpy's matrix form (the same numbers, 2-3x the time)
+# or when it is stale, single estimates use numpy's forms (the same numbers, 2-3x the time); a failed
+# build (no compiler) leaves no stamp, so the next make tries again
 ML_AOT := $(VENV)/.ml-aot
-$(ML_AOT): $(STAMP) pipeline/estimation/compiled.py pipeline/estimation/ml_aot.py
-	$(PY) -m pipeline.estimation.compiled || { test -z "$$CI" && echo "warning: no C compiler? single ML estimates will use numpy's form"; }
-	touch $@
+$(ML_AOT): $(STAMP) pipeline/estimation/compiled.py pipeline/estimation/ml_aot.py pipeline/aot.py
+	$(PY) -m pipeline.estimation.compiled && touch $@ || { test -z "$$CI" && echo "warning: no C compiler? single estimates will use numpy's forms"; }
 
 AOT := $(LIMB_AOT) $(ML_AOT)
 

@@ -3,7 +3,8 @@
 Two of the pipeline's numba kernels are built into extension modules beside
 their sources, each carrying the id of the sources it was built from: the limb
 fit (:mod:`pipeline.vision.limb_kernel`, module ``_limb_aot``) and the weighted
-ML's terms (:mod:`pipeline.estimation.compiled`, module ``_ml_aot``). Such a
+ML's terms and the sandwich covariance (:mod:`pipeline.estimation.compiled`,
+module ``_ml_aot``). Such a
 module imports in well under a millisecond and without numba (whose import
 takes ~0.5 s of ``basecal run``'s start); it is used only where its id is the
 present sources' (an edit makes the build stale until ``make install`` runs

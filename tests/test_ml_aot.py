@@ -32,8 +32,6 @@ def no_build(monkeypatch):
     """This process as if the build were missing or stale."""
     monkeypatch.setattr(ml_aot, "_AOT", [])
     monkeypatch.setattr(ml_aot, "source_id", lambda: -1)  # no build was made from this source
-    yield
-    ml_aot._AOT.clear()
 
 
 def test_the_build_is_used_for_single_problems_and_small_batches():
@@ -73,10 +71,17 @@ def test_ahead_of_time_build_matches_the_jit(tmp_path):
             if b is not None:
                 np.testing.assert_array_equal(a, b)
     w = rng.uniform(0.5, 1.0, (1, 30))
-    for cp, ca, wt in ((Cp[None], Ca[None], None), (None, Ca[None], w), (Cp[None], None, w)):
+    # (zero weights: a division by zero, inf and NaN under numpy's error model in both, not an exception)
+    for cp, ca, wt in ((Cp[None], Ca[None], None), (None, Ca[None], w), (Cp[None], None, w),
+                       (Cp[None], Ca[None], np.zeros((1, 30)))):
         args = (T[None, :3, :3], T[None, :3, 3], pa[None], cp, ca, wt)
-        for a, b in zip(ml_aot.run_sandwich(aot.sandwich, *args), compiled.sandwich_compiled(*args)):
+        with np.errstate(all="ignore"):
+            got, want = ml_aot.run_sandwich(aot.sandwich, *args), compiled.sandwich_compiled(*args)
+        for a, b in zip(got, want):
             np.testing.assert_array_equal(a, b)
+    assert not np.isfinite(got[0]).all()
+    with pytest.raises(ValueError, match="pa"):
+        ml_aot.run_sandwich(aot.sandwich, T[None, :3, :3], T[None, :3, 3], pa[None, :, :2], None, None, None)
 
 
 def test_the_id_follows_the_sources(tmp_path):
@@ -117,6 +122,7 @@ def test_a_stale_build_falls_back_to_the_matrix_form(no_build):
 def test_estimates_agree_with_the_matrix_form(name, monkeypatch):
     """The whole estimate (Levenberg-Marquardt, the outlier test, the covariance) through the kernel and
     through numpy's matrix form: the same estimate to rounding, the same pairs rejected."""
+    assert ml_aot.aot_kernel() is not None and ml_aot.aot_sandwich() is not None, "build it: make install"
     rng = np.random.default_rng(6)
     T, pp, pa, Cp, Ca = anisotropic_problem(rng, 24)
     pp[3] += 40.0  # an outlier for the robust fits
@@ -170,3 +176,17 @@ def test_estimate_weighted_is_the_built_path(monkeypatch):
     get_estimator("closed-form").estimate(pp, pa, Cp, Ca)
     get_estimator("paper").estimate(pp, pa, Cp, Ca)
     assert calls["sandwich"] == 2
+
+
+def test_a_build_without_its_sources_is_not_used(monkeypatch):
+    """Where the sources cannot be read (nothing to identify the build by), the build is not used: the
+    estimate takes numpy's forms rather than failing."""
+    def unreadable():
+        raise OSError("no compiled.py")
+
+    monkeypatch.setattr(ml_aot, "_AOT", [])
+    monkeypatch.setattr(ml_aot, "source_id", unreadable)
+    assert ml_aot.aot_kernel() is None and ml_aot.aot_sandwich() is None
+    rng = np.random.default_rng(8)
+    T, pp, pa, Cp, Ca = anisotropic_problem(rng, 18)
+    assert estimate_weighted(pp, pa, Cp, Ca).converged

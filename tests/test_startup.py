@@ -49,8 +49,9 @@ def test_a_command_loads_its_own_module_only():
 
 
 def test_a_single_estimate_of_many_points_never_loads_the_compiler():
-    """One problem, of any size (``basecal run``'s estimates): the matrix form, by blocks of points beyond
-    ML_POINT_BLOCK, so numba (~0.6 s and ~60 MiB) stays out of the process; many problems take it."""
+    """One problem, of any size (``basecal run``'s estimates): the pass built ahead of time (or where it is
+    not built the matrix form, by blocks of points beyond ML_POINT_BLOCK), so numba (~0.6 s and ~60 MiB)
+    stays out of the process; many problems take it."""
     code = ("import sys, numpy as np\n"
             "from pipeline.estimation.estimators import estimate_weighted\n"
             "from pipeline.estimation.ml_solver import ML_POINT_BLOCK\n"

@@ -23,9 +23,9 @@ losses are ``_rho``'s (:mod:`pipeline.estimation.normal_equations`), written
 per point. Covariances are symmetrised as they are read (``0.5 (C_ij +
 C_ji)``, as ``_sym``). The matrices' accumulations are written out term by
 term (a loop over a tuple of the terms compiles to indexed loads, twice the time).
-Compiled two ways from this one source (:mod:`pipeline.estimation.ml_aot`): the ML terms ahead of time
+Compiled two ways from this one source (:mod:`pipeline.estimation.ml_aot`): both kernels ahead of time
 by ``make install`` (``python -m pipeline.estimation.compiled``: the extension module ``_ml_aot``, which
-single problems and small batches use without importing numba), and both kernels by numba's JIT on first
+single problems, small batches and few fits use without importing numba), and by numba's JIT on first
 use for many problems (cached beside this file: a few seconds once; a later process loads it in
 ~0.3-0.4 s, numba's import included 0.6 s).
 One compiled signature a kernel: the ML terms take C-ordered writable float64
@@ -411,6 +411,17 @@ def _sandwich_kernel():
     return _SANDWICH_KERNEL
 
 
+#: :func:`_sandwich_pass` as the ahead-of-time build compiles it in (through a dispatcher, so that it keeps
+#: numpy's error model: pycc compiles an exported Python function itself under Python's, where a division by
+#: zero raises); not cached (only :func:`build` compiles it).
+_sandwich_numpy = numba.njit(nogil=True, error_model="numpy")(_sandwich_pass)
+
+
+def sandwich(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov):  # pragma: no cover  (compiled ahead of time)
+    """The sandwich pass as exported ahead of time (:data:`pipeline.estimation.ml_aot.SANDWICH_SIGNATURE`)."""
+    _sandwich_numpy(R, t, pa, cp, ca, w, has_cp, has_ca, has_w, H, meat, cov)
+
+
 def sandwich_compiled(R, t, pa, cp, ca, w):
     """:func:`pipeline.estimation.normal_equations.sandwich_covariance` of many fits: one compiled pass
     (numba's JIT) over each one's points (:func:`pipeline.estimation.ml_aot.run_sandwich`)."""
@@ -426,7 +437,7 @@ def build(output_dir=None) -> str:
     from pipeline.aot import build as build_module
 
     return build_module("_ml_aot", {"ml_terms": (TERMS_SIGNATURE, ml_terms),
-                                    "sandwich": (SANDWICH_SIGNATURE, _sandwich_pass)}, _source_id(),
+                                    "sandwich": (SANDWICH_SIGNATURE, sandwich)}, _source_id(),
                         output_dir if output_dir is not None else os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -1,19 +1,23 @@
-"""The ML terms' compiled pass as a caller without numba sees it: its arrays, its call, its ahead-of-time build.
+"""The estimators' compiled passes as a caller without numba sees them: their arrays, calls and ahead-of-time build.
 
-:mod:`pipeline.estimation.compiled` holds the kernel's source (numba). It is
+:mod:`pipeline.estimation.compiled` holds the kernels' source (numba): the
+weighted ML's terms and the sandwich covariance of unweighted fits. They are
 used two ways:
 
 * compiled by numba's JIT at the first use, for the passes over many problems
-  (:func:`pipeline.estimation.compiled.ml_terms_compiled`: batches, which
+  (:func:`pipeline.estimation.compiled.ml_terms_compiled`,
+  :func:`~pipeline.estimation.compiled.sandwich_compiled`: batches, which
   import numba anyway);
 * compiled ahead of time by ``make install`` (``python -m
   pipeline.estimation.compiled``) into the extension module ``_ml_aot`` beside
   this file, which imports in well under a millisecond and without numba:
-  single problems and small batches (:class:`pipeline.estimation.ml_solver.MLProblem`)
-  use it (:func:`aot_kernel`) where it was built from the kernel's present
-  source, and the matrix form in plain numpy otherwise. One estimate at 18
-  pairs spends ~0.1 ms less in it (three evaluations of ~40 us in numpy, a
-  few microseconds compiled).
+  single problems and small batches (:class:`pipeline.estimation.ml_solver.MLProblem`,
+  :func:`pipeline.estimation.normal_equations.sandwich_covariance`) use it
+  (:func:`aot_kernel`, :func:`aot_sandwich`) where it was built from the
+  present sources, and numpy's matrix and moments forms otherwise. One
+  weighted-gaussian estimate at 18 pairs: 0.72 ms -> 0.29 ms (three
+  evaluations of the terms of ~40 us each in numpy, and the solver's numpy
+  calls around them, against a few microseconds compiled).
 
 This module imports only :mod:`pipeline.aot` of the project's (both the
 kernel's module and the solver import it). No randomness; file I/O only to read the kernel's
@@ -76,7 +80,11 @@ def _built():
     if not _AOT:
         from pipeline.aot import load
 
-        _AOT.append(load("pipeline.estimation._ml_aot", source_id()))
+        try:
+            sid = source_id()
+        except OSError:  # no sources to identify the build by (an install without them): not used
+            sid = None
+        _AOT.append(None if sid is None else load("pipeline.estimation._ml_aot", sid))
     return _AOT[0]
 
 
@@ -173,7 +181,8 @@ def run_sandwich(kernel, R, t, pa, cp, ca, w):
         return _readable(C if C.shape == shape else np.broadcast_to(C, shape))
 
     R, t = as_kernel_array(R), as_kernel_array(t)
-    check_shapes("sandwich_covariance (compiled)", R=(R.shape, (M, 3, 3)), t=(t.shape, (M, 3)))
+    check_shapes("sandwich_covariance (compiled)", pa=(pa.shape, (M, N, 3)), R=(R.shape, (M, 3, 3)),
+                 t=(t.shape, (M, 3)))
     H, meat, cov = np.empty((M, 6, 6)), np.empty((M, 6, 6)), np.empty((M, 6, 6))
     kernel(R, t, pa, full(cp, (M, N, 3, 3)), full(ca, (M, N, 3, 3)), np.zeros((1, 1)) if w is None else full(w, (M, N)),
            cp is not None, ca is not None, w is not None, H, meat, cov)
