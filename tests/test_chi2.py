@@ -1,5 +1,5 @@
 """The chi-square tail and quantile (pipeline.estimation.chi2): the closed forms against scipy's special
-functions over degrees of freedom 1 to 2,000, the edges, and the hand-over to scipy; no import of scipy
+functions over degrees of freedom 1 to FAST_MAX_DOF (100,000), the edges, and the hand-over to scipy; no import of scipy
 for the values basecal run asks for."""
 
 from __future__ import annotations
@@ -13,10 +13,11 @@ from scipy.special import chdtrc, gammaincinv
 
 from pipeline.estimation.chi2 import FAST_MAX_DOF, FAST_MAX_VALUES, chi2_ppf, chi2_sf
 
-#: the closed forms against scipy's chdtrc and gammaincinv (both ~1e-15 k; scipy's own ~1e-15)
+#: the closed forms against scipy's chdtrc and gammaincinv (ours ~1e-13 at any k; scipy's chdtrc ~2e-12 off
+#: at a few thousand dof, against mpmath)
 SF_RTOL = 1e-11
 PPF_RTOL = 1e-12
-DOFS = list(range(1, 40)) + [41, 97, 100, 199, 294, 500, 999, 1000, 1999, FAST_MAX_DOF]
+DOFS = list(range(1, 40)) + [41, 97, 100, 199, 294, 500, 999, 1000, 1999, 2994, 9999, 14994, 49999, FAST_MAX_DOF]
 
 
 @pytest.mark.parametrize("k", DOFS)
