@@ -32,7 +32,13 @@ ML_AOT := $(VENV)/.ml-aot
 $(ML_AOT): $(STAMP) pipeline/estimation/compiled.py pipeline/estimation/ml_aot.py pipeline/aot.py
 	$(PY) -m pipeline.estimation.compiled && touch $@ || { test -z "$$CI" && echo "warning: no C compiler? single estimates will use numpy's forms"; }
 
-AOT := $(LIMB_AOT) $(ML_AOT)
+# the PNG unfilter compiled ahead of time (pipeline/io/_png_aot*.so, ~5 s): without it, or when it
+# is stale, every image is decoded by OpenCV (the same pixels, ~2.5x the time)
+PNG_AOT := $(VENV)/.png-aot
+$(PNG_AOT): $(STAMP) pipeline/io/png_kernel.py pipeline/aot.py
+	$(PY) -m pipeline.io.png_kernel && touch $@ || { test -z "$$CI" && echo "warning: no C compiler? images will be decoded by OpenCV"; }
+
+AOT := $(LIMB_AOT) $(ML_AOT) $(PNG_AOT)
 
 $(TSTAMP): $(AOT)
 	$(PIP) install -q -e '.[test]'
@@ -56,4 +62,4 @@ bench: $(AOT)
 	$(PY) benchmarks/run_all.py $(BENCH_ARGS)
 
 clean:
-	rm -rf $(VENV) *.egg-info pipeline/vision/_limb_aot*.so pipeline/vision/_limb_table-* pipeline/estimation/_ml_aot*.so
+	rm -rf $(VENV) *.egg-info pipeline/vision/_limb_aot*.so pipeline/vision/_limb_table-* pipeline/estimation/_ml_aot*.so pipeline/io/_png_aot*.so

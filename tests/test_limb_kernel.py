@@ -4,13 +4,13 @@ JIT when the built module is stale, and non-finite input refused, not crashed on
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from aot_helpers import built, load_file
 
 import pipeline.vision.blobs as B
 import pipeline.vision.limb as L
@@ -101,10 +101,7 @@ def test_ahead_of_time_build_matches_the_jit(fit_calls, tmp_path):
     from pipeline.vision import limb_kernel
 
     limb_kernel.build(tmp_path)
-    so = next(tmp_path.glob("_limb_aot*.so"))
-    spec = importlib.util.spec_from_file_location("_limb_aot", so)
-    aot = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(aot)
+    aot = built(tmp_path, "_limb_aot")
     assert aot.source_id() == L.kernel_source_id() == limb_kernel.source_id()
     table = L._limb_table()
     for a, _ in fit_calls:
@@ -142,9 +139,7 @@ def test_ids_follow_the_sources(tmp_path):
         shutil.copy(src / name, tmp_path / name)
 
     def ids():
-        spec = importlib.util.spec_from_file_location("limb_basis_copy", tmp_path / "limb_basis.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
+        mod = load_file(tmp_path / "limb_basis.py", "limb_basis_copy")
         return mod.kernel_source_id(), mod.table_path().name
 
     k0, t0 = ids()

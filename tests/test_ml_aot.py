@@ -7,7 +7,6 @@ stale. The terms themselves are checked against numpy's matrix form in ``tests/t
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
 import subprocess
 import sys
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from aot_helpers import built, load_file
 
 from pipeline.estimation import ml_aot
 from pipeline.estimation.estimators import estimate_weighted, get_estimator
@@ -51,10 +51,7 @@ def test_ahead_of_time_build_matches_the_jit(tmp_path):
     from pipeline.estimation import compiled
 
     compiled.build(tmp_path)
-    so = next(tmp_path.glob("_ml_aot*.so"))
-    spec = importlib.util.spec_from_file_location("_ml_aot", so)
-    aot = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(aot)
+    aot = built(tmp_path, "_ml_aot")
     assert aot.source_id() == ml_aot.source_id()
     rng = np.random.default_rng(4)
     T, pp, pa, Cp, Ca = anisotropic_problem(rng, 30)
@@ -91,10 +88,7 @@ def test_the_id_follows_the_sources(tmp_path):
         shutil.copy(Path(ml_aot.__file__).with_name(name), tmp_path / name)
 
     def sid():
-        spec = importlib.util.spec_from_file_location("ml_aot_copy", tmp_path / "ml_aot.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        return mod.source_id()
+        return load_file(tmp_path / "ml_aot.py", "ml_aot_copy").source_id()
 
     k0 = sid()
     assert k0 == ml_aot.source_id() and isinstance(k0, int) and 0 < k0 < 2**56

@@ -565,7 +565,7 @@ def _before_fork() -> None:
     once here so that the forked workers share it: the edge fit's tables and compiled kernel, and the
     modules imported on first use (numpy.ma, by np.median's NaN check; skimage's contour tracer;
     tempfile, by the decoder's capture of libpng's messages; PIL's format plugins, by the first
-    header it reads)."""
+    header it reads; the PNG fast path's unfilter and libdeflate)."""
     import tempfile  # noqa: F401
 
     import numpy.ma  # noqa: F401
@@ -574,8 +574,10 @@ def _before_fork() -> None:
 
     Image.preinit()
 
+    from pipeline.io.png import prepare_decoder
     from pipeline.vision.limb import _kernel
 
+    prepare_decoder()
     build_tables()
     _kernel()
 
