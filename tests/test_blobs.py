@@ -780,3 +780,31 @@ def test_basecal_renders_area_and_centroid():
     assert np.abs(e).max() < RENDER_AREA_TOL_REL
     assert crms < RENDER_CENTROID_RMS_PX and crms < crms_l
     assert el.mean() < -0.02  # the half-level area these renders had
+
+
+def test_one_partition_median_is_numpys_to_the_bit():
+    """The extraction's medians (``limb._median``) are np.median's: odd and even sizes, ties, both
+    float widths, infinities, NaN; other arrays are np.median's own."""
+    from pipeline.vision.limb import _median
+
+    gen = np.random.default_rng(12)
+    for dtype in (np.float32, np.float64):
+        for n in list(range(2, 40)) + [255, 256, 10_000, 10_001, 19_200]:
+            for x in (gen.normal(size=n), gen.integers(0, 4, n).astype(float), gen.normal(size=n) * 1e30):
+                x = x.astype(dtype)
+                got, want = _median(x), np.median(x)
+                assert got.dtype == want.dtype and (got == want or (np.isnan(got) and np.isnan(want))), (n, dtype)
+        x = gen.normal(size=101).astype(dtype)
+        x[[3, 50]] = [np.inf, -np.inf]
+        assert _median(x) == np.median(x)
+        for where in (0, 50, 100):
+            y = x.copy()
+            y[where] = np.nan
+            assert np.isnan(_median(y))
+        y = x.copy()
+        y[:80] = np.nan  # NaN beyond the middle too
+        assert np.isnan(_median(y))
+    assert _median(np.array([7.5])) == 7.5
+    assert _median(np.arange(7)) == np.median(np.arange(7))  # integers: numpy's
+    m = np.arange(12.0).reshape(3, 4)
+    assert _median(m) == np.median(m)

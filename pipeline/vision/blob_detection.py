@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from pipeline.vision.blob_records import BlobParams, BlobRejected
-from pipeline.vision.limb import _MAD_TO_SIGMA
+from pipeline.vision.limb import _MAD_TO_SIGMA, _median
 
 __all__ = ["to_grey"]
 
@@ -76,8 +76,8 @@ def to_grey(image: np.ndarray, params: BlobParams = BlobParams()) -> np.ndarray:
 
 def _robust_loc_scale(x: np.ndarray) -> tuple[float, float]:
     """Median and MAD-based sigma of a 1-D float array."""
-    med = float(np.median(x))
-    mad = float(np.median(np.abs(x - med)))
+    med = float(_median(x))
+    mad = float(_median(np.abs(x - med)))
     return med, _MAD_TO_SIGMA * mad
 
 

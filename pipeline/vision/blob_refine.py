@@ -22,7 +22,7 @@ from skimage import measure
 
 from pipeline.vision.blob_detection import _Cand, _robust_loc_scale
 from pipeline.vision.blob_records import Blob, BlobEllipse, BlobParams, BlobQuality, BlobRejected
-from pipeline.vision.limb import _edge_silhouette
+from pipeline.vision.limb import _edge_silhouette, _median
 
 _MAX_BG_SAMPLES = 6000  # background pixels used for the local surface fit
 
@@ -97,7 +97,7 @@ def _fit_background(xx, yy, gw, bgm, sigma_floor):
     A = np.column_stack(cols)
     keep = np.ones(zs.size, bool)
     coef = np.zeros(A.shape[1])
-    coef[0] = float(np.median(zs))
+    coef[0] = float(_median(zs))
     # sigma clipping; the scale is the MAD on the first round (a generous 4 sigma),
     # then the clipped std corrected for the 3-sigma truncation (/0.98658), which,
     # unlike the MAD, is not quantised by integer grey levels
@@ -160,7 +160,7 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
     vals = dw[comp]
     p95 = float(np.percentile(vals, 95))
     core = vals[vals > 0.75 * p95]
-    plateau = float(np.median(core)) if core.size else p95
+    plateau = float(_median(core)) if core.size else p95
     pk_idx = int(np.argmax(np.where(comp, dw, -np.inf)))
     py, px = divmod(pk_idx, ww)
     for _pass in range(2):
@@ -189,7 +189,7 @@ def _refine(a, g, d, med_d, labels, best: _Cand, cands, n_candidates, sigma_floo
         if _pass == 0:
             if int(interior.sum()) < 8:  # small blob: its deepest pixels
                 interior = din >= max(1.0, float(din.max()) - 1.5)
-            plateau = float(np.median(dw[interior]))
+            plateau = float(_median(dw[interior]))
     dout = cv2.distanceTransform(1 - r8, cv2.DIST_L2, cv2.DIST_MASK_5)
     band = (region & ~interior) | ((dout <= kf) & ~region)
     touches = bool(

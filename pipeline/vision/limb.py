@@ -27,6 +27,37 @@ from pipeline.vision.limb_basis import (  # noqa: F401  (build_tables, _limb_tab
 )
 
 _MAD_TO_SIGMA = 1.4826
+
+
+def _median(x: np.ndarray):
+    """``np.median(x)`` of a 1-D float array, to the bit, by one partition.
+
+    numpy partitions at three places (the two middle ones and the last, for its NaN check), which
+    on the 10^4 values of the detection's noise estimate takes ~5x one partition's time; here the
+    upper middle is the partition's, the lower middle the largest value below it, and NaN is found
+    by the maximum above it (a NaN sorts last, and a maximum propagates it). The mean of the two
+    middle values is numpy's (their sum, halved, in ``x``'s dtype). Other arrays go to np.median.
+
+    Parameters
+    ----------
+    x : (N,) float array
+
+    Returns
+    -------
+    numpy floating scalar of ``x``'s dtype (NaN where ``x`` holds one, or is empty, with numpy's warning)
+    """
+    x = np.asarray(x)
+    n = x.size
+    if x.ndim != 1 or n < 2 or x.dtype.kind != "f":
+        return np.median(x)
+    k = n // 2
+    p = np.partition(x, k)
+    hi = p[k]
+    if np.isnan(p[k:].max()):
+        return x.dtype.type(np.nan)
+    if n % 2:
+        return hi
+    return (p[:k].max() + hi) / x.dtype.type(2)
 # the limb model's unit-blurred bases, their constants and table: pipeline.vision.limb_basis
 _VAR_BILINEAR = 1.0 / 6.0  # mean variance bilinear interpolation adds (the 'gradient' rays)
 _MAX_ORDER = 2  # highest angular harmonic of the shading
@@ -132,7 +163,7 @@ def _ray_edges(dw, cx, cy, a, b, ang, sigma0, noise):
     out[:, [0, -1]] = False
     tail = gr[out]
     if tail.size >= 50:
-        gnoise = _MAD_TO_SIGMA * float(np.median(np.abs(tail - np.median(tail))))
+        gnoise = _MAD_TO_SIGMA * float(_median(np.abs(tail - _median(tail))))
     else:
         gnoise = noise
     thr = np.maximum(0.3 * gr.max(axis=1), 4.0 * max(gnoise, 0.1 * noise))
@@ -150,14 +181,14 @@ def _ray_edges(dw, cx, cy, a, b, ang, sigma0, noise):
     # width of the gradient peak (a Gaussian's g / g'' = -s^2): PSF, pixel (1/12),
     # bilinear interpolation (1/6 on average) and the 0.5 px smoothing
     s2 = np.where(neg, -g0 / np.where(neg, den, -1.0), np.nan) * (step * step)
-    s2m = float(np.median(s2[ok])) if ok.any() else sigma0**2 + _VAR_PIX + _VAR_BILINEAR + 0.25
+    s2m = float(_median(s2[ok])) if ok.any() else sigma0**2 + _VAR_PIX + _VAR_BILINEAR + 0.25
     sig = math.sqrt(max(0.0, s2m - 0.25 - _VAR_BILINEAR - _VAR_PIX))
     # drop rays that disagree with their neighbours
     if ok.sum() >= 8:
-        rr = np.where(ok, re, np.median(re[ok]))
+        rr = np.where(ok, re, _median(re[ok]))
         idx = (np.arange(m)[:, None] + np.arange(-3, 4)[None, :]) % m
         dev = np.abs(rr - np.median(rr[idx], axis=1))
-        ok &= dev <= max(0.5, 4.0 * _MAD_TO_SIGMA * float(np.median(dev[ok])))
+        ok &= dev <= max(0.5, 4.0 * _MAD_TO_SIGMA * float(_median(dev[ok])))
     return th, re, ok, sig, s2m
 
 
