@@ -44,11 +44,45 @@ def unfilter(raw, height, stride, bpp, out):
     ok : bool
         False where a row's filter type is not 0-4 (``out`` is then partly written).
     """
-    for r in range(height):
+    r = 0
+    while r < height:
         base = r * (stride + 1) + 1
         ft = raw[base - 1]
         row = out[r]
         first = r == 0
+        if (ft == 3 and bpp == 1 and not first and r + 4 <= height and stride >= 4
+                and raw[base + stride] == 3 and raw[base + 2 * stride + 1] == 3 and raw[base + 3 * stride + 2] == 3):
+            # four Average rows of one-byte pixels at once, each a byte behind the row above it: four
+            # independent chains from the left, where one row's loop waits on each byte's sum
+            rows4 = out[r:r + 4]
+            up = out[r - 1]
+            for x in range(3):  # the first steps: row j at column x - j, the left value from memory
+                for j in range(x + 1):
+                    c = x - j
+                    left = np.int64(rows4[j, c - 1]) if c > 0 else np.int64(0)
+                    above = np.int64(up[c]) if j == 0 else np.int64(rows4[j - 1, c])
+                    rows4[j, c] = (np.int64(raw[base + j * (stride + 1) + c]) + ((left + above) >> 1)) & 255
+            r0, r1, r2, r3 = rows4[0], rows4[1], rows4[2], rows4[3]
+            b0, b1, b2, b3 = base, base + stride + 1, base + 2 * (stride + 1), base + 3 * (stride + 1)
+            a0, a1, a2, a3 = np.int64(r0[2]), np.int64(r1[1]), np.int64(r2[0]), np.int64(0)
+            for x in range(3, stride):  # the value above a row's byte is the row above's last one
+                n0 = (np.int64(raw[b0 + x]) + ((a0 + np.int64(up[x])) >> 1)) & 255
+                n1 = (np.int64(raw[b1 + x - 1]) + ((a1 + a0) >> 1)) & 255
+                n2 = (np.int64(raw[b2 + x - 2]) + ((a2 + a1) >> 1)) & 255
+                n3 = (np.int64(raw[b3 + x - 3]) + ((a3 + a2) >> 1)) & 255
+                r0[x] = n0
+                r1[x - 1] = n1
+                r2[x - 2] = n2
+                r3[x - 3] = n3
+                a0, a1, a2, a3 = n0, n1, n2, n3
+            for x in range(stride, stride + 3):  # the last steps: the rows still behind
+                for j in range(x - stride + 1, 4):
+                    c = x - j
+                    left = np.int64(rows4[j, c - 1])
+                    above = np.int64(rows4[j - 1, c])
+                    rows4[j, c] = (np.int64(raw[base + j * (stride + 1) + c]) + ((left + above) >> 1)) & 255
+            r += 4
+            continue
         prev = out[r - 1] if r > 0 else out[r]  # read only where first is False
         if ft == 0 or (ft == 2 and first):
             for x in range(stride):
@@ -101,6 +135,7 @@ def unfilter(raw, height, stride, bpp, out):
                 row[x] = (np.int64(raw[base + x]) + pred) & 255
         else:
             return False
+        r += 1
     return True
 
 

@@ -187,7 +187,10 @@ def _ray_edges(dw, cx, cy, a, b, ang, sigma0, noise):
     if ok.sum() >= 8:
         rr = np.where(ok, re, _median(re[ok]))
         idx = (np.arange(m)[:, None] + np.arange(-3, 4)[None, :]) % m
-        dev = np.abs(rr - np.median(rr[idx], axis=1))
+        win = rr[idx]
+        # each ray's 7 neighbours' median: their 4th smallest (np.median's, one partition; NaN: numpy's)
+        local = np.partition(win, 3, axis=1)[:, 3] if np.isfinite(rr).all() else np.median(win, axis=1)
+        dev = np.abs(rr - local)
         ok &= dev <= max(0.5, 4.0 * _MAD_TO_SIGMA * float(_median(dev[ok])))
     return th, re, ok, sig, s2m
 
