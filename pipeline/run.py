@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -100,6 +100,20 @@ def _label(f) -> dict:
     return {"frame": int(f.index), "session": f.session, "point": int(f.point), "image": f.image}
 
 
+def _without_raw_frames(ds: Dataset) -> tuple[Dataset, dict]:
+    """``ds`` without its manifest's ``frames`` list (see :class:`RunResult`), and the session, point and
+    image of each frame the loader dropped, by index, as its manifest entry gives them."""
+    frames = ds.manifest.get("frames") if isinstance(ds.manifest, dict) else None
+    if not isinstance(frames, list):
+        return ds, {}
+    dropped = {}
+    for i, _ in ds.rejected_frames:
+        raw = frames[i] if 0 <= i < len(frames) and isinstance(frames[i], dict) else {}
+        dropped[int(i)] = {k: raw.get(k) for k in ("session", "point", "image")}
+    manifest = {k: v for k, v in ds.manifest.items() if k != "frames"}
+    return replace(ds, manifest=manifest), dropped
+
+
 def _area_law_info(ds: Dataset, model: CameraModel) -> dict:
     return {"A0": model.A0, "z0": model.z0,
             "source": "manifest" if ds.target.area_law is not None else "derived from target.radius and camera.K"}
@@ -116,6 +130,13 @@ class RunResult:
     clean target, no 3-D point; the joints still count), ``"encoders"`` when
     only the joints were (NaN; the image still counts), or ``"all"`` when the
     loader dropped the whole frame; and the reason, naming file, frame and field.
+
+    ``ds`` is the dataset as loaded but for its manifest's ``frames`` list,
+    which is left out (the typed ``ds.frames`` hold what the run reads): at
+    10,000 frames the parsed JSON of the frames is ~6 MiB of Python objects,
+    the largest share of a run's memory that grows with the frames. What the
+    run reports of the frames the loader dropped (their session, point and
+    image as written) is kept in ``dropped_frames``.
     """
 
     dataset: str
@@ -136,6 +157,7 @@ class RunResult:
     errors: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
     timing_s: dict = field(default_factory=dict)
+    dropped_frames: dict = field(default_factory=dict)
 
     @property
     def sensors(self) -> dict:
@@ -177,9 +199,8 @@ class RunResult:
     @property
     def frames_rejected(self) -> list:
         ds, out = self.ds, []
-        frames = ds.manifest.get("frames", [])
         for i, reason in ds.rejected_frames:
-            raw = frames[i] if i < len(frames) and isinstance(frames[i], dict) else {}
+            raw = self.dropped_frames.get(i, {})
             out.append({"frame": int(i), "session": raw.get("session"), "point": raw.get("point"),
                         "image": raw.get("image"), "sensor": "all", "reason": reason})
         by_index = {f.index: f for f in ds.frames}
@@ -313,11 +334,12 @@ def run_pipeline(
         ds = apply_model(ds, correction)
     except ValueError as exc:
         raise RunError(f"--model: {exc}") from None
+    ds, dropped = _without_raw_frames(ds)
     noise = noise_from_dataset(ds)
     model = CameraModel.from_dataset(ds)
     run = RunResult(dataset=str(Path(path).resolve()), name=ds.name or Path(path).name, ds=ds, depth_model=depth,
                     noise=noise, area_law=_area_law_info(ds, model), warnings=list(ds.warnings),
-                    requested=tuple(sensors), model=correction)
+                    requested=tuple(sensors), model=correction, dropped_frames=dropped)
     want_camera = "camera" in sensors or "fused" in sensors
     want_encoders = "encoders" in sensors or "fused" in sensors or self_calibrate
     clock.lap("load")

@@ -309,6 +309,23 @@ def test_nan_joints_rejected(ds, truth):
     assert dt < FUSED_MAX_TRANSLATION_ERROR_MM and dr < FUSED_MAX_ROTATION_ERROR_DEG
 
 
+def test_a_frame_the_loader_drops_is_reported_as_written(ds, truth):
+    """NaN joints and no image: the loader drops the frame; the run reports it (sensor "all") with its
+    session, point and image as the manifest gives them, though the run's dataset keeps no frames list."""
+    m = _manifest(ds)
+    i, f = _frame(ds, "actual", 4)
+    m["frames"][i]["joints"][2] = float("nan")
+    m["frames"][i]["image"] = None
+    _save_manifest(ds, m)
+    r = _run(ds)
+    hit = _rejected(r, i)
+    assert hit["sensor"] == "all" and (hit["session"], hit["point"], hit["image"]) == ("actual", 4, None)
+    assert f"frames[{i}]" in hit["reason"]
+    assert "frames" not in r.ds.manifest and len(r.ds.frames) == N_FRAMES - 1
+    assert r.ds.manifest["name"] == m["name"]
+    _assert_rest_ok(r, truth, camera_pairs=N_POINTS - 1, encoder_pairs=N_POINTS - 1)
+
+
 def test_fewer_than_three_pairs_fails(ds):
     _keep_points(ds, [0, 4])
     with pytest.raises(RunError) as ei:
