@@ -248,15 +248,19 @@ def test_measurement_round_trip_and_immutable():
 
 
 def test_measurements_share_their_table():
-    from pipeline.estimation.fusion import measurement_rows
+    """Measurements of one table share its arrays, which are the given float64 arrays themselves (a
+    sensor's pairs are not copied again), seen read-only; stack_measurements gathers them back in order."""
+    from pipeline.estimation.fusion import measurement_arrays, stack_measurements
 
     n = 2000
     rng = np.random.default_rng(4)
     pp, pa = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
     cp, ca = np.broadcast_to(CAM_COV, (n, 3, 3)).copy(), np.broadcast_to(ENC_COV, (n, 3, 3)).copy()
-    table = measurement_rows(pp, pa, cp, ca)
+    table = measurement_arrays(pp, pa, cp, ca)
+    assert all(np.shares_memory(t, a) and not t.flags.writeable for t, a in zip(table, (pp, pa, cp, ca)))
+    assert pp.flags.writeable  # the caller's arrays are left as they were
     (per_shared, per_own), (shared, own) = _traced_bytes_each(
-        n, lambda: [Measurement.from_rows(table, k, "camera", 1000 + k, 3000 + k) for k in range(n)],
+        n, lambda: [Measurement.from_arrays(table, k, "camera", 1000 + k, 3000 + k) for k in range(n)],
         lambda: [Measurement(pp[k], pa[k], cp[k], ca[k], "camera", 1000 + k, 3000 + k) for k in range(n)])
     assert per_shared <= MAX_MEASUREMENT_BYTES, per_shared
     assert per_own >= MEASUREMENT_OBJECT_FACTOR * per_shared, (per_own, per_shared)
@@ -264,6 +268,18 @@ def test_measurements_share_their_table():
         np.testing.assert_array_equal(shared[k].p_actual, pa[k])
         np.testing.assert_array_equal(shared[k].cov_planned, own[k].cov_planned)
         assert shared[k].p_planned.base is not None  # a view, not a copy
+    with pytest.raises(ValueError):
+        shared[5].cov_actual[0, 0] = 1.0
+    # gathered by table, in the order given, across tables
+    other = measurement_arrays(pa[:10], pp[:10], ca[:10], cp[:10])
+    mixed = [shared[7], Measurement.from_arrays(other, 3, "encoders", 0), own[2], shared[0]]
+    got = stack_measurements(mixed)
+    want = [np.stack([getattr(m, f) for m in mixed]) for f in ("p_planned", "p_actual", "cov_planned", "cov_actual")]
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+    np.testing.assert_array_equal(got[0][1], pa[3])
+    with pytest.raises(ValueError, match="p_actual must have shape"):
+        measurement_arrays(pp, pa[:5], cp, ca)
 
 
 def test_filter_steps_round_trip_slices_and_pickle():

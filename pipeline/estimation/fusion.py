@@ -45,7 +45,7 @@ import numpy as np
 
 from cameras.transforms import exp_so3, left_jacobian_so3, make_T, nearest_rotation, skew, vec6_from_T
 
-__all__ = ["Measurement", "measurement_rows", "stack_measurements", "FilterStep", "FilterSteps", "FusionResult",
+__all__ = ["Measurement", "measurement_arrays", "stack_measurements", "FilterStep", "FilterSteps", "FusionResult",
            "KalmanFusion", "kalman_fuse", "so3_left_jacobian"]
 
 #: Gauss-Newton stopping rule: step below 1e-9 mm / 1e-12 rad, or a cost
@@ -78,52 +78,72 @@ FREEZE_ROT_STD = 1.0e-4
 so3_left_jacobian = left_jacobian_so3
 
 
-#: A measurement's numbers as one row: ``p_planned`` (3), ``p_actual`` (3), ``cov_planned`` (9, row major),
-#: ``cov_actual`` (9); :class:`Measurement` views its row of a table of these.
-_M_SLICES = {"p_planned": (slice(0, 3), (3,)), "p_actual": (slice(3, 6), (3,)),
-             "cov_planned": (slice(6, 15), (3, 3)), "cov_actual": (slice(15, 24), (3, 3))}
-MEASUREMENT_ROW = 24
+#: A measurement's numbers, by name: the index of its array in a table of
+#: :func:`measurement_arrays` and the shape of one measurement's entry.
+_M_FIELDS = {"p_planned": (0, (3,)), "p_actual": (1, (3,)), "cov_planned": (2, (3, 3)), "cov_actual": (3, (3, 3))}
 
 
-def measurement_rows(p_planned, p_actual, cov_planned, cov_actual) -> np.ndarray:
-    """The (N, 24) read-only table of N measurements' numbers (the row layout of :class:`Measurement`).
+def _read_only(a: np.ndarray) -> np.ndarray:
+    if not a.flags.writeable:
+        return a
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+def measurement_arrays(p_planned, p_actual, cov_planned, cov_actual) -> tuple[np.ndarray, ...]:
+    """The table of N measurements' numbers that :class:`Measurement` objects share: the four arrays,
+    float64, as read-only views (no copy of arrays already float64: a sensor's point pairs are the table
+    of its measurements, not copied again).
 
     Parameters
     ----------
     p_planned, p_actual : (N, 3) float, mm
     cov_planned, cov_actual : (N, 3, 3) float, mm²
+
+    Returns
+    -------
+    tuple of (N, 3), (N, 3), (N, 3, 3), (N, 3, 3) read-only float arrays
     """
     parts = [np.asarray(a, dtype=float) for a in (p_planned, p_actual, cov_planned, cov_actual)]
     n = len(parts[0])
-    for name, a, shape in zip(_M_SLICES, parts, ((3,), (3,), (3, 3), (3, 3))):
-        if a.shape != (n,) + shape:
-            raise ValueError(f"measurement {name} must have shape {(n,) + shape}, got {a.shape}")
-    rows = np.concatenate([a.reshape(n, -1) for a in parts], axis=1)
-    rows.flags.writeable = False
-    return rows
+    for name, a in zip(_M_FIELDS, parts):
+        shape = (n,) + _M_FIELDS[name][1]
+        if a.shape != shape:
+            raise ValueError(f"measurement {name} must have shape {shape}, got {a.shape}")
+    return tuple(_read_only(a) for a in parts)
 
 
 def stack_measurements(ms) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The numbers of a list of measurements as arrays, in order (their rows gathered; no per-field objects).
+    """The numbers of a list of measurements as arrays, in order (gathered by table; no per-field objects).
 
     Returns
     -------
     p_planned, p_actual : (N, 3) float, mm
     cov_planned, cov_actual : (N, 3, 3) float, mm²
     """
-    rows = np.empty((len(ms), MEASUREMENT_ROW))
+    n = len(ms)
+    out = (np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3, 3)), np.empty((n, 3, 3)))
+    groups: dict[int, tuple[tuple, list, list]] = {}
     for j, m in enumerate(ms):
-        rows[j] = m._rows[m._k]
-    return rows[:, 0:3], rows[:, 3:6], rows[:, 6:15].reshape(-1, 3, 3), rows[:, 15:24].reshape(-1, 3, 3)
+        g = groups.get(id(m._src))
+        if g is None:
+            g = groups[id(m._src)] = (m._src, [], [])
+        g[1].append(j)
+        g[2].append(m._k)
+    for src, js, ks in groups.values():
+        for o, a in zip(out, src):
+            o[js] = a[ks]
+    return out
 
 
 class Measurement:
     """One grid point seen from both bases by one sensor.
 
-    Immutable. Its numbers are one row of a (N, 24) table
-    (:func:`measurement_rows`): a run's thousands of measurements share their
-    sensor's table, where each of its own arrays would cost a numpy object
-    (~0.6 KiB a measurement against ~0.15 KiB).
+    Immutable. Its numbers are entry ``k`` of a table of four arrays
+    (:func:`measurement_arrays`): a run's thousands of measurements share their
+    sensor's point pairs' arrays, where each of its own arrays would cost a
+    numpy object (~0.6 KiB a measurement), and a table of their own a copy.
 
     Attributes
     ----------
@@ -131,7 +151,7 @@ class Measurement:
     p_actual : (3,) float, mm, actual frame
     cov_planned : (3, 3) float, mm²
     cov_actual : (3, 3) float, mm²
-        Read-only views of the row.
+        Read-only views of the table's entry.
     sensor : str
         ``"camera"`` or ``"encoders"``.
     point : int
@@ -140,22 +160,22 @@ class Measurement:
         Index in the manifest's ``frames[]`` of the frame whose arrival completed the pair.
     """
 
-    __slots__ = ("_rows", "_k", "sensor", "point", "frame")
+    __slots__ = ("_src", "_k", "sensor", "point", "frame")
 
     def __init__(self, p_planned, p_actual, cov_planned, cov_actual, sensor: str, point: int, frame: int = -1):
-        rows = measurement_rows(*(np.asarray(a, dtype=float)[None] for a in (p_planned, p_actual, cov_planned,
-                                                                                cov_actual)))
-        self._set(rows, 0, sensor, point, frame)
+        src = measurement_arrays(*(np.array(a, dtype=float)[None] for a in (p_planned, p_actual, cov_planned,
+                                                                            cov_actual)))
+        self._set(src, 0, sensor, point, frame)
 
     @classmethod
-    def from_rows(cls, rows: np.ndarray, k: int, sensor: str, point: int, frame: int = -1) -> "Measurement":
-        """The measurement of row ``k`` of a table of :func:`measurement_rows` (shared, not copied)."""
+    def from_arrays(cls, arrays: tuple, k: int, sensor: str, point: int, frame: int = -1) -> "Measurement":
+        """The measurement of entry ``k`` of a table of :func:`measurement_arrays` (shared, not copied)."""
         m = object.__new__(cls)
-        m._set(rows, k, sensor, point, frame)
+        m._set(arrays, k, sensor, point, frame)
         return m
 
-    def _set(self, rows, k, sensor, point, frame) -> None:
-        for name, value in (("_rows", rows), ("_k", int(k)), ("sensor", sensor), ("point", int(point)),
+    def _set(self, src, k, sensor, point, frame) -> None:
+        for name, value in (("_src", src), ("_k", int(k)), ("sensor", sensor), ("point", int(point)),
                             ("frame", int(frame))):
             object.__setattr__(self, name, value)
 
@@ -166,15 +186,14 @@ class Measurement:
         raise AttributeError(f"Measurement is immutable (cannot delete {name!r})")
 
     def _view(self, name: str) -> np.ndarray:
-        cols, shape = _M_SLICES[name]
-        return self._rows[self._k, cols].reshape(shape)
+        return self._src[_M_FIELDS[name][0]][self._k]
 
     p_planned = property(lambda self: self._view("p_planned"), doc="(3,) float, mm, planned frame")
     p_actual = property(lambda self: self._view("p_actual"), doc="(3,) float, mm, actual frame")
     cov_planned = property(lambda self: self._view("cov_planned"), doc="(3, 3) float, mm²")
     cov_actual = property(lambda self: self._view("cov_actual"), doc="(3, 3) float, mm²")
 
-    def __reduce__(self):  # its own row only (through the constructor: a read-only row of its own)
+    def __reduce__(self):  # its own numbers only (through the constructor: a read-only table of its own)
         return (Measurement, (self.p_planned, self.p_actual, self.cov_planned, self.cov_actual, self.sensor,
                               self.point, self.frame))
 

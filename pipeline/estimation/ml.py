@@ -48,7 +48,7 @@ from pipeline.estimation.base import (
     check_point_pairs,
 )
 from pipeline.estimation.consistency import CONSISTENCY_LEVEL, _chi2_ppf, disagreement, residual_p_value
-from pipeline.estimation.fusion import Measurement, kalman_fuse, measurement_rows
+from pipeline.estimation.fusion import Measurement, kalman_fuse, measurement_arrays
 from pipeline.estimation.ml_solver import ML_BLOCK_ELEMENTS, MLProblem, ml_covariance, solve_ml
 from pipeline.estimation.normal_equations import (
     _LOSSES,
@@ -532,8 +532,8 @@ class KalmanFused(Estimator):
         _as_covs(cov_actual, n, "cov_actual")
         Cp = np.broadcast_to(np.zeros((3, 3)) if cov_planned is None else np.asarray(cov_planned, float), (n, 3, 3))
         Ca = np.broadcast_to(np.zeros((3, 3)) if cov_actual is None else np.asarray(cov_actual, float), (n, 3, 3))
-        table = measurement_rows(pp, pa, Cp, Ca)
-        ms = [Measurement.from_rows(table, k, "pair" if sensors is None else str(sensors[k]),
+        table = measurement_arrays(pp, pa, Cp, Ca)
+        ms = [Measurement.from_arrays(table, k, "pair" if sensors is None else str(sensors[k]),
                                     k if points is None else int(points[k])) for k in range(n)]
         res = kalman_fuse(ms, **fuse_options)
         T = res.T_planned_actual

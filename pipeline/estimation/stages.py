@@ -18,7 +18,7 @@ import numpy as np
 from cameras.transforms import invert_T, log_se3
 from pipeline.estimation.consistency import CONSISTENCY_LEVEL, Consistency
 from pipeline.estimation.estimators import EstimateResult, estimate_paper_gauss_newton, estimate_weighted
-from pipeline.estimation.fusion import FusionResult, KalmanFusion, Measurement, measurement_rows, stack_measurements
+from pipeline.estimation.fusion import FusionResult, KalmanFusion, Measurement, measurement_arrays, stack_measurements
 from pipeline.estimation.ml import FALLBACK_RULE, SENSOR_ORDER, choose_fallback
 from pipeline.estimation.pairs import PointPairs, check_observable, combine_pairs
 
@@ -159,10 +159,10 @@ def _measurements(pairs: dict[str, PointPairs]) -> list[Measurement]:
         pr = pairs.get(sensor)
         if pr is None:
             continue
-        table = measurement_rows(pr.p_planned, pr.p_actual, pr.cov_planned, pr.cov_actual)  # shared by its rows
+        table = measurement_arrays(*pr.arrays())  # the pairs' own arrays, shared by the measurements
         frames = np.maximum(pr.frame_planned, pr.frame_actual).tolist()  # manifest order is arrival order
         for k, (frame, point) in enumerate(zip(frames, np.asarray(pr.points).tolist())):
-            rows.append(((frame, rank), Measurement.from_rows(table, k, sensor, point, frame)))
+            rows.append(((frame, rank), Measurement.from_arrays(table, k, sensor, point, frame)))
     rows.sort(key=lambda r: r[0])
     return [m for _, m in rows]
 
