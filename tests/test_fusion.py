@@ -376,3 +376,31 @@ def test_filter_steps_empty_and_across_blocks():
     assert len(back) == n + 1
     _same_step(back[n - 1], many[n - 1])
     _same_step(back[n], many[0])
+
+
+def test_held_measurements_numbers_follow_the_held_list():
+    """The filter re-weights its held measurements from arrays it grows as they arrive: after every
+    update they are the held measurements' numbers, in order (past the arrays' first doubling), and the
+    estimate is that of the same measurements re-weighted from the objects."""
+    from pipeline.estimation.fusion import stack_measurements
+
+    rng = np.random.default_rng(21)
+    ms = _measurements(DEFAULT_T_PLANNED_ACTUAL, rng, n=30)
+    kf = KalmanFusion(gate=np.inf)
+    longest = 0
+    for m in ms:
+        kf.update(m)
+        n = len(kf._pending)
+        longest = max(longest, n)
+        if n:
+            for held, want in zip(kf._held, stack_measurements(kf._pending)):
+                np.testing.assert_array_equal(held[:n], want)
+    assert longest > 16, longest  # the arrays grew at least once
+    A, b, c = kf._frozen[0].copy(), kf._frozen[1].copy(), kf._frozen[2]
+    kf.A, kf.b, kf.c = A.copy(), b.copy(), c
+    kf._add_many(kf._pending, kf.T[:3, :3])
+    A_objects, b_objects = kf.A.copy(), kf.b.copy()
+    kf.A, kf.b, kf.c = A.copy(), b.copy(), c
+    kf._add_held(kf.T[:3, :3])
+    np.testing.assert_array_equal(kf.A, A_objects)
+    np.testing.assert_array_equal(kf.b, b_objects)

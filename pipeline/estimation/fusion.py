@@ -445,35 +445,53 @@ class KalmanFusion:
         self.c = 0.0
         self.n_added = 0
         self._pending: list[Measurement] = []
+        # the held measurements' numbers, in order, in arrays that grow by doubling (rows 0..len(_pending)):
+        # every update re-weights them all, which gathering them from the objects made the filter's
+        # largest cost
+        self._held = (np.empty((16, 3)), np.empty((16, 3)), np.empty((16, 3, 3)), np.empty((16, 3, 3)))
         self._frozen = (self.A.copy(), self.b.copy(), 0.0, 0)
         self._settled_after = 0
         self._observable = False
         self.steps = FilterSteps()
 
     # -- the accumulated cost -------------------------------------------------
-    def _add(self, m: Measurement, R: np.ndarray) -> None:
-        self._add_many([m], R)
+    def _hold(self, m: Measurement) -> None:
+        """Add ``m`` to the held measurements (their list and their numbers' arrays)."""
+        n = len(self._pending)
+        if n == len(self._held[0]):
+            self._held = tuple(np.concatenate([a, np.empty_like(a)]) for a in self._held)
+        for a, v in zip(self._held, (m.p_planned, m.p_actual, m.cov_planned, m.cov_actual)):
+            a[n] = v
+        self._pending.append(m)
+
+    def _add_held(self, R: np.ndarray) -> None:
+        """Add the held measurements weighted at rotation ``R``."""
+        n = len(self._pending)
+        if n:
+            self._add_arrays(*(a[:n] for a in self._held), R)
 
     def _add_many(self, ms: list, R: np.ndarray) -> None:
-        """Add measurements weighted at rotation ``R`` (vectorised).
+        """Add measurements weighted at rotation ``R`` (vectorised; :meth:`_add_arrays`)."""
+        if ms:
+            self._add_arrays(*stack_measurements(ms), R)
+
+    def _add_arrays(self, z, pa, cp, ca, R: np.ndarray) -> None:
+        """Add measurements of numbers ``z`` (planned points), ``pa``, ``cp``, ``ca`` weighted at ``R``.
 
         With ``c = [p_actual, 1]``, ``Phi = kron(c^T, I_3)``, so
         ``Phi^T W Phi = kron(c c^T, W)`` and ``Phi^T W z = kron(c, W z)``.
         """
-        if not ms:
-            return
-        z, pa, cp, ca = stack_measurements(ms)
+        k = len(z)
         S = cp + R @ ca @ R.T
         W = np.linalg.inv(S)
-        c = np.hstack([pa, np.ones((len(ms), 1))])
+        c = np.hstack([pa, np.ones((k, 1))])
         Wz = (W @ z[:, :, None])[:, :, 0]
-        k = len(ms)
         # sum_k kron(c c^T, W) as one product: (16, k) @ (k, 9), blocks reordered
         cc = (c[:, :, None] * c[:, None, :]).reshape(k, 16)
         self.A += (cc.T @ W.reshape(k, 9)).reshape(4, 4, 3, 3).transpose(0, 2, 1, 3).reshape(12, 12)
         self.b += (c.T @ Wz).reshape(12)
         self.c += float((z * Wz).sum())
-        self.n_added += len(ms)
+        self.n_added += k
 
     def cost(self, T: np.ndarray) -> float:
         """Sum of squared Mahalanobis residuals of all fused measurements at ``T``."""
@@ -581,7 +599,7 @@ class KalmanFusion:
                               innovation_mm=innovation, nis=nis, iterations=0, observable=True, gated=True)
             self.steps.append(step)
             return step
-        self._pending.append(m)
+        self._hold(m)
         frozen = self._frozen
         it = 0
         # held measurements are weighted at the current rotation, twice: the
@@ -590,7 +608,7 @@ class KalmanFusion:
         # solution (global convergence for any rotation, yaw near pi included).
         for _ in range(2):
             self.A, self.b, self.c, self.n_added = frozen[0].copy(), frozen[1].copy(), frozen[2], frozen[3]
-            self._add_many(self._pending, self.T[:3, :3])
+            self._add_held(self.T[:3, :3])
             it += self._estimate(global_start=not settled)
         if not self._observable and self._is_observable(self.T):
             self._observable = True
@@ -598,7 +616,7 @@ class KalmanFusion:
         if self._observable and np.sqrt(np.linalg.eigvalsh(self.covariance()[3:, 3:])[-1]) < FREEZE_ROT_STD:
             # the rotation is known well enough for the weights to stay: fold the held ones in
             self.A, self.b, self.c, self.n_added = frozen[0].copy(), frozen[1].copy(), frozen[2], frozen[3]
-            self._add_many(self._pending, self.T[:3, :3])
+            self._add_held(self.T[:3, :3])
             self._pending = []
             self._frozen = (self.A.copy(), self.b.copy(), self.c, self.n_added)
         step = FilterStep(
