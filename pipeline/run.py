@@ -101,8 +101,8 @@ def _label(f) -> dict:
 
 
 def _without_raw_frames(ds: Dataset) -> tuple[Dataset, dict]:
-    """``ds`` without its manifest's ``frames`` list (see :class:`RunResult`), and the session, point and
-    image of each frame the loader dropped, by index, as its manifest entry gives them."""
+    """``ds`` without its manifest's ``frames`` and ``grid`` lists (see :class:`RunResult`), and the
+    session, point and image of each frame the loader dropped, by index, as its manifest entry gives them."""
     frames = ds.manifest.get("frames") if isinstance(ds.manifest, dict) else None
     if not isinstance(frames, list):
         return ds, {}
@@ -110,7 +110,7 @@ def _without_raw_frames(ds: Dataset) -> tuple[Dataset, dict]:
     for i, _ in ds.rejected_frames:
         raw = frames[i] if 0 <= i < len(frames) and isinstance(frames[i], dict) else {}
         dropped[int(i)] = {k: raw.get(k) for k in ("session", "point", "image")}
-    manifest = {k: v for k, v in ds.manifest.items() if k != "frames"}
+    manifest = {k: v for k, v in ds.manifest.items() if k not in ("frames", "grid")}
     return replace(ds, manifest=manifest), dropped
 
 
@@ -131,12 +131,13 @@ class RunResult:
     only the joints were (NaN; the image still counts), or ``"all"`` when the
     loader dropped the whole frame; and the reason, naming file, frame and field.
 
-    ``ds`` is the dataset as loaded but for its manifest's ``frames`` list,
-    which is left out (the typed ``ds.frames`` hold what the run reads): at
-    10,000 frames the parsed JSON of the frames is ~6 MiB of Python objects,
-    the largest share of a run's memory that grows with the frames. What the
-    run reports of the frames the loader dropped (their session, point and
-    image as written) is kept in ``dropped_frames``.
+    ``ds`` is the dataset as loaded but for its manifest's ``frames`` and
+    ``grid`` lists, which are left out (the typed ``ds.frames`` and
+    ``ds.grid`` hold what the run reads): at 10,000 frames the parsed JSON of
+    the frames is ~6 MiB of Python objects, the largest share of a run's
+    memory that grows with the frames, and that of 5,000 grid points 0.8 MiB.
+    What the run reports of the frames the loader dropped (their session,
+    point and image as written) is kept in ``dropped_frames``.
     """
 
     dataset: str

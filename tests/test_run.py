@@ -321,7 +321,7 @@ def test_a_frame_the_loader_drops_is_reported_as_written(ds, truth):
     hit = _rejected(r, i)
     assert hit["sensor"] == "all" and (hit["session"], hit["point"], hit["image"]) == ("actual", 4, None)
     assert f"frames[{i}]" in hit["reason"]
-    assert "frames" not in r.ds.manifest and len(r.ds.frames) == N_FRAMES - 1
+    assert "frames" not in r.ds.manifest and "grid" not in r.ds.manifest and len(r.ds.frames) == N_FRAMES - 1
     assert r.ds.manifest["name"] == m["name"]
     _assert_rest_ok(r, truth, camera_pairs=N_POINTS - 1, encoder_pairs=N_POINTS - 1)
 

@@ -217,6 +217,7 @@ def _frame(c: _Checker, i: int, fr: Any, frames: list, seen: dict, rejected: lis
     session = fc.require(fr, "session", f"{fp}.session")
     if session not in SESSIONS:
         raise fc.error(f"{fp}.session", f"unknown session {session!r}; expected 'planned' or 'actual'")
+    session = SESSIONS[SESSIONS.index(session)]  # the one string (the parser makes one a frame)
     point = fc.integer(fc.require(fr, "point", f"{fp}.point"), f"{fp}.point", minimum=0)
     if point > limits.MAX_POINT_INDEX:
         raise fc.error(f"{fp}.point", f"point {point} is beyond the largest index {limits.MAX_POINT_INDEX}")
