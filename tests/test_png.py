@@ -240,3 +240,19 @@ def test_ahead_of_time_build(tmp_path):
     assert mod.unfilter(raw, 8, stride, 8, a) and png._unfilter()(raw, 8, stride, 8, b)
     assert np.array_equal(a, b)
     assert np.array_equal(a.view(">u2").astype(np.uint16).reshape(8, 8, 4)[:, :, [2, 1, 0, 3]], reference(data))
+
+
+def test_without_libdeflate_zlib_inflates_the_same(monkeypatch):
+    """Where the ``deflate`` package cannot be imported, zlib inflates (the same pixels), and a stream
+    of another size than the header's is still left to OpenCV."""
+    import sys
+
+    monkeypatch.setattr(png, "_INFLATE", [])
+    monkeypatch.setitem(sys.modules, "deflate", None)  # import deflate -> ImportError
+    rng = np.random.default_rng(9)
+    img = image(rng, 12, 10, 2, 16)
+    assert_as_opencv(encode(img, 2))
+    assert png._INFLATE and png._INFLATE[0].__module__ == png.__name__
+    raw = filter_rows(img.astype(">u2").view(np.uint8).reshape(12, -1), 6, [0] * 12)
+    short = b"\x89PNG\r\n\x1a\n" + ihdr(10, 12, 16, 2) + chunk(b"IDAT", zlib.compress(raw[:-1])) + chunk(b"IEND", b"")
+    _refused(short)
