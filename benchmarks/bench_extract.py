@@ -7,7 +7,10 @@ interleaved (the median of each):
   turn, ``cv2.imread(path, IMREAD_UNCHANGED)``, one process;
 * **decode + extraction**: :func:`pipeline.vision.targets.extract_targets`
   on the loaded dataset, as ``basecal run`` calls it (every core: forked
-  workers that each read, decode and measure their frames).
+  workers that each read, decode and measure their frames). basecal decodes
+  a plain PNG itself (:mod:`pipeline.io.png`: libdeflate's inflate and a
+  compiled unfilter, OpenCV's pixels, ~0.4x cv2.imread's time), which is
+  reported as a figure of its own.
 
 Also per image (thread CPU time, best of the repeats: this machine is shared)
 decode and extraction alone, which bound the ratio whatever the scheduling:
@@ -94,7 +97,8 @@ def main() -> None:
 
     import cv2
 
-    from pipeline.io.dataset import load_dataset
+    from pipeline.io.dataset import load_dataset, read_image
+    from pipeline.io.png import fast_path_available
     from pipeline.vision.blobs import build_tables, extract_blob
     from pipeline.vision.targets import DEFAULT_BLOB_PARAMS, extract_targets
 
@@ -122,16 +126,21 @@ def main() -> None:
                              "ratio": (t2 - t1) / (t1 - t0), "decode_all_cores_s": t3 - t2,
                              "accepted": len(blobs.accepted)})
         images = [cv2.imread(p, cv2.IMREAD_UNCHANGED) for p in paths]
-        t_dec, t_ext = [], []
+        framed = [f for f in ds.frames if f.image is not None]
+        t_dec, t_ext, t_own = [], [], []
         for _ in range(max(3, args.repeat)):
             t = time.thread_time()
             _read_all(paths)
             t_dec.append(time.thread_time() - t)
             t = time.thread_time()
+            for f in framed:
+                read_image(ds, f)
+            t_own.append(time.thread_time() - t)
+            t = time.thread_time()
             for img in images:
                 extract_blob(img, params=DEFAULT_BLOB_PARAMS)
             t_ext.append(time.thread_time() - t)
-        dec_ms, ext_ms = 1000.0 * min(t_dec) / n, 1000.0 * min(t_ext) / n
+        dec_ms, ext_ms, own_ms = 1000.0 * min(t_dec) / n, 1000.0 * min(t_ext) / n, 1000.0 * min(t_own) / n
         stages = stage_times(images, DEFAULT_BLOB_PARAMS)
 
     d, f = median(dec), median(full)
@@ -144,6 +153,11 @@ def main() -> None:
                peer_value=dec_ms,
                note=f"on {cores} cores the folder ratio is at least (decode + extraction) / ({cores} decode) = "
                     f"{bound:.2f}"),
+        figure("extraction: basecal's read of an image (thread time)", own_ms, "ms",
+               peer="decode an image, cv2.imread (thread time)", peer_value=dec_ms,
+               note="read_image: the file's checks, and a plain PNG decoded by pipeline.io.png (libdeflate and "
+                    + ("a compiled unfilter" if fast_path_available() else "OpenCV: the unfilter is not built")
+                    + "), OpenCV's pixels; part of the extraction's time above"),
         figure("extraction: decode of the folder on every core", median(dec_par), "s",
                peer="decode alone (one process)", peer_value=d, note="reference: the parallel decode alone"),
     ]
