@@ -110,7 +110,10 @@ def _fit_background(xx, yy, gw, bgm, sigma_floor):
             s = 4.0 / 3.0 * _robust_loc_scale(r)[1]
         else:
             s = float(r[keep].std()) / 0.98658
-        keep = np.abs(r) < 3.0 * max(s, sigma_floor)
+        new_keep = np.abs(r) < 3.0 * max(s, sigma_floor)
+        if it >= 1 and np.array_equal(new_keep, keep):
+            break  # a fixed point: the rounds left would repeat this one to the bit
+        keep = new_keep
     resid = zs - A @ coef
     noise = float(resid[keep].std()) / 0.98658 if keep.sum() >= 10 else 0.0
     noise = max(noise, sigma_floor)
