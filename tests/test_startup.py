@@ -6,8 +6,10 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cameras.transforms import euler_zyx_to_R, make_T
 from pipeline import defaults
@@ -83,21 +85,36 @@ def test_basecal_run_imports_no_scipy_and_no_compiler(tmp_path):
     assert packages_loaded_by(code, ["scipy", "numba"]) == []
 
 
-def test_forked_workers_import_nothing_at_their_first_frame():
+@pytest.mark.parametrize("image_format", ["png", "tiff"])
+def test_forked_workers_import_nothing_at_their_first_frame(image_format, tmp_path):
     """``extract_targets`` prepares, before it forks, all a frame's extraction imports or builds on first
-    use (~25 ms of CPU a worker otherwise): after it, reading and measuring a frame imports no module."""
+    use (~25 ms of CPU a worker otherwise): after it, reading and measuring a frame imports no module,
+    a PNG's (the fast path: PIL's plugins are not loaded) as another format's (they are)."""
+    from cli_helpers import DEMO
+
+    folder = DEMO
+    if image_format == "tiff":  # the demo with its first frame's image as a TIFF
+        import shutil
+
+        import cv2
+
+        folder = Path(shutil.copytree(DEMO, tmp_path / "tiff"))
+        m = json.loads((folder / "dataset.json").read_text())
+        first = next(f for f in m["frames"] if f.get("image"))
+        img = cv2.imread(str(folder / first["image"]), cv2.IMREAD_UNCHANGED)
+        first["image"] = first["image"][:-4] + ".tif"
+        assert cv2.imwrite(str(folder / first["image"]), img)
+        (folder / "dataset.json").write_text(json.dumps(m))
     code = ("import sys\n"
-            "from cli_helpers import DEMO\n"
             "from pipeline.io.dataset import load_dataset\n"
             "import pipeline.vision.targets as T\n"
-            "ds = load_dataset(DEMO, check_images=False)\n"  # as basecal run loads a folder
+            f"ds = load_dataset({str(folder)!r}, check_images=False)\n"  # as basecal run loads a folder
             "frames = [f for f in ds.frames if f.image is not None]\n"
-            "T._before_fork()\n"
+            "T._before_fork(frames)\n"
             "before = set(sys.modules)\n"
             "T._measure(ds, frames[0], T.DEFAULT_BLOB_PARAMS, None)\n"
             "print(sorted(set(sys.modules) - before))\n")
     import os
-    from pathlib import Path
 
     tests = Path(__file__).resolve().parent
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tests), os.environ.get("PYTHONPATH", "")]))

@@ -549,7 +549,7 @@ def extract_targets(
         return Blobs(FrameTargets(_reported((_measure(ds, f, params, images) for f in frames), len(frames), progress)),
                      params)
     n = min(n, 8, len(frames))
-    _before_fork()
+    _before_fork(frames)
     _WORK = (ds, frames, params)
     try:
         with mp.get_context("fork").Pool(n) as pool:
@@ -560,24 +560,30 @@ def extract_targets(
     return Blobs(out, params)
 
 
-def _before_fork() -> None:
+def _before_fork(frames: Iterable[Frame] = ()) -> None:
     """What every worker would otherwise build or import at its first frame (~25 ms of CPU each), done
     once here so that the forked workers share it: the edge fit's tables and compiled kernel, and the
     modules imported on first use (numpy.ma, by np.median's NaN check; skimage's contour tracer;
-    tempfile, by the decoder's capture of libpng's messages; PIL's format plugins, by the first
-    header it reads; the PNG fast path's unfilter and libdeflate)."""
+    tempfile, by the decoder's capture of libpng's messages; the PNG fast path's unfilter and
+    libdeflate; PIL's format plugins, by the first header of another format it reads or the first
+    PNG it checks: its common ones (10 ms) where ``frames`` name a JPEG, or PNGs are all decoded by
+    OpenCV, and all of them (TIFF's among them) where they name another format)."""
     import tempfile  # noqa: F401
 
     import numpy.ma  # noqa: F401
-    from PIL import Image
     from skimage.measure import find_contours  # noqa: F401
 
-    Image.preinit()
-
-    from pipeline.io.png import prepare_decoder
+    from pipeline.io.png import fast_path_available, prepare_decoder
     from pipeline.vision.limb import _kernel
 
     prepare_decoder()
+    kinds = {os.path.splitext(f.image)[1].lower() for f in frames if f.image}
+    if kinds - {".png"} or not fast_path_available():
+        from PIL import Image
+
+        Image.preinit()
+        if kinds - {".png", ".jpg", ".jpeg"}:
+            Image.init()
     build_tables()
     _kernel()
 
