@@ -1,7 +1,8 @@
 """Decode + extraction of a folder against decode alone (issue 9, item 1; target: at most 1.3x).
 
 On one 2 x 50-frame folder of 640 x 480 PNGs, in this process, repeated and
-interleaved (the median of each):
+interleaved (the median of each; the ratio is the median of each repeat's
+ratio, which cancels the machine's drift in speed between repeats):
 
 * **decode alone** (the peer): every image of the folder read and decoded in
   turn, ``cv2.imread(path, IMREAD_UNCHANGED)``, one process;
@@ -147,8 +148,10 @@ def main() -> None:
     bound = (dec_ms + ext_ms) / (cores * dec_ms)
     figures = [
         figure("extraction: decode + extraction of a folder (2 x 50 frames, 640 x 480)", f, "s",
-               peer="decode alone (cv2.imread, one process)", peer_value=d, target=("ratio", "<=", TARGET_RATIO),
-               note=f"{cores} cores; median of {args.repeat}"),
+               peer="decode alone (cv2.imread, one process)", peer_value=d, ratio=median(r["ratio"] for r in rows),
+               target=("ratio", "<=", TARGET_RATIO),
+               note=f"{cores} cores; medians of {args.repeat}; ratio: the median of the repeats' ratios, each to the "
+                    f"decode beside it (the ratio of the medians: {f / d:.3f})"),
         figure("extraction: CPU an image (thread time)", ext_ms, "ms", peer="decode an image (thread time)",
                peer_value=dec_ms,
                note=f"on {cores} cores the folder ratio is at least (decode + extraction) / ({cores} decode) = "

@@ -4,7 +4,8 @@ Targets: under 1 s wall, and at most 1.5x the yardstick "start Python, import
 numpy, scipy and OpenCV, decode the same 100 PNGs" on the same folder.
 
 Both run as fresh processes, interleaved, ``--repeat`` times (the median of
-each); each with its CPU time (user + system, its workers included) and peak
+each; the ratio is the median of each run's ratio to the yardstick run beside
+it, which cancels the machine's drift in speed between runs); each with its CPU time (user + system, its workers included) and peak
 memory. Also the start-up alone (``python -c "import synth.app.cli"``), and
 the pipeline's own stage timings (``timing_s`` of result.json: what the run
 spends after start-up). Python's bytecode is cached, as after an install
@@ -61,13 +62,16 @@ def main() -> None:
     cpu = median(r["run_cpu_s"] for r in rows)
     ycpu = median(r["yardstick_cpu_s"] for r in rows)
     startup = median(r["startup_s"] for r in rows)
+    paired = median(r["ratio"] for r in rows)
     n = rows[0]["frames"]
     figures = [
         figure(f"basecal run, whole process ({n} frames)", wall, "s", target=("value", "<", TARGET_S),
                note=f"median of {args.repeat}"),
         figure(f"basecal run against the yardstick ({n} frames)", wall, "s",
                peer="python + import numpy/scipy/cv2 + decode the same PNGs", peer_value=yard,
-               target=("ratio", "<=", TARGET_RATIO)),
+               ratio=paired, target=("ratio", "<=", TARGET_RATIO),
+               note=f"ratio: the median of the {len(rows)} runs' ratios, each run's to the yardstick run beside it "
+                    f"(this machine's speed drifts between runs; the ratio of the medians: {wall / yard:.3f})"),
         figure(f"basecal run CPU time, workers included ({n} frames)", cpu, "s", peer="the yardstick's CPU time",
                peer_value=ycpu, note="user + system: what the wall times are made of, whatever the machine's load"),
         figure("basecal start-up (python -c 'import synth.app.cli')", startup, "s",
