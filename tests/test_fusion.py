@@ -404,3 +404,23 @@ def test_held_measurements_numbers_follow_the_held_list():
     kf._add_held(kf.T[:3, :3])
     np.testing.assert_array_equal(kf.A, A_objects)
     np.testing.assert_array_equal(kf.b, b_objects)
+
+
+def test_the_kalman_estimator_keeps_its_own_copy_of_the_numbers():
+    """The kalman estimator's result holds its measurements (``info["fusion"]``): changing the arrays
+    it was given, after the call, does not change them."""
+    from pipeline.estimation.estimators import get_estimator
+
+    rng = np.random.default_rng(22)
+    ms = _measurements(DEFAULT_T_PLANNED_ACTUAL, rng, n=8)
+    pp = np.array([m.p_planned for m in ms])
+    pa = np.array([m.p_actual for m in ms])
+    cp = np.array([m.cov_planned for m in ms])
+    ca = np.array([m.cov_actual for m in ms])
+    res = get_estimator("kalman").estimate(pp, pa, cp, ca)
+    first = res.info["fusion"].steps.measurements[0]
+    want = first.p_planned.copy(), first.cov_actual.copy()
+    pp[:] = 0.0
+    ca[:] = 0.0
+    np.testing.assert_array_equal(first.p_planned, want[0])
+    np.testing.assert_array_equal(first.cov_actual, want[1])

@@ -94,7 +94,8 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 def measurement_arrays(p_planned, p_actual, cov_planned, cov_actual) -> tuple[np.ndarray, ...]:
     """The table of N measurements' numbers that :class:`Measurement` objects share: the four arrays,
     float64, as read-only views (no copy of arrays already float64: a sensor's point pairs are the table
-    of its measurements, not copied again).
+    of its measurements, not copied again; so the arrays given must not be changed afterwards: pass
+    copies of arrays that will be).
 
     Parameters
     ----------

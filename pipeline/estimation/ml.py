@@ -532,7 +532,8 @@ class KalmanFused(Estimator):
         _as_covs(cov_actual, n, "cov_actual")
         Cp = np.broadcast_to(np.zeros((3, 3)) if cov_planned is None else np.asarray(cov_planned, float), (n, 3, 3))
         Ca = np.broadcast_to(np.zeros((3, 3)) if cov_actual is None else np.asarray(cov_actual, float), (n, 3, 3))
-        table = measurement_arrays(pp, pa, Cp, Ca)
+        table = measurement_arrays(*(np.array(a, dtype=float) for a in (pp, pa, Cp, Ca)))  # copies: the caller's
+        # arrays may change after the call, the result's measurements do not
         ms = [Measurement.from_arrays(table, k, "pair" if sensors is None else str(sensors[k]),
                                     k if points is None else int(points[k])) for k in range(n)]
         res = kalman_fuse(ms, **fuse_options)
